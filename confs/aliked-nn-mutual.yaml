@@ -1,0 +1,3 @@
+features: aliked-n16
+matcher: NN-mutual
+weights_dir: ../shared/weights

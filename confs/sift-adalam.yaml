@@ -1,0 +1,2 @@
+features: sift
+matcher: adalam

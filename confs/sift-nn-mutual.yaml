@@ -1,0 +1,3 @@
+# Upright RootSIFT + mutual nearest neighbour (the paper's baseline).
+features: sift
+matcher: NN-mutual

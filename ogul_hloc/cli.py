@@ -1,0 +1,97 @@
+"""The ``ogul`` command line: demo, pipeline stages, and benchmarks."""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import importlib
+import sys
+from pathlib import Path
+
+STAGES = {
+    "extract": "ogul_hloc.extract_features",
+    "match": "ogul_hloc.match_features",
+    "triangulate": "ogul_hloc.triangulation",
+    "localize": "ogul_hloc.localize_sfm",
+    "evaluate": "ogul_hloc.evaluate",
+    "detect": "ogul_hloc.detect_objects",
+    "pairs-exhaustive": "ogul_hloc.pairs_from_exhaustive",
+    "pairs-poses": "ogul_hloc.pairs_from_poses",
+}
+BENCHMARKS = {
+    "detection": "ogul_hloc.benchmarks.detection",
+    "wxbs": "ogul_hloc.benchmarks.wxbs",
+    "speed": "ogul_hloc.benchmarks.speed",
+    "matching-speed": "ogul_hloc.benchmarks.nn_speed",
+    "geometry": "ogul_hloc.benchmarks.geometry",
+    "city": "ogul_hloc.benchmarks.city",
+}
+
+
+def _demo(argv: list[str]) -> int:
+    from . import demo
+
+    p = argparse.ArgumentParser(prog="ogul demo", description=demo.main.__doc__)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--methods", default=",".join(demo.DEFAULT_METHODS))
+    p.add_argument("--city", default="default", choices=["default", "tiny"])
+    p.add_argument("--weights-dir", type=Path, default=None)
+    a = p.parse_args(argv)
+    demo.main(a.out, [m for m in a.methods.split(",") if m], a.city, a.weights_dir)
+    return 0
+
+
+def _run(argv: list[str]) -> int:
+    from . import pipeline
+
+    p = argparse.ArgumentParser(prog="ogul run", description=pipeline.run.__doc__)
+    p.add_argument("--conf", required=True, help="preset name in confs/ or a YAML/JSON file")
+    p.add_argument("--dataset", type=Path, required=True)
+    p.add_argument("--outputs", type=Path, required=True)
+    a = p.parse_args(argv)
+    pipeline.run(a.conf, a.dataset, a.outputs)
+    return 0
+
+
+def _generate(argv: list[str]) -> int:
+    from .synth import default_conf, generate_city, tiny_conf
+
+    p = argparse.ArgumentParser(prog="ogul generate-city")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--size", default="default", choices=["default", "tiny"])
+    p.add_argument("--seed", type=int, default=0)
+    a = p.parse_args(argv)
+    conf = copy.deepcopy({"default": default_conf, "tiny": tiny_conf}[a.size])
+    conf["seed"] = a.seed
+    generate_city(a.out, conf)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``ogul``."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    commands = ["demo", "run", "generate-city", *STAGES, "benchmark"]
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
+        print("usage: ogul {" + ",".join(commands) + "} [options]")
+        print("       ogul benchmark {" + ",".join(BENCHMARKS) + "} [options]")
+        return 0 if argv and argv[0] in ("-h", "--help") else 2
+    cmd, rest = argv[0], argv[1:]
+    if cmd == "demo":
+        return _demo(rest)
+    if cmd == "run":
+        return _run(rest)
+    if cmd == "generate-city":
+        return _generate(rest)
+    if cmd == "benchmark":
+        if not rest or rest[0] not in BENCHMARKS:
+            print("usage: ogul benchmark {" + ",".join(BENCHMARKS) + "} [options]")
+            return 2
+        module = importlib.import_module(BENCHMARKS[rest[0]])
+        module.cli(rest[1:]) if hasattr(module, "cli") else module.main(rest[1:])
+        return 0
+    importlib.import_module(STAGES[cmd]).cli(rest)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,159 @@
+"""Extract local features of a folder of images into an hloc-layout features.h5."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from . import logger
+from .utils.base_model import dynamic_load, merge_confs
+from .utils.io import names_in_store, read_image, write_group
+from .utils.parsers import parse_image_list
+
+confs = {
+    "sift": {
+        "output": "feats-sift",
+        "model": {"name": "sift", "max_num_features": 4096},
+        "preprocessing": {"grayscale": True, "resize_max": 1600},
+    },
+    "sift-8k": {
+        "output": "feats-sift-8k",
+        "model": {"name": "sift", "max_num_features": 8192},
+        "preprocessing": {"grayscale": True, "resize_max": 1600},
+    },
+    "aliked-n16": {
+        "output": "feats-aliked-n16",
+        "model": {"name": "aliked", "model_name": "aliked-n16", "max_num_keypoints": 4096},
+        "preprocessing": {"grayscale": False, "resize_max": 1024},
+    },
+    "aliked-t16": {
+        "output": "feats-aliked-t16",
+        "model": {"name": "aliked", "model_name": "aliked-t16", "max_num_keypoints": 4096},
+        "preprocessing": {"grayscale": False, "resize_max": 1024},
+    },
+    "aliked-n32": {
+        "output": "feats-aliked-n32",
+        "model": {"name": "aliked", "model_name": "aliked-n32", "max_num_keypoints": 4096},
+        "preprocessing": {"grayscale": False, "resize_max": 1024},
+    },
+}
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG", ".bmp", ".tif", ".tiff")
+
+
+def list_images(image_dir: str | Path) -> list[str]:
+    """All images under a folder, as '/'-joined paths relative to it, sorted."""
+    root = Path(image_dir)
+    if not root.is_dir():
+        raise FileNotFoundError(f"Image folder does not exist: {root}")
+    names = sorted(
+        p.relative_to(root).as_posix()
+        for p in root.rglob("*")
+        if p.is_file() and p.suffix in IMAGE_EXTENSIONS
+    )
+    if not names:
+        raise ValueError(f"No images found under {root}")
+    return names
+
+
+def load_image_tensor(path: Path, grayscale: bool, resize_max: int | None):
+    """Read and resize an image; returns (tensor 1×C×H×W in [0,1], original size W,H, scale)."""
+    image = read_image(path, grayscale=grayscale)
+    h, w = image.shape[:2]
+    scale = 1.0
+    if resize_max and max(h, w) > resize_max:
+        scale = resize_max / max(h, w)
+        new = (max(1, round(w * scale)), max(1, round(h * scale)))
+        image = cv2.resize(image, new, interpolation=cv2.INTER_AREA)
+    arr = image.astype(np.float32) / 255.0
+    tensor = torch.from_numpy(arr[None] if grayscale else arr.transpose(2, 0, 1).copy())[None]
+    size_scale = np.array([w / image.shape[1], h / image.shape[0]], np.float32)
+    return tensor, np.array([w, h]), size_scale
+
+
+def build_extractor(conf: dict):
+    """Instantiate the extractor of a conf."""
+    model_conf = dict(conf["model"])
+    name = model_conf.pop("name")
+    return dynamic_load("ogul_hloc.extractors", name)(model_conf)
+
+
+def main(
+    conf: dict,
+    image_dir: str | Path,
+    export_dir: str | Path | None = None,
+    as_half: bool = True,
+    image_list: str | Path | list[str] | None = None,
+    feature_path: str | Path | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Extract features of every image (or of image_list) into feature_path; resumable."""
+    conf = merge_confs({"preprocessing": {"grayscale": False, "resize_max": None}}, conf)
+    image_dir = Path(image_dir)
+    if feature_path is None:
+        if export_dir is None:
+            raise ValueError("Give export_dir or feature_path")
+        feature_path = Path(export_dir) / f"{conf['output']}.h5"
+    feature_path = Path(feature_path)
+    if image_list is None:
+        names = list_images(image_dir)
+    elif isinstance(image_list, (str, Path)):
+        names = parse_image_list(image_list)
+    else:
+        names = list(image_list)
+    done = set() if overwrite else names_in_store(feature_path)
+    todo = [n for n in names if n not in done]
+    if not todo:
+        logger.info("Skipping extraction: all %d images are in %s", len(names), feature_path)
+        return feature_path
+    logger.info(
+        "Extracting %s features of %d images into %s",
+        conf["model"]["name"],
+        len(todo),
+        feature_path,
+    )
+    model = build_extractor(conf)
+    pre = conf["preprocessing"]
+    for name in tqdm(todo, desc="extract", unit="img"):
+        image, size, scale = load_image_tensor(
+            image_dir / name, pre["grayscale"], pre["resize_max"]
+        )
+        pred = model({"image": image})
+        pred = {k: v[0].cpu().numpy() for k, v in pred.items()}
+        pred["keypoints"] = (pred["keypoints"] + 0.5) * scale[None] - 0.5
+        if "scales" in pred:
+            pred["scales"] = pred["scales"] * scale.mean()
+        pred["image_size"] = size
+        for k in ("descriptors", "scores", "scales", "oris", "keypoints"):
+            if k in pred and as_half and pred[k].dtype == np.float32 and k != "keypoints":
+                pred[k] = pred[k].astype(np.float16)
+        write_group(feature_path, name, pred)
+    logger.info("Finished extraction into %s", feature_path)
+    return feature_path
+
+
+def cli(argv: list[str] | None = None) -> Path:
+    """Command line of the extraction stage."""
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("--images", type=Path, required=True)
+    p.add_argument("--out", type=Path, required=True, help="features .h5 path")
+    p.add_argument("--conf", default="sift", choices=list(confs))
+    p.add_argument("--weights", type=Path, default=None, help="ALIKED weights file or folder")
+    p.add_argument("--image-list", type=Path, default=None)
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    conf = merge_confs(confs[args.conf], {})
+    if args.weights is not None:
+        conf["model"]["weights"] = str(args.weights)
+    return main(
+        conf,
+        args.images,
+        feature_path=args.out,
+        image_list=args.image_list,
+        overwrite=args.overwrite,
+    )

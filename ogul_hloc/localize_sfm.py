@@ -1,0 +1,154 @@
+"""Localize query images against a triangulated reference model (2D-3D matches + PnP)."""
+
+from __future__ import annotations
+
+import argparse
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pycolmap
+from tqdm import tqdm
+
+from . import logger
+from .utils.io import StoreError, get_keypoints, get_matches
+from .utils.parsers import parse_image_list, parse_retrieval, rigid_to_qt, write_poses
+
+
+def point3d_ids_of_image(image: pycolmap.Image) -> np.ndarray:
+    """Per-keypoint 3D point id of a reference image (-1 where untriangulated)."""
+    ids = np.array(
+        [p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64
+    )
+    return ids
+
+
+class QueryLocalizer:
+    """Gathers 2D-3D correspondences of a query and runs pycolmap's PnP."""
+
+    def __init__(self, reconstruction: pycolmap.Reconstruction, conf: dict | None = None):
+        self.rec = reconstruction
+        self.conf = {"ransac": {"max_error": 12.0}, "min_inliers": 6, **(conf or {})}
+        self._p3d_ids: dict[int, np.ndarray] = {}
+        self.name_to_id = {im.name: iid for iid, im in reconstruction.images.items()}
+
+    def p3d_ids(self, image_id: int) -> np.ndarray:
+        """Cached per-keypoint 3D ids of a reference image."""
+        if image_id not in self._p3d_ids:
+            self._p3d_ids[image_id] = point3d_ids_of_image(self.rec.images[image_id])
+        return self._p3d_ids[image_id]
+
+    def correspondences(self, qname, db_names, features, matches, features_ref=None):
+        """2D keypoint indices of the query and 3D point ids matched to them."""
+        kpq = get_keypoints(features, qname)
+        q_idx, p_ids = [], []
+        for db_name in db_names:
+            if db_name not in self.name_to_id:
+                raise KeyError(f"Retrieved image '{db_name}' is not in the reference model")
+            db_id = self.name_to_id[db_name]
+            ids = self.p3d_ids(db_id)
+            m, _ = get_matches(matches, qname, db_name)
+            if len(m) == 0:
+                continue
+            if m[:, 1].max() >= len(ids):
+                raise StoreError(
+                    f"Matches of ({qname}, {db_name}) index keypoint {m[:, 1].max()} but the "
+                    f"reference image has {len(ids)} keypoints: features and model disagree"
+                )
+            pid = ids[m[:, 1]]
+            valid = pid >= 0
+            q_idx.append(m[valid, 0])
+            p_ids.append(pid[valid])
+        if not q_idx:
+            return kpq, np.zeros(0, int), np.zeros(0, int)
+        return kpq, np.concatenate(q_idx), np.concatenate(p_ids)
+
+    def localize(self, camera, kpq, q_idx, p_ids) -> dict | None:
+        """PnP (LO-RANSAC + refinement) on the gathered 2D-3D correspondences."""
+        if len(q_idx) < self.conf["min_inliers"]:
+            return None
+        # one 3D point per query keypoint: keep the first (hloc keeps all; duplicates are fine)
+        pts2d = kpq[q_idx] + 0.5
+        pts3d = np.array([self.rec.points3D[int(i)].xyz for i in p_ids])
+        est = pycolmap.AbsolutePoseEstimationOptions()
+        est.ransac.max_error = float(self.conf["ransac"]["max_error"])
+        est.ransac.random_seed = 0
+        ret = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est)
+        if ret is None or ret["num_inliers"] < self.conf["min_inliers"]:
+            return None
+        ret["points2D_idx"] = q_idx
+        ret["points3D_ids"] = p_ids
+        return ret
+
+
+def main(
+    reference_sfm: str | Path | pycolmap.Reconstruction,
+    queries: str | Path,
+    retrieval: str | Path,
+    features: str | Path,
+    matches: str | Path,
+    results: str | Path,
+    ransac_thresh: float = 12.0,
+    features_ref: str | Path | None = None,
+    config: dict | None = None,
+) -> Path:
+    """Localize each query of a queries-with-intrinsics file; write 'name q t' results."""
+    rec = (
+        reference_sfm
+        if isinstance(reference_sfm, pycolmap.Reconstruction)
+        else pycolmap.Reconstruction(str(reference_sfm))
+    )
+    queries_list = parse_image_list(queries, with_intrinsics=True)
+    retrieval_dict = parse_retrieval(retrieval)
+    conf = {"ransac": {"max_error": ransac_thresh}, **(config or {})}
+    localizer = QueryLocalizer(rec, conf)
+    poses, logs = {}, {"loc": {}, "retrieval": retrieval_dict}
+    failed = 0
+    for qname, camera in tqdm(queries_list, desc="localize", unit="query"):
+        db_names = retrieval_dict.get(qname, [])
+        kpq, q_idx, p_ids = localizer.correspondences(qname, db_names, features, matches)
+        ret = localizer.localize(camera, kpq, q_idx, p_ids)
+        if ret is None:
+            failed += 1
+            # hloc writes the pose of the best database image when PnP fails
+            if db_names:
+                pose = rec.images[localizer.name_to_id[db_names[0]]].cam_from_world()
+            else:
+                pose = pycolmap.Rigid3d()
+            poses[qname] = rigid_to_qt(pose)
+            logs["loc"][qname] = {"success": False, "num_matches": int(len(q_idx))}
+        else:
+            poses[qname] = rigid_to_qt(ret["cam_from_world"])
+            logs["loc"][qname] = {
+                "success": True,
+                "num_matches": int(len(q_idx)),
+                "num_inliers": int(ret["num_inliers"]),
+            }
+    results = Path(results)
+    write_poses(results, poses)
+    with open(f"{results}_logs.pkl", "wb") as f:
+        pickle.dump(logs, f)
+    logger.info("Localized %d/%d queries; results in %s", len(poses) - failed, len(poses), results)
+    return results
+
+
+def cli(argv: list[str] | None = None) -> Path:
+    """Command line of the localization stage."""
+    p = argparse.ArgumentParser(description=main.__doc__)
+    p.add_argument("--reference-sfm", type=Path, required=True)
+    p.add_argument("--queries", type=Path, required=True)
+    p.add_argument("--retrieval", type=Path, required=True, help="query-database pairs file")
+    p.add_argument("--features", type=Path, required=True)
+    p.add_argument("--matches", type=Path, required=True)
+    p.add_argument("--results", type=Path, required=True)
+    p.add_argument("--ransac-thresh", type=float, default=12.0)
+    args = p.parse_args(argv)
+    return main(
+        args.reference_sfm,
+        args.queries,
+        args.retrieval,
+        args.features,
+        args.matches,
+        args.results,
+        args.ransac_thresh,
+    )
