@@ -24,7 +24,6 @@ BENCHMARKS = {
     "speed": "ogul_hloc.benchmarks.speed",
     "matching-speed": "ogul_hloc.benchmarks.nn_speed",
     "geometry": "ogul_hloc.benchmarks.geometry",
-    "city": "ogul_hloc.benchmarks.city",
 }
 
 

@@ -1,0 +1,177 @@
+"""Import external (axis-aligned) window detections into an object store.
+
+Formats:
+
+- ``coco``: COCO-style JSON ``{"images": [{"id", "file_name"}], "annotations": [{"image_id",
+  "bbox": [x, y, w, h], "score"}]}``; images listed without annotations get an empty group.
+- ``txt``: one file with lines ``name x0 y0 x1 y1 [score]`` (``#`` comments allowed).
+- ``dir``: a folder of per-image text files with lines ``x0 y0 x1 y1 [score]``; the file for
+  ``db/0001.png`` is ``db/0001.txt`` or ``db/0001.png.txt``.
+
+The boxes then go through the same perspective adjustment (``align_boxes``, source OA) and box
+descriptors as detector output (the rectified-image sources R/RA need a detector and are skipped).
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .. import logger
+
+Detections = dict[str, tuple[np.ndarray, np.ndarray]]
+
+
+def _pack(d: Mapping[str, list]) -> Detections:
+    out: Detections = {}
+    for name, rows in d.items():
+        arr = np.asarray(rows, np.float32).reshape(-1, 5)
+        out[name] = (arr[:, :4].copy(), arr[:, 4].copy())
+    return out
+
+
+def _parse_row(values: list[str], where: str) -> list[float]:
+    if len(values) not in (4, 5):
+        raise ValueError(f"{where}: expected 'x0 y0 x1 y1 [score]', got {' '.join(values)!r}")
+    try:
+        row = [float(v) for v in values]
+    except ValueError as e:
+        raise ValueError(f"{where}: non-numeric box {' '.join(values)!r}") from e
+    return row + [1.0] if len(row) == 4 else row
+
+
+def read_coco(path: str | Path) -> Detections:
+    """Boxes (M,4 xyxy) and scores per image file_name from a COCO-style detections JSON."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"Detections file is not valid JSON: {path}: {e}") from e
+    if not isinstance(data, dict) or "images" not in data:
+        raise ValueError(f"COCO detections need an 'images' list: {path}")
+    id_to_name = {}
+    for im in data["images"]:
+        if "id" not in im or "file_name" not in im:
+            raise ValueError(f"COCO image entry without 'id'/'file_name' in {path}: {im}")
+        id_to_name[im["id"]] = str(im["file_name"]).replace("\\", "/")
+    rows: dict[str, list] = {n: [] for n in id_to_name.values()}
+    unknown_ids = set()
+    for ann in data.get("annotations", []):
+        iid = ann.get("image_id")
+        if iid not in id_to_name:
+            unknown_ids.add(iid)
+            continue
+        bbox = ann.get("bbox")
+        if bbox is None or len(bbox) != 4:
+            raise ValueError(f"COCO annotation without a 4-value 'bbox' in {path}: {ann}")
+        x, y, w, h = (float(v) for v in bbox)
+        rows[id_to_name[iid]].append([x, y, x + w, y + h, float(ann.get("score", 1.0))])
+    if unknown_ids:
+        raise ValueError(
+            f"COCO annotations in {path} refer to unknown image ids {sorted(unknown_ids)[:10]}"
+        )
+    return _pack(rows)
+
+
+def read_txt(path: str | Path) -> Detections:
+    """Boxes and scores from one text file of lines 'name x0 y0 x1 y1 [score]'."""
+    path = Path(path)
+    rows: dict[str, list] = defaultdict(list)
+    for i, line in enumerate(path.read_text().splitlines(), 1):
+        line = line.split("#", 1)[0].strip()
+        if not line:
+            continue
+        parts = line.split()
+        rows[parts[0]].append(_parse_row(parts[1:], f"{path}:{i}"))
+    return _pack(rows)
+
+
+def read_txt_dir(path: str | Path, image_names: Iterable[str]) -> Detections:
+    """Boxes and scores from a folder of per-image text files 'x0 y0 x1 y1 [score]'."""
+    path = Path(path)
+    names = list(image_names)
+    by_key = {}
+    for n in names:
+        by_key[n] = n
+        by_key.setdefault(str(Path(n).with_suffix("")), n)
+    rows: dict[str, list] = {}
+    unknown = []
+    for f in sorted(path.rglob("*.txt")):
+        key = f.relative_to(path).with_suffix("").as_posix()
+        name = by_key.get(key)
+        if name is None:
+            unknown.append(key)
+            continue
+        rows[name] = []
+        for i, line in enumerate(f.read_text().splitlines(), 1):
+            line = line.split("#", 1)[0].strip()
+            if line:
+                rows[name].append(_parse_row(line.split(), f"{f}:{i}"))
+    if unknown:
+        raise ValueError(
+            f"Detection files in {path} match no image of the image folder: {unknown[:10]}"
+            + (f" (+{len(unknown) - 10} more)" if len(unknown) > 10 else "")
+        )
+    return _pack(rows)
+
+
+def read_detections(
+    path: str | Path, fmt: str = "auto", image_names: Iterable[str] | None = None
+) -> Detections:
+    """Parse external detections in format 'coco', 'txt', 'dir' or 'auto' (by file type)."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"Detections file does not exist: {path}")
+    if fmt == "auto":
+        fmt = "dir" if path.is_dir() else ("coco" if path.suffix.lower() == ".json" else "txt")
+    if fmt == "coco":
+        return read_coco(path)
+    if fmt == "txt":
+        return read_txt(path)
+    if fmt == "dir":
+        if image_names is None:
+            raise ValueError("The 'dir' detections format needs the image names")
+        return read_txt_dir(path, image_names)
+    raise ValueError(f"Unknown detections format '{fmt}'; expected auto, coco, txt or dir")
+
+
+def import_detections(
+    detections_path: str | Path,
+    image_dir: str | Path,
+    objects_path: str | Path,
+    conf: Mapping[str, Any] | None = None,
+    fmt: str = "auto",
+    overwrite: bool = False,
+) -> Path:
+    """Adjust, describe and store external detections; unknown image names raise an error."""
+    from ..detect_objects import ObjectPipeline, confs, list_images, run_pipeline
+
+    image_dir = Path(image_dir)
+    conf = dict(conf if conf is not None else confs["windownet-aliked"])
+    names_on_disk = list_images(image_dir) if image_dir.is_dir() else []
+    dets = read_detections(detections_path, fmt, names_on_disk)
+    on_disk = set(names_on_disk)
+    unknown = sorted(n for n in dets if n not in on_disk and not (image_dir / n).is_file())
+    if unknown:
+        raise ValueError(
+            f"{len(unknown)} image names in {detections_path} are not images under {image_dir}: "
+            f"{unknown[:10]}" + (f" (+{len(unknown) - 10} more)" if len(unknown) > 10 else "")
+        )
+    geo = dict(conf.get("geometry", {}))
+    sources = [s for s in geo.get("sources", ["OA"]) if s in ("O", "OA")]
+    if len(sources) < len(geo.get("sources", [])):
+        logger.info("External detections: rectified-image sources (R, RA) need a detector; skipped")
+    geo["sources"] = sources or ["OA"]
+    conf["geometry"] = geo
+    conf["detector"] = {"name": "external", "path": str(detections_path), "format": fmt}
+    pipeline = ObjectPipeline(conf, need_detector=False)
+    n_boxes = sum(len(b) for b, _ in dets.values())
+    logger.info("Importing %d boxes on %d images from %s", n_boxes, len(dets), detections_path)
+    return run_pipeline(
+        pipeline, image_dir, sorted(dets), Path(objects_path), overwrite, detections=dets
+    )
