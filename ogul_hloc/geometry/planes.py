@@ -202,7 +202,7 @@ def rectify_planes(
     w_img, h_img = geom.image_size
     vert = geom.vertical_vp
     if vert < 0 or len(geom.vps.horizontal) == 0:
-        logger.info("rectify_planes: no vertical/horizontal VP pair, no plane rectified")
+        logger.debug("rectify_planes: no vertical/horizontal VP pair, no plane rectified")
         return []
     cols = geom.columns if geom.columns is not None else segment_planes(geom, geom.image_size)
     planes = []
@@ -218,7 +218,7 @@ def rectify_planes(
         if plane is not None:
             planes.append(plane)
     if not planes:
-        logger.info("rectify_planes: no plane could be rectified")
+        logger.debug("rectify_planes: no plane could be rectified")
     return planes
 
 
@@ -243,11 +243,11 @@ def _rectify_one(img, geom, vert, h, cols, max_size, cfg) -> RectifiedPlane | No
     dv, dh = vv[:2] - vv[2] * centre, vh[:2] - vh[2] * centre
     cosang = abs(dv @ dh) / max(np.linalg.norm(dv) * np.linalg.norm(dh), 1e-300)
     if np.degrees(np.arccos(min(1.0, cosang))) < cfg["min_vp_separation"]:
-        logger.info("rectify_planes: VPs %d and %d too close in direction, plane skipped", vert, h)
+        logger.debug("rectify_planes: VPs %d and %d too close in direction, plane skipped", vert, h)
         return None
     Hp = rectifying_homography(vv, vh, centre)
     if Hp is None:
-        logger.info("rectify_planes: degenerate VPs for plane %d", h)
+        logger.debug("rectify_planes: degenerate VPs for plane %d", h)
         return None
     # region: the plane's column strip, on the image side of its vanishing line
     gcols = where[np.unique(np.linspace(0, len(where) - 1, 33).round().astype(int))]
@@ -269,7 +269,7 @@ def _rectify_one(img, geom, vert, h, cols, max_size, cfg) -> RectifiedPlane | No
     if len(pts) < 4:
         pts = grid[wv > cfg["min_w_rel"]]
     if len(pts) < 4:
-        logger.info("rectify_planes: plane %d lies beyond its vanishing line", h)
+        logger.debug("rectify_planes: plane %d lies beyond its vanishing line", h)
         return None
     u = apply_homography(Hp, pts)
     sx, tx = _affine_fit(u[:, 0], pts[:, 0])
@@ -279,7 +279,7 @@ def _rectify_one(img, geom, vert, h, cols, max_size, cfg) -> RectifiedPlane | No
     det = np.linalg.det(H) / np.where(np.abs(wv) > 1e-12, wv, 1e-12) ** 3
     keep = (wv > cfg["min_w_rel"]) & (det > 0) & (det <= cfg["max_zoom"] ** 2)
     if keep.sum() < 4:
-        logger.info("rectify_planes: plane %d too distorted to rectify", h)
+        logger.debug("rectify_planes: plane %d too distorted to rectify", h)
         return None
     r = apply_homography(H, grid[keep])
     lo, hi = r.min(0), r.max(0)
@@ -289,7 +289,7 @@ def _rectify_one(img, geom, vert, h, cols, max_size, cfg) -> RectifiedPlane | No
     H = T @ H
     out_w, out_h = int(np.ceil(size[0] * s)) + 1, int(np.ceil(size[1] * s)) + 1
     if out_w < 8 or out_h < 8 or max(out_w, out_h) > cfg["max_aspect"] * min(out_w, out_h):
-        logger.info("rectify_planes: plane %d rectified to a degenerate %dx%d", h, out_w, out_h)
+        logger.debug("rectify_planes: plane %d rectified to a degenerate %dx%d", h, out_w, out_h)
         return None
     H = H / H[2, 2]
     rect = cv2.warpPerspective(img, H, (out_w, out_h), flags=cv2.INTER_LINEAR)

@@ -1,0 +1,200 @@
+"""Window detection API: `detect(image, detector, scales)` for the learned WindowNet and MSER.
+
+Scales are relative to the detector's base resolution (`base_size`, longer image side in
+pixels, 512 by default: the resolution of LabelMeFacade the detectors were tuned on): scale
+×1 runs the image resized to a 512-px longer side, ×2 to 1024 px. Boxes are returned in the
+input image's pixels (hloc convention, centre of the top-left pixel at (0, 0)).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from .. import logger
+from .model import build_model, decode, fuse_batchnorm
+
+WEIGHTS_PATH = Path(__file__).resolve().parents[1] / "weights" / "windownet.pt"
+DEFAULT_WINDOWNET_THRESHOLD = 0.2  # used only if a checkpoint carries no calibrated threshold
+MIN_SIDE = 16  # images smaller than this (after resizing) give no detections
+
+
+def nms(boxes: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5) -> np.ndarray:
+    """Greedy non-maximum suppression; returns kept indices sorted by decreasing score."""
+    boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
+    scores = np.asarray(scores, np.float64).reshape(-1)
+    if len(boxes) == 0:
+        return np.zeros(0, np.int64)
+    order = np.argsort(-scores, kind="stable")
+    x0, y0, x1, y1 = boxes[order].astype(np.float32).T
+    iw = np.minimum(x1[:, None], x1[None]) - np.maximum(x0[:, None], x0[None])
+    ih = np.minimum(y1[:, None], y1[None]) - np.maximum(y0[:, None], y0[None])
+    inter = np.clip(iw, 0, None) * np.clip(ih, 0, None)
+    area = np.clip(x1 - x0, 0, None) * np.clip(y1 - y0, 0, None)
+    iou = inter / np.maximum(area[:, None] + area[None] - inter, 1e-12)
+    over = np.triu(iou > iou_thr, 1)  # over[i, j]: higher-ranked i overlaps lower-ranked j
+    removed = np.zeros(len(order), bool)
+    for i in range(len(order)):  # one vector op per surviving box
+        if not removed[i]:
+            removed |= over[i]
+    return order[~removed]
+
+
+def _as_rgb(image: np.ndarray) -> np.ndarray:
+    """Validate / convert an image to (H,W,3) uint8 RGB."""
+    image = np.asarray(image)
+    if image.dtype != np.uint8:
+        raise TypeError(f"expected a uint8 image, got dtype {image.dtype}")
+    if image.ndim == 2:
+        image = np.repeat(image[..., None], 3, axis=2)
+    elif image.ndim == 3 and image.shape[2] == 4:
+        image = image[..., :3]
+    elif image.ndim == 3 and image.shape[2] == 1:
+        image = np.repeat(image, 3, axis=2)
+    if image.ndim != 3 or image.shape[2] != 3:
+        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
+    return image
+
+
+def resize_to(image: np.ndarray, long_side: float | None) -> tuple[np.ndarray, float]:
+    """Resize so the longer side is `long_side` (None: unchanged); returns image and factor."""
+    h, w = image.shape[:2]
+    if long_side is None:
+        return image, 1.0
+    f = float(long_side) / max(h, w)
+    if abs(f - 1.0) < 1e-6:
+        return image, 1.0
+    nw, nh = max(1, round(w * f)), max(1, round(h * f))
+    interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
+    return cv2.resize(image, (nw, nh), interpolation=interp), f
+
+
+def unscale_boxes(boxes: np.ndarray, fx: float, fy: float) -> np.ndarray:
+    """Map xyxy boxes from a resized image back (pixel-centre convention)."""
+    b = np.asarray(boxes, np.float32).reshape(-1, 4).copy()
+    b[:, [0, 2]] = (b[:, [0, 2]] + 0.5) / fx - 0.5
+    b[:, [1, 3]] = (b[:, [1, 3]] + 0.5) / fy - 0.5
+    return b
+
+
+class WindowDetector:
+    """The learned WindowNet detector (CenterNet-style, stride 4)."""
+
+    name = "windownet"
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        score_threshold: float = DEFAULT_WINDOWNET_THRESHOLD,
+        base_size: int | None = 512,
+        meta: dict | None = None,
+    ):
+        self.model = model.eval()
+        self.score_threshold = float(score_threshold)
+        self.base_size = base_size
+        self.meta = meta or {}
+
+    @classmethod
+    def from_file(cls, path: Path | str, base_size: int | None = 512) -> WindowDetector:
+        """Load a checkpoint written by `ogul_hloc.detection.train`."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"window detector weights not found: {path}")
+        try:
+            ckpt = torch.load(path, map_location="cpu", weights_only=False)
+            model = build_model(ckpt.get("config"))
+            model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
+        except Exception as e:  # noqa: BLE001
+            raise ValueError(f"cannot load window detector weights {path}: {e}") from e
+        thr = ckpt.get("score_threshold", DEFAULT_WINDOWNET_THRESHOLD)
+        return cls(fuse_batchnorm(model.eval()), thr, base_size, ckpt.get("meta", {}))
+
+    @torch.no_grad()
+    def detect_single(
+        self, image: np.ndarray, scale: float, min_score: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Detections of one scale in input-image pixels (before cross-scale NMS)."""
+        h, w = image.shape[:2]
+        long_side = None if self.base_size is None else self.base_size * scale
+        if self.base_size is None and scale != 1.0:
+            long_side = max(h, w) * scale
+        img, _ = resize_to(image, long_side)
+        ih, iw = img.shape[:2]
+        if min(ih, iw) < MIN_SIDE:
+            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+        fx, fy = iw / w, ih / h
+        ph, pw = -ih % 32, -iw % 32
+        x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
+        x = torch.nn.functional.pad(x, (0, pw, 0, ph))
+        out = self.model(x[None])[0]
+        boxes, scores = decode(out, score_threshold=min_score, topk=1000)
+        boxes = unscale_boxes(boxes.numpy(), fx, fy)
+        boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, w - 0.5)
+        boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, h - 0.5)
+        ok = ((boxes[:, 2] - boxes[:, 0]) >= 1) & ((boxes[:, 3] - boxes[:, 1]) >= 1)
+        return boxes[ok], scores.numpy().astype(np.float32)[ok]
+
+
+def detect(
+    image_rgb_uint8: np.ndarray,
+    detector,
+    scales: tuple[float, ...] = (1.0, 2.0),
+    score_threshold: float | None = None,
+    nms_iou: float = 0.5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Detect windows at several scales, merge with NMS; boxes (M,4) xyxy f32, scores (M,) f32.
+
+    `detector` is a detector object or a registry name ('windownet', 'mser');
+    `score_threshold` None uses the detector's calibrated operating threshold.
+    """
+    if isinstance(detector, str):
+        detector = get_detector(detector)
+    image = _as_rgb(image_rgb_uint8)
+    thr = detector.score_threshold if score_threshold is None else float(score_threshold)
+    empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+    if min(image.shape[:2]) < 2 or image.max() == image.min():
+        return empty  # blank / degenerate image
+    all_b, all_s = [], []
+    for s in scales:
+        b, sc = detector.detect_single(image, float(s), thr)
+        all_b.append(b)
+        all_s.append(sc)
+    boxes = np.concatenate(all_b).astype(np.float32).reshape(-1, 4)
+    scores = np.concatenate(all_s).astype(np.float32)
+    if len(boxes) == 0:
+        return empty
+    keep = nms(boxes, scores, nms_iou)
+    return boxes[keep], scores[keep]
+
+
+@lru_cache(maxsize=4)
+def _load_cached(path: str, base_size: int | None) -> WindowDetector:
+    return WindowDetector.from_file(path, base_size)
+
+
+def load_window_detector(path: Path | str | None = None, base_size: int | None = 512):
+    """Load WindowNet (default: the committed `ogul_hloc/weights/windownet.pt`), cached."""
+    p = Path(path) if path is not None else WEIGHTS_PATH
+    det = _load_cached(str(p.resolve()), base_size)
+    logger.debug("window detector %s, threshold %.3f", p, det.score_threshold)
+    return det
+
+
+def _mser(**kw):
+    from .mser import MserDetector
+
+    return MserDetector(**kw)
+
+
+DETECTORS = {"windownet": load_window_detector, "mser": _mser}
+
+
+def get_detector(name: str, **kwargs):
+    """Detector by registry name: 'windownet' (learned) or 'mser' (learning-free)."""
+    if name not in DETECTORS:
+        raise KeyError(f"unknown detector {name!r}; available: {sorted(DETECTORS)}")
+    return DETECTORS[name](**kwargs)

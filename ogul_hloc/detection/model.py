@@ -1,0 +1,133 @@
+"""WindowNet: a small CenterNet-style window detector in plain torch (no torchvision).
+
+Outputs at stride 4: a centre heatmap (logits, 1 channel), log width/height (2 channels, in
+units of output cells) and the sub-cell centre offset (2 channels, in cells).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+STRIDE = 4
+
+
+def conv_bn(cin: int, cout: int, stride: int = 1, k: int = 3) -> nn.Sequential:
+    """Conv + BatchNorm + ReLU."""
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, k, stride, k // 2, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class ResBlock(nn.Module):
+    """Two 3x3 convs with an identity shortcut."""
+
+    def __init__(self, c: int):
+        super().__init__()
+        self.c1 = conv_bn(c, c)
+        self.c2 = nn.Sequential(nn.Conv2d(c, c, 3, 1, 1, bias=False), nn.BatchNorm2d(c))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Residual forward."""
+        return F.relu(x + self.c2(self.c1(x)), inplace=True)
+
+
+class WindowNet(nn.Module):
+    """Strided conv encoder to stride 32 and a top-down pyramid back to stride 4."""
+
+    def __init__(
+        self,
+        widths: tuple[int, ...] = (24, 48, 96, 144, 192),
+        blocks: tuple[int, ...] = (0, 1, 2, 2, 1),
+        neck: int = 64,
+    ):
+        super().__init__()
+        self.config = {"widths": list(widths), "blocks": list(blocks), "neck": neck}
+        stages = []
+        cin = 3
+        for w, b in zip(widths, blocks):
+            layers = [conv_bn(cin, w, stride=2)] + [ResBlock(w) for _ in range(b)]
+            stages.append(nn.Sequential(*layers))
+            cin = w
+        self.stages = nn.ModuleList(stages)
+        # lateral 1x1 convs for strides 4, 8, 16, 32
+        self.lateral = nn.ModuleList([nn.Conv2d(w, neck, 1) for w in widths[1:]])
+        self.smooth = nn.ModuleList([conv_bn(neck, neck) for _ in widths[1:-1]])
+        self.head = nn.Sequential(conv_bn(neck, neck), nn.Conv2d(neck, 5, 1))
+        nn.init.constant_(self.head[-1].bias, 0.0)
+        with torch.no_grad():
+            self.head[-1].bias[0] = -4.6  # prior 0.01 for the heatmap logits
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B,3,H,W) float in [0,1] -> (B,5,H/4,W/4): heat logit, log w, log h, dx, dy."""
+        x = (x - 0.45) / 0.25
+        feats = []
+        for s in self.stages:
+            x = s(x)
+            feats.append(x)
+        feats = feats[1:]  # strides 4 .. 32
+        y = self.lateral[-1](feats[-1])
+        for i in range(len(feats) - 2, -1, -1):
+            lat = self.lateral[i](feats[i])
+            y = F.interpolate(y, size=lat.shape[-2:], mode="nearest") + lat
+            y = self.smooth[i](y)
+        return self.head(y)
+
+
+def build_model(config: dict | None = None) -> WindowNet:
+    """WindowNet from a config dict (as stored in checkpoints) or the default."""
+    if not config:
+        return WindowNet()
+    return WindowNet(tuple(config["widths"]), tuple(config["blocks"]), int(config["neck"]))
+
+
+def decode(
+    out: torch.Tensor, score_threshold: float = 0.05, topk: int = 500
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Decode one output map (5,h,w) into boxes (M,4) xyxy in input pixels and scores (M,)."""
+    heat = torch.sigmoid(out[0])
+    peaks = F.max_pool2d(heat[None, None], 3, 1, 1)[0, 0]
+    heat = torch.where(peaks == heat, heat, torch.zeros_like(heat))
+    h, w = heat.shape
+    flat = heat.flatten()
+    k = min(topk, flat.numel())
+    scores, idx = torch.topk(flat, k)
+    keep = scores >= score_threshold
+    scores, idx = scores[keep], idx[keep]
+    ys = torch.div(idx, w, rounding_mode="floor")
+    xs = idx - ys * w
+    lw = out[1].flatten()[idx].clamp(-3.0, 6.0)
+    lh = out[2].flatten()[idx].clamp(-3.0, 6.0)
+    dx = out[3].flatten()[idx]
+    dy = out[4].flatten()[idx]
+    # cell (i) covers input pixels [4i - 0.5, 4i + 3.5); its centre is 4i + 1.5
+    cx = (xs.float() + dx + 0.5) * STRIDE - 0.5
+    cy = (ys.float() + dy + 0.5) * STRIDE - 0.5
+    bw = torch.exp(lw) * STRIDE
+    bh = torch.exp(lh) * STRIDE
+    boxes = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=1)
+    return boxes, scores
+
+
+@torch.no_grad()
+def fuse_batchnorm(model: nn.Module) -> nn.Module:
+    """Fold every Conv2d -> BatchNorm2d pair (inside Sequentials) into the conv, for inference."""
+    for mod in model.modules():
+        if not isinstance(mod, nn.Sequential):
+            continue
+        names = list(mod._modules)
+        for a, b in zip(names[:-1], names[1:]):
+            conv, bn = mod._modules[a], mod._modules[b]
+            if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+                scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+                bias = conv.bias if conv.bias is not None else torch.zeros_like(bn.running_mean)
+                fused = nn.Conv2d(conv.in_channels, conv.out_channels, conv.kernel_size,
+                                  conv.stride, conv.padding, bias=True)  # fmt: skip
+                fused.weight.copy_(conv.weight * scale[:, None, None, None])
+                fused.bias.copy_((bias - bn.running_mean) * scale + bn.bias)
+                mod._modules[a] = fused
+                mod._modules[b] = nn.Identity()
+    return model.eval()

@@ -1,0 +1,227 @@
+"""OGuL matcher: object-guided feature matching as an hloc-style matcher (conf name ``ogul``)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from .. import logger
+from ..ogul.guided import (
+    GUIDED_DEFAULTS,
+    convex_hull,
+    guided_matching,
+    in_support,
+    nn_on_remaining,
+    similarity_matrix,
+)
+from ..ogul.object_matching import BOX_MATCH_DEFAULTS, match_boxes
+from ..utils.base_model import BaseModel
+
+SOURCE_NONE, SOURCE_GUIDED, SOURCE_ADDITIONAL = 0, 1, 2
+
+
+def _numpy_objects(obj: dict) -> dict[str, np.ndarray]:
+    """Object-store dict with numpy arrays (accepts torch tensors, drops a batch dim of 1)."""
+    out = {}
+    for k, v in obj.items():
+        if isinstance(v, torch.Tensor):
+            v = v.detach().cpu().numpy()
+        if k == "boxes":
+            v = np.asarray(v, np.float64)
+            v = v[0] if v.ndim == 4 and v.shape[0] == 1 else v
+            v = v.reshape(-1, 4, 2)
+        elif k == "box_descriptors":
+            v = np.asarray(v)
+            v = v[0] if v.ndim == 3 and v.shape[0] == 1 else v
+        out[k] = v
+    return out
+
+
+class OGuL(BaseModel):
+    """Object-Guided Local feature matching (paper Sec. 3.2-3.4).
+
+    Conf keys (defaults in ``default_conf``):
+
+    - ``objects``: path of the object store (``objects.h5``); ``objects0``/``objects1`` dicts in
+      the data dict take precedence.
+    - ``K`` (5): candidate boxes of image 1 per box of image 0, by box-descriptor cosine.
+    - ``iou_threshold`` (0.5): IoU of a projected and a detected box to correspond.
+    - ``min_support`` (2): box pairs (generating pair included) a homography needs to be kept.
+    - ``max_homographies`` (20): stop after that many homographies.
+    - ``lo_iterations`` (3): beyond the paper, the best hypothesis is refitted on its support
+      and re-scored on the free boxes while its support grows (local optimisation), so a
+      facade is not split into several homographies by noisy single-box hypotheses; the
+      ``lo_candidates`` (10) best hypotheses are optimised and the largest support is kept.
+    - ``vp_constraint`` (True): refit each homography on its boxes with the plane's vertical /
+      horizontal VP pairs as homogeneous correspondences; ``vp_weight`` (4.0) weight of one VP
+      relative to one corner; ``vp_max_angle`` (10°) a VP pair is used only if the box-only fit
+      predicts it within that angle.
+    - ``max_scale`` (8), ``max_condition`` (50): degenerate-homography limits (linear scale
+      anywhere on the support, condition number in normalised frames); flips and the line at
+      infinity crossing the support are always rejected.
+    - ``r_search`` (10 px): guided search radius around the projection.
+    - ``guided_ratio_threshold`` (None): ratio test among the in-radius candidates.
+    - ``guided_mutual`` (False): the matched keypoint of image 1, projected back by H⁻¹, must
+      find the same feature as its most similar within r_search.
+    - ``max_candidates`` (32): most candidates per feature (nearest first).
+    - ``support_margin`` (0.25), ``support_margin_px`` (10): the support of a homography is the
+      convex hull of its image-0 boxes dilated by margin·sqrt(hull area) + margin_px.
+    - ``refine_guided`` (False): refit each homography on its own guided matches (USAC MAGSAC,
+      ``refine_threshold`` px), accepted if it has ``refine_min_inliers`` inliers, passes the
+      sanity checks, moves the support corners by < ``refine_max_shift``·r_search and has
+      ``refine_significance`` (3) times the inliers that matches spread uniformly over the
+      search disc would give by chance; then
+      match again within ``r_search_refined`` (5 px).
+    - ``additional_matches`` (True): NN matching (``nn`` sub-conf: ratio_threshold,
+      distance_threshold, do_mutual_check) among the features not guided-matched.
+    - ``fallback_nn`` (True): with no homography (e.g. < 2 boxes in an image) return plain NN.
+    - ``return_diagnostics`` (True): add ``diagnostics`` (numpy arrays): homographies (H,3,3),
+      box_homographies (H,3,3) (before refinement on features), box_pairs (P,3)
+      [box0, box1, homography], homography_support (H,), homography_vp (H,),
+      homography_refined (H,), match_source (N0,) 0 none / 1 guided / 2 additional,
+      match_homography (N0,) homography id or -1.
+    """
+
+    default_conf = {
+        "objects": None,
+        **BOX_MATCH_DEFAULTS,
+        **{k: v for k, v in GUIDED_DEFAULTS.items() if k not in BOX_MATCH_DEFAULTS},
+        "additional_matches": True,
+        "fallback_nn": True,
+        "nn": {"ratio_threshold": None, "distance_threshold": None, "do_mutual_check": True},
+        "return_diagnostics": True,
+        # appearance check (beyond the paper): drop a homography that confident NN matches
+        # (mutual, ratio) inside its support contradict, e.g. a facade grid shifted by a window
+        "nn_check": True,
+        "nn_check_ratio": 0.8,
+        "nn_check_min_matches": 12,
+        "nn_check_min_fraction": 0.3,
+        "nn_check_radius": 20.0,
+    }
+    required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
+
+    def _init(self, conf: dict) -> None:
+        self._store_cache: dict[str, dict] = {}
+
+    def _objects(self, data: dict, i: int) -> dict[str, np.ndarray]:
+        key = f"objects{i}"
+        if key in data and data[key] is not None:
+            return _numpy_objects(data[key])
+        path = self.conf["objects"]
+        name = data.get(f"name{i}")
+        if path is None or name is None:
+            raise ValueError(
+                f"OGuL needs boxes for image {name!r}: set conf['objects'] to an object store "
+                f"or pass '{key}' in the data dict."
+            )
+        if isinstance(name, (list, tuple)):
+            name = name[0]
+        from ..utils.io import read_objects
+
+        return _numpy_objects(read_objects(path, name))
+
+    def _forward(self, data: dict) -> dict:
+        kp0 = torch.as_tensor(data["keypoints0"])[0].double().cpu().numpy()
+        kp1 = torch.as_tensor(data["keypoints1"])[0].double().cpu().numpy()
+        desc0 = torch.as_tensor(data["descriptors0"])[0]
+        desc1 = torch.as_tensor(data["descriptors1"])[0]
+        n0, n1 = len(kp0), len(kp1)
+        nn_conf = self.conf["nn"]
+        nn_args = (nn_conf["ratio_threshold"], nn_conf["distance_threshold"])
+        nn_args = nn_args + (nn_conf["do_mutual_check"],)
+        sim = similarity_matrix(desc0, desc1)
+        obj0, obj1 = self._objects(data, 0), self._objects(data, 1)
+        boxes = match_boxes(obj0, obj1, self.conf)
+        source = np.zeros(n0, np.uint8)
+        m0 = torch.full((n0,), -1, dtype=torch.long)
+        s0 = torch.zeros(n0)
+        g = {"homography": np.full(n0, -1, np.int64), "homographies": boxes.homographies}
+        g["refined"] = np.zeros(len(boxes), np.uint8)
+        hulls = []
+        for h in range(len(boxes)):
+            b0, _ = boxes.boxes_of(h)
+            hulls.append(convex_hull(obj0["boxes"][b0].reshape(-1, 2)))
+        vetoed = np.zeros(len(boxes), bool)
+        if len(boxes) and self.conf["nn_check"]:
+            vetoed = self._appearance_veto(kp0, kp1, sim, boxes.homographies, hulls)
+            if vetoed.any():
+                keep = np.nonzero(~vetoed)[0]
+                boxes = _subset_boxes(boxes, keep)
+                hulls = [hulls[i] for i in keep]
+                g["homographies"] = boxes.homographies
+                g["refined"] = np.zeros(len(boxes), np.uint8)
+        if len(boxes):
+            g = guided_matching(kp0, kp1, sim.numpy(), boxes.homographies, hulls, self.conf)
+            gm = g["matches0"] >= 0
+            m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
+            s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])
+            source[gm] = SOURCE_GUIDED
+        if self.conf["additional_matches"] or (len(boxes) == 0 and self.conf["fallback_nn"]):
+            used0 = source > 0
+            used1 = np.zeros(n1, bool)
+            used1[m0[m0 >= 0].numpy()] = True
+            a0, a_s = nn_on_remaining(sim, used0, used1, *nn_args)
+            add = (a0 >= 0) & (m0 < 0)
+            m0[add] = a0[add]
+            s0[add] = a_s[add]
+            source[add.numpy()] = SOURCE_ADDITIONAL
+        logger.debug(
+            f"OGuL {data.get('name0')} - {data.get('name1')}: {len(boxes)} homographies, "
+            f"{int((source == 1).sum())} guided + {int((source == 2).sum())} additional matches"
+        )
+        out = {"matches0": m0[None], "matching_scores0": s0[None]}
+        if self.conf["return_diagnostics"]:
+            out["diagnostics"] = {
+                "homographies": np.asarray(g["homographies"], np.float64).reshape(-1, 3, 3),
+                "box_homographies": boxes.homographies.reshape(-1, 3, 3),
+                "box_pairs": boxes.box_pairs.reshape(-1, 3).astype(np.int64),
+                "homography_support": boxes.support.astype(np.int64),
+                "homography_vp": boxes.vp_used.astype(np.uint8),
+                "homography_refined": np.asarray(g["refined"], np.uint8),
+                "match_source": source,
+                "match_homography": np.asarray(g["homography"], np.int64),
+                "num_vetoed": np.array(int(vetoed.sum()), np.int64),
+            }
+        return out
+
+    def _appearance_veto(self, kp0, kp1, sim, Hs, hulls) -> np.ndarray:
+        """(H,) True for homographies that most confident NN matches in their support reject."""
+        c = self.conf
+        n0, n1 = sim.shape
+        m, _ = nn_on_remaining(
+            sim, np.zeros(n0, bool), np.zeros(n1, bool), c["nn_check_ratio"], None, True
+        )
+        m = m.numpy() if isinstance(m, torch.Tensor) else np.asarray(m)
+        idx = np.nonzero(m >= 0)[0]
+        veto = np.zeros(len(Hs), bool)
+        if len(idx) < c["nn_check_min_matches"]:
+            return veto
+        p0, p1 = kp0[idx], kp1[m[idx]]
+        ph = np.concatenate([p0, np.ones((len(p0), 1))], 1)
+        for h, (H, hull) in enumerate(zip(Hs, hulls)):
+            inside = in_support(p0, hull, c["support_margin"], c["support_margin_px"])
+            if inside.sum() < c["nn_check_min_matches"]:
+                continue
+            q = ph[inside] @ np.asarray(H).T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                err = np.linalg.norm(q[:, :2] / q[:, 2:3] - p1[inside], axis=1)
+            frac = float(np.mean(np.nan_to_num(err, nan=np.inf) < c["nn_check_radius"]))
+            veto[h] = frac < c["nn_check_min_fraction"]
+        return veto
+
+
+def _subset_boxes(boxes, keep: np.ndarray):
+    """BoxMatches restricted to the homographies in keep (box pairs renumbered)."""
+    from ..ogul.object_matching import BoxMatches
+
+    remap = -np.ones(len(boxes), np.int64)
+    remap[keep] = np.arange(len(keep))
+    bp = boxes.box_pairs[np.isin(boxes.box_pairs[:, 2], keep)].copy()
+    bp[:, 2] = remap[bp[:, 2]]
+    return BoxMatches(
+        homographies=boxes.homographies[keep],
+        hypotheses=boxes.hypotheses,
+        box_pairs=bp,
+        support=boxes.support[keep],
+        vp_used=boxes.vp_used[keep],
+    )

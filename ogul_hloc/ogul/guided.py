@@ -1,0 +1,285 @@
+"""Homography-guided feature matching (Sec. 3.3) and the NN pass on the remaining features."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import cv2
+import numpy as np
+import torch
+from scipy.spatial import ConvexHull, QhullError, cKDTree
+
+from .. import logger
+from ..matchers.nearest_neighbor import find_nn, mutual_check
+from .homography import homography_ok, project
+
+GUIDED_DEFAULTS = {
+    "r_search": 10.0,
+    "guided_ratio_threshold": None,
+    "guided_mutual": False,
+    "max_candidates": 32,
+    "support_margin": 0.25,
+    "support_margin_px": 10.0,
+    "refine_guided": False,
+    "r_search_refined": 5.0,
+    "refine_threshold": 4.0,
+    "refine_min_matches": 12,
+    "refine_min_inliers": 10,
+    "refine_max_shift": 2.0,
+    "refine_significance": 3.0,
+    "max_scale": 8.0,
+    "max_condition": 50.0,
+}
+
+
+def similarity_matrix(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
+    """Cosine similarity (N0, N1) of D×N descriptors, computed exactly as ``nn_match`` does."""
+    desc0 = torch.nn.functional.normalize(desc0.float(), dim=0)
+    desc1 = torch.nn.functional.normalize(desc1.float(), dim=0)
+    return torch.nan_to_num(desc0).t() @ torch.nan_to_num(desc1)
+
+
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """(V, 2) counter-clockwise (in y-down: positively oriented) hull; degenerate input kept."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    pts = pts[np.isfinite(pts).all(1)]
+    if len(pts) < 3:
+        return pts
+    try:
+        hull = pts[ConvexHull(pts).vertices]
+    except QhullError:
+        return pts
+    area = 0.5 * np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1])
+    return hull if area >= 0 else hull[::-1]
+
+
+def in_support(points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_px: float):
+    """(N,) True for points inside the hull dilated by margin_rel·sqrt(area) + margin_px."""
+    pts = np.asarray(points, np.float64).reshape(-1, 2)
+    if len(pts) == 0 or len(hull) == 0:
+        return np.zeros(len(pts), bool)
+    if len(hull) < 3:
+        d = np.linalg.norm(pts[:, None] - hull[None], axis=-1).min(1)
+        return d <= margin_px + margin_rel * np.ptp(hull, axis=0).max(initial=0)
+    nxt = np.roll(hull, -1, axis=0)
+    e = nxt - hull
+    area = 0.5 * np.sum(hull[:, 0] * nxt[:, 1] - nxt[:, 0] * hull[:, 1])
+    margin = margin_rel * np.sqrt(max(area, 0.0)) + margin_px
+    # signed distance to each edge line, positive inside for positively oriented polygons
+    cross = e[None, :, 0] * (pts[:, None, 1] - hull[None, :, 1]) - e[None, :, 1] * (
+        pts[:, None, 0] - hull[None, :, 0]
+    )
+    dist = cross / np.maximum(np.linalg.norm(e, axis=1), 1e-12)[None]
+    return (dist >= -margin).all(1)
+
+
+def _best_in_radius(
+    proj: np.ndarray,
+    tree: cKDTree,
+    n: int,
+    sim_of: Callable[[np.ndarray], np.ndarray],
+    allowed: np.ndarray,
+    r_search: float,
+    max_candidates: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each projected point, the most similar allowed tree point within r (dense, padded).
+
+    Returns (index (P,), best similarity (P,) or -inf, second best (P,) or -inf).
+    """
+    k = int(min(max_candidates, n))
+    _, cand = tree.query(proj, k=k, distance_upper_bound=r_search)
+    cand = cand.reshape(len(proj), k)
+    valid = cand < n
+    cand = np.where(valid, cand, 0)
+    valid &= allowed[cand]
+    s = np.where(valid, sim_of(cand), -np.inf)
+    if k >= 2:
+        top2 = np.argpartition(-s, 1, axis=1)[:, :2]
+        s2 = np.take_along_axis(s, top2, 1)
+        swap = s2[:, 1] > s2[:, 0]
+        first = np.where(swap, top2[:, 1], top2[:, 0])
+        second = np.where(swap, s2[:, 0], s2[:, 1])
+    else:
+        first = np.zeros(len(proj), np.int64)
+        second = np.full(len(proj), -np.inf)
+    best = np.take_along_axis(s, first[:, None], 1)[:, 0]
+    j = np.take_along_axis(cand, first[:, None], 1)[:, 0]
+    return j, best, second
+
+
+def guided_pass(
+    kp0: np.ndarray,
+    tree1: cKDTree,
+    n1: int,
+    sim: np.ndarray,
+    H: np.ndarray,
+    idx0: np.ndarray,
+    used1: np.ndarray,
+    r_search: float,
+    ratio: float | None,
+    max_candidates: int,
+    mutual: bool = False,
+    kp1: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Match features idx0 of image 0 to the most similar unused keypoint near their projection.
+
+    With ``mutual`` the matched keypoint of image 1, projected back by H⁻¹, must find the same
+    feature as its most similar among idx0 within r. Returns (i0, i1, similarity), one-to-one
+    (many-to-one resolved by best similarity).
+    """
+    empty = np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+    if len(idx0) == 0 or n1 == 0:
+        return empty
+    proj, w = project(H, kp0[idx0])
+    good = (w > 0) & np.isfinite(proj).all(1)
+    idx0, proj = idx0[good], proj[good]
+    if len(idx0) == 0:
+        return empty
+    rows = idx0[:, None]
+    j, best, second = _best_in_radius(
+        proj, tree1, n1, lambda c: sim[rows, c], ~used1, r_search, max_candidates
+    )
+    ok = np.isfinite(best)
+    if ratio is not None:
+        d1 = np.sqrt(np.clip(2 * (1 - best), 0, None))
+        d2 = np.sqrt(np.clip(2 * (1 - second), 0, None))
+        ok &= ~np.isfinite(second) | (d1 <= ratio * d2)
+    i0, j, best = idx0[ok], j[ok], best[ok]
+    if mutual and len(i0) and kp1 is not None:
+        back, wb = project(np.linalg.inv(H), kp1[j])
+        cols = j[:, None]
+        k0, b0, _ = _best_in_radius(
+            np.nan_to_num(back),
+            cKDTree(kp0[idx0]),
+            len(idx0),
+            lambda c: sim[idx0[c], cols],
+            np.ones(len(idx0), bool),
+            r_search,
+            max_candidates,
+        )
+        keep = (wb > 0) & np.isfinite(b0) & (idx0[k0] == i0)
+        i0, j, best = i0[keep], j[keep], best[keep]
+    # one feature of image 1 per match: keep the most similar
+    order = np.lexsort((i0, -best))
+    _, first = np.unique(j[order], return_index=True)
+    keep = order[first]
+    return i0[keep], j[keep], best[keep].astype(np.float32)
+
+
+def refine_on_matches(
+    H: np.ndarray, p0: np.ndarray, p1: np.ndarray, support_pts: np.ndarray, conf: dict
+) -> np.ndarray | None:
+    """Robust homography on guided matches (USAC MAGSAC), accepted only if close to H and sane."""
+    if len(p0) < max(conf["refine_min_matches"], 4):
+        return None
+    method = getattr(cv2, "USAC_MAGSAC", cv2.RANSAC)
+    try:
+        H_r, inl = cv2.findHomography(
+            p0.astype(np.float64),
+            p1.astype(np.float64),
+            method,
+            conf["refine_threshold"],
+            maxIters=2000,
+            confidence=0.999,
+        )
+    except cv2.error as e:
+        logger.debug(f"Guided refinement failed: {e}")
+        return None
+    if H_r is None or inl is None or int(inl.sum()) < conf["refine_min_inliers"]:
+        return None
+    # matches spread uniformly in the search disc hit any model within the threshold by chance
+    chance = len(p0) * min(1.0, (conf["refine_threshold"] / conf["r_search"]) ** 2)
+    if int(inl.sum()) < conf["refine_significance"] * chance:
+        return None
+    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
+    if not homography_ok(H_r[None], support_pts[None], **lim)[0]:
+        return None
+    a, _ = project(H, support_pts)
+    b, _ = project(H_r, support_pts)
+    if np.linalg.norm(a - b, axis=1).max() > conf["refine_max_shift"] * conf["r_search"]:
+        return None
+    return H_r / H_r[2, 2] if abs(H_r[2, 2]) > 1e-12 else H_r
+
+
+def guided_matching(
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    sim: np.ndarray,
+    homographies: np.ndarray,
+    hulls: list[np.ndarray],
+    conf: dict | None = None,
+) -> dict[str, np.ndarray]:
+    """Guided matching with each homography inside its support hull, in the given order.
+
+    Returns matches0 (N0,), scores0 (N0,) in [0, 1], homography (N0,) id or -1, the final
+    homographies (refined where accepted) and refined (H,) flags.
+    """
+    conf = {**GUIDED_DEFAULTS, **(conf or {})}
+    n0, n1 = len(kp0), len(kp1)
+    m0 = np.full(n0, -1, np.int64)
+    s0 = np.zeros(n0, np.float32)
+    hid = np.full(n0, -1, np.int64)
+    final_H = np.array(homographies, np.float64).reshape(-1, 3, 3)
+    refined = np.zeros(len(final_H), np.uint8)
+    out = {"matches0": m0, "scores0": s0, "homography": hid, "homographies": final_H}
+    out["refined"] = refined
+    if n0 == 0 or n1 == 0 or len(final_H) == 0:
+        return out
+    kp0 = np.asarray(kp0, np.float64)
+    # non-finite keypoints: image 1 far away from any projection, image 0 outside any support
+    kp1 = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
+    tree1 = cKDTree(kp1)
+    used1 = np.zeros(n1, bool)
+    args = (conf["guided_ratio_threshold"], conf["max_candidates"], conf["guided_mutual"], kp1)
+    for h, (H, hull) in enumerate(zip(final_H, hulls)):
+        sel = np.nonzero(
+            (m0 < 0) & in_support(kp0, hull, conf["support_margin"], conf["support_margin_px"])
+        )[0]
+        i0, i1, s = guided_pass(kp0, tree1, n1, sim, H, sel, used1, conf["r_search"], *args)
+        if conf["refine_guided"] and len(i0):
+            H_r = refine_on_matches(H, kp0[i0], kp1[i1], hull, conf)
+            if H_r is not None:
+                r2 = conf["r_search_refined"]
+                i0, i1, s = guided_pass(kp0, tree1, n1, sim, H_r, sel, used1, r2, *args)
+                final_H[h] = H_r
+                refined[h] = 1
+        m0[i0] = i1
+        s0[i0] = (s + 1) / 2
+        hid[i0] = h
+        used1[i1] = True
+    return out
+
+
+def nn_on_remaining(
+    sim: torch.Tensor,
+    used0: np.ndarray,
+    used1: np.ndarray,
+    ratio_threshold: float | None,
+    distance_threshold: float | None,
+    do_mutual_check: bool,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """NN matching (as ``nn_match``) among the unused features, on a precomputed similarity.
+
+    Works on the sub-matrix of unused rows and columns (cost shrinks with the guided matches);
+    with nothing used the result equals ``nn_match`` on the same descriptors exactly.
+    """
+    n0, n1 = sim.shape
+    sub = sim
+    rem0 = rem1 = None
+    if used0.any() or used1.any():
+        rem0 = torch.from_numpy(np.nonzero(~used0)[0])
+        rem1 = torch.from_numpy(np.nonzero(~used1)[0])
+        sub = sim.index_select(0, rem0).index_select(1, rem1)
+    m0, s0 = find_nn(sub, ratio_threshold, distance_threshold)
+    if do_mutual_check and sub.shape[0] and sub.shape[1]:
+        m1, _ = find_nn(sub.t(), ratio_threshold, distance_threshold)
+        m0 = mutual_check(m0, m1)
+        s0 = torch.where(m0 > -1, s0, torch.zeros_like(s0))
+    if rem0 is None:
+        return m0, s0
+    out_m = torch.full((n0,), -1, dtype=torch.long)
+    out_s = torch.zeros(n0, dtype=s0.dtype)
+    ok = m0 >= 0
+    out_m[rem0[ok]] = rem1[m0[ok]]
+    out_s[rem0[ok]] = s0[ok]
+    return out_m, out_s

@@ -1,0 +1,174 @@
+"""Batched homography estimation (normalised DLT, optional vanishing-point rows) and checks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def to_homogeneous(pts: np.ndarray) -> np.ndarray:
+    """Append a column of ones to (..., 2) points."""
+    return np.concatenate([pts, np.ones(pts.shape[:-1] + (1,))], -1)
+
+
+def project(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Map (..., N, 2) points by (..., 3, 3) homographies; returns xy (..., N, 2) and w (..., N)."""
+    x = to_homogeneous(np.asarray(pts, np.float64)) @ np.swapaxes(H, -1, -2)
+    w = x[..., 2]
+    safe = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    return x[..., :2] / safe[..., None], w
+
+
+def normalization_transform(pts: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) Hartley transforms: centroid to origin, mean distance sqrt(2)."""
+    c = pts.mean(-2)
+    d = np.linalg.norm(pts - c[..., None, :], axis=-1).mean(-1)
+    s = np.sqrt(2) / np.maximum(d, 1e-12)
+    T = np.zeros(pts.shape[:-2] + (3, 3))
+    T[..., 0, 0] = s
+    T[..., 1, 1] = s
+    T[..., 0, 2] = -s * c[..., 0]
+    T[..., 1, 2] = -s * c[..., 1]
+    T[..., 2, 2] = 1.0
+    return T
+
+
+def dlt_rows(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
+    """(..., 2N, 9) DLT rows of homogeneous correspondences x1 ~ H x0 given as (..., N, 3)."""
+    z = np.zeros_like(x0)
+    a, b, c = x1[..., 0:1], x1[..., 1:2], x1[..., 2:3]
+    r1 = np.concatenate([z, -c * x0, b * x0], -1)
+    r2 = np.concatenate([c * x0, z, -a * x0], -1)
+    return np.stack([r1, r2], -2).reshape(x0.shape[:-2] + (-1, 9))
+
+
+def _solve(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Null vectors of (..., R, 9) systems and the ratio of the two smallest singular values."""
+    AtA = np.swapaxes(A, -1, -2) @ A
+    w, v = np.linalg.eigh(AtA)  # ascending
+    h = v[..., :, 0]
+    w = np.clip(w, 0, None)
+    gap = np.sqrt(w[..., 0]) / np.maximum(np.sqrt(w[..., 1]), 1e-300)
+    return h, gap
+
+
+def homography_from_quads(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Homographies (B,3,3) mapping the corners of (B,4,2) quads q0 onto q1, and ok (B,)."""
+    q0 = np.asarray(q0, np.float64).reshape(-1, 4, 2)
+    q1 = np.asarray(q1, np.float64).reshape(-1, 4, 2)
+    if len(q0) == 0:
+        return np.zeros((0, 3, 3)), np.zeros(0, bool)
+    finite = np.isfinite(q0).all((1, 2)) & np.isfinite(q1).all((1, 2))
+    q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
+    T0, T1 = normalization_transform(q0), normalization_transform(q1)
+    x0 = to_homogeneous(q0) @ np.swapaxes(T0, -1, -2)
+    x1 = to_homogeneous(q1) @ np.swapaxes(T1, -1, -2)
+    # 4 points give 8 independent rows; the 9th eigenvalue gap tells degeneracy (rank < 8)
+    A = dlt_rows(x0, x1)
+    AtA = np.swapaxes(A, -1, -2) @ A
+    w, v = np.linalg.eigh(AtA)
+    h = v[..., :, 0]
+    w = np.clip(w, 0, None)
+    ok = finite & (w[:, 1] > 1e-10 * np.maximum(w[:, -1], 1e-300))
+    Hn = h.reshape(-1, 3, 3)
+    H = np.linalg.inv(T1) @ Hn @ T0
+    H = H / _scale(H)[:, None, None]
+    return H, ok
+
+
+def _scale(H: np.ndarray) -> np.ndarray:
+    """Scale that makes H[2,2] = 1 where possible, else the Frobenius norm (sign kept)."""
+    h33 = H[..., 2, 2]
+    fro = np.linalg.norm(H.reshape(H.shape[:-2] + (9,)), axis=-1)
+    return np.where(np.abs(h33) > 1e-8 * fro, h33, np.maximum(fro, 1e-300))
+
+
+def fit_homography(
+    p0: np.ndarray,
+    p1: np.ndarray,
+    weights: np.ndarray | None = None,
+    vp0: np.ndarray | None = None,
+    vp1: np.ndarray | None = None,
+    vp_weight: float = 1.0,
+) -> np.ndarray | None:
+    """Weighted normalised DLT on (N,2) point pairs plus optional (V,3) homogeneous VP pairs.
+
+    VP pairs are constraints v1 ~ H v0 on homogeneous points (finite or at infinity); each gets
+    weight ``vp_weight`` relative to a point correspondence. Returns None when degenerate.
+    """
+    p0 = np.asarray(p0, np.float64).reshape(-1, 2)
+    p1 = np.asarray(p1, np.float64).reshape(-1, 2)
+    ok = np.isfinite(p0).all(1) & np.isfinite(p1).all(1)
+    p0, p1 = p0[ok], p1[ok]
+    if len(p0) < 4:
+        return None
+    wts = np.ones(len(p0)) if weights is None else np.asarray(weights, np.float64)[ok]
+    T0, T1 = normalization_transform(p0), normalization_transform(p1)
+    x0 = to_homogeneous(p0) @ T0.T
+    x1 = to_homogeneous(p1) @ T1.T
+    A = dlt_rows(x0[None], x1[None])[0] * np.repeat(wts, 2)[:, None]
+    if vp0 is not None and vp1 is not None and len(vp0):
+        v0 = np.asarray(vp0, np.float64).reshape(-1, 3) @ T0.T
+        v1 = np.asarray(vp1, np.float64).reshape(-1, 3) @ T1.T
+        v0 /= np.maximum(np.linalg.norm(v0, axis=1, keepdims=True), 1e-300)
+        v1 /= np.maximum(np.linalg.norm(v1, axis=1, keepdims=True), 1e-300)
+        good = np.isfinite(v0).all(1) & np.isfinite(v1).all(1)
+        if good.any():
+            Av = dlt_rows(v0[good][None], v1[good][None])[0] * vp_weight
+            A = np.concatenate([A, Av], 0)
+    h, gap = _solve(A)
+    if not np.isfinite(h).all():
+        return None
+    H = np.linalg.inv(T1) @ h.reshape(3, 3) @ T0
+    return H / _scale(H)
+
+
+def jacobian_det(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Local area scale det(J) of (...,3,3) H at (..., N, 2) points, and w (sign-normalised H)."""
+    x = to_homogeneous(np.asarray(pts, np.float64)) @ np.swapaxes(H, -1, -2)
+    w = x[..., 2]
+    det = np.linalg.det(H)[..., None]
+    return det / np.where(np.abs(w) < 1e-300, 1e-300, w) ** 3, w
+
+
+def homography_ok(
+    H: np.ndarray,
+    pts0: np.ndarray,
+    max_scale: float = 8.0,
+    max_condition: float = 50.0,
+) -> np.ndarray:
+    """(B,) sanity of (B,3,3) homographies over their (B,N,2) image-0 support points.
+
+    Rejects: the line at infinity crossing the support (w changes sign), orientation flips
+    (det J <= 0, i.e. corner order reversed), linear scale outside [1/max_scale, max_scale],
+    and a normalised condition number above max_condition.
+    """
+    H = np.asarray(H, np.float64).reshape(-1, 3, 3)
+    pts0 = np.asarray(pts0, np.float64)
+    if pts0.ndim == 2:
+        pts0 = np.broadcast_to(pts0, (len(H),) + pts0.shape)
+    if len(H) == 0:
+        return np.zeros(0, bool)
+    finite = np.isfinite(H).all((1, 2)) & np.isfinite(pts0).all((1, 2))
+    H = np.nan_to_num(H)
+    pts0 = np.nan_to_num(pts0)
+    detj, w = jacobian_det(H, pts0)
+    same_side = (w > 0).all(1) | (w < 0).all(1)
+    scale = np.sqrt(np.abs(detj))
+    ok = finite & same_side & (detj > 0).all(1)
+    ok &= (scale < max_scale).all(1) & (scale > 1.0 / max_scale).all(1)
+    # condition number of H between the Hartley frames of the support and its image
+    p1, _ = project(H, pts0)
+    T0 = normalization_transform(pts0)
+    T1 = normalization_transform(np.nan_to_num(p1))
+    Hn = T1 @ H @ np.linalg.inv(T0)
+    sv = np.linalg.svd(Hn, compute_uv=False)
+    cond = sv[:, 0] / np.maximum(sv[:, -1], 1e-300)
+    ok &= np.isfinite(cond) & (cond < max_condition)
+    return ok
+
+
+def corner_error(H_est: np.ndarray, H_true: np.ndarray, pts: np.ndarray) -> float:
+    """Mean distance between the projections of (N,2) points by two homographies."""
+    a, _ = project(H_est, pts)
+    b, _ = project(H_true, pts)
+    return float(np.linalg.norm(a - b, axis=-1).mean())

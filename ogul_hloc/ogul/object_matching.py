@@ -1,0 +1,322 @@
+"""Object (box) matching: homography hypotheses from box pairs, IoU support, greedy selection."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .. import logger
+from .homography import fit_homography, homography_from_quads, homography_ok, project
+from .polygon import aabb, is_valid_quad, polygon_area, quad_iou_pairs
+
+BOX_MATCH_DEFAULTS = {
+    "K": 5,
+    "iou_threshold": 0.5,
+    "min_support": 2,
+    "vp_constraint": True,
+    "vp_weight": 4.0,
+    "vp_max_angle": 10.0,
+    "max_scale": 8.0,
+    "max_condition": 50.0,
+    "max_homographies": 20,
+    "lo_iterations": 3,
+    "lo_candidates": 10,
+}
+
+
+@dataclass
+class BoxMatches:
+    """Result of object matching: kept homographies and their supporting box pairs."""
+
+    homographies: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    hypotheses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
+    box_pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 3), np.int64))
+    support: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    vp_used: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint8))
+
+    def __len__(self) -> int:
+        return len(self.homographies)
+
+    def boxes_of(self, h: int) -> tuple[np.ndarray, np.ndarray]:
+        """Indices of the image-0 and image-1 boxes supporting homography h."""
+        sel = self.box_pairs[:, 2] == h
+        return self.box_pairs[sel, 0], self.box_pairs[sel, 1]
+
+
+def _normalize_desc(d: np.ndarray) -> np.ndarray:
+    d = np.nan_to_num(np.asarray(d, np.float64))
+    return d / np.maximum(np.linalg.norm(d, axis=0, keepdims=True), 1e-12)
+
+
+def box_hypotheses(
+    quads0: np.ndarray, quads1: np.ndarray, desc0: np.ndarray, desc1: np.ndarray, K: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Hypotheses from each box of image 0 and its K most similar boxes of image 1 (cosine).
+
+    Returns pairs (B, 2) [box0, box1], homographies (B, 3, 3) and ok (B,).
+    """
+    m0, m1 = len(quads0), len(quads1)
+    k = min(int(K), m1)
+    if m0 == 0 or k == 0:
+        return np.zeros((0, 2), np.int64), np.zeros((0, 3, 3)), np.zeros(0, bool)
+    if desc0.shape[0] == desc1.shape[0] and desc0.shape[0] > 0:
+        sim = _normalize_desc(desc0).T @ _normalize_desc(desc1)
+    else:
+        sim = np.zeros((m0, m1))
+    top = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    pairs = np.stack([np.repeat(np.arange(m0), k), top.reshape(-1)], 1)
+    H, ok = homography_from_quads(quads0[pairs[:, 0]], quads1[pairs[:, 1]])
+    return pairs, H, ok
+
+
+def _greedy_one_to_one(
+    hyp: np.ndarray, i0: np.ndarray, i1: np.ndarray, iou: np.ndarray, n_hyp: int, m0: int, m1: int
+) -> np.ndarray:
+    """Per hypothesis, one-to-one box pairs greedily by IoU (iterated mutual best, exact)."""
+    n = len(hyp)
+    keep = np.zeros(n, bool)
+    if n == 0:
+        return keep
+    rank = np.empty(n, np.int64)
+    rank[np.lexsort((np.arange(n), -iou))] = np.arange(n)  # 0 = best, unique
+    k0 = hyp * m0 + i0
+    k1 = hyp * m1 + i1
+    alive = np.ones(n, bool)
+    while alive.any():
+        best0 = np.full(n_hyp * m0, n, np.int64)
+        best1 = np.full(n_hyp * m1, n, np.int64)
+        np.minimum.at(best0, k0[alive], rank[alive])
+        np.minimum.at(best1, k1[alive], rank[alive])
+        dom = alive & (best0[k0] == rank) & (best1[k1] == rank)
+        if not dom.any():
+            break
+        keep |= dom
+        taken0 = np.zeros(n_hyp * m0, bool)
+        taken1 = np.zeros(n_hyp * m1, bool)
+        taken0[k0[dom]] = True
+        taken1[k1[dom]] = True
+        alive &= ~(taken0[k0] | taken1[k1])
+    return keep
+
+
+def score_hypotheses(
+    H: np.ndarray,
+    quads0: np.ndarray,
+    quads1: np.ndarray,
+    iou_threshold: float,
+    valid0: np.ndarray | None = None,
+    valid1: np.ndarray | None = None,
+    max_neighbors: int = 8,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """All (hypothesis, box0, box1) pairs with IoU(H box0, box1) > threshold, vectorized.
+
+    Each projected box is compared with the ``max_neighbors`` detected boxes of nearest centre.
+
+    Returns flat arrays hyp, i0, i1, iou. Projected boxes that are flipped, non-convex or cross
+    the line at infinity cannot support.
+    """
+    nh, m0 = len(H), len(quads0)
+    empty = (np.zeros(0, np.int64),) * 3 + (np.zeros(0),)
+    if nh == 0 or m0 == 0 or len(quads1) == 0:
+        return empty
+    valid0 = np.ones(m0, bool) if valid0 is None else valid0
+    valid1 = np.ones(len(quads1), bool) if valid1 is None else valid1
+    pts = np.broadcast_to(quads0.reshape(1, -1, 2), (nh, m0 * 4, 2))
+    proj, w = project(H, pts)
+    proj = proj.reshape(nh * m0, 4, 2)
+    ok = (w.reshape(nh * m0, 4) > 0).all(1) & np.tile(valid0, nh)
+    ok[ok] = is_valid_quad(proj[ok])
+    flat = np.nonzero(ok)[0]
+    if len(flat) == 0 or not valid1.any():
+        return empty
+    # candidates: the detected boxes with the nearest centres, then an axis-aligned-box bound
+    idx1 = np.nonzero(valid1)[0]
+    k = min(max_neighbors, len(idx1))
+    _, nb = cKDTree(quads1[idx1].mean(1)).query(proj[flat].mean(1), k=k)
+    flat = np.repeat(flat, k)
+    j = idx1[nb.reshape(-1)]
+    box0, box1 = aabb(proj[ok]), aabb(quads1)
+    pos = np.cumsum(ok) - 1  # row of each valid projected box in box0
+    area0, area1 = polygon_area(proj[ok]), polygon_area(quads1)
+    r = pos[flat]
+    lo = np.maximum(box0[r, :2], box1[j, :2])
+    hi = np.minimum(box0[r, 2:], box1[j, 2:])
+    inter_ub = np.clip(hi - lo, 0, None).prod(-1)
+    need = iou_threshold / (1 + iou_threshold) * (area0[r] + area1[j])
+    keep = (inter_ub > need) & (inter_ub > 0)  # IoU > t needs inter > t/(1+t)·(a0 + a1)
+    flat, j = flat[keep], j[keep]
+    iou = quad_iou_pairs(proj[flat], quads1[j])
+    good = iou > iou_threshold
+    flat, j, iou = flat[good], j[good], iou[good]
+    return flat // m0, flat % m0, j, iou
+
+
+def _vp_direction_angle(v_pred: np.ndarray, v_obs: np.ndarray, c: np.ndarray) -> float:
+    """Angle (deg, modulo 180) between the directions from point c towards two homogeneous VPs."""
+    d = []
+    for v in (v_pred, v_obs):
+        d.append(np.array([v[0] - v[2] * c[0], v[1] - v[2] * c[1]]))
+    n = np.linalg.norm(d[0]) * np.linalg.norm(d[1])
+    if not np.isfinite(n) or n < 1e-300:
+        return 180.0
+    cosang = abs(float(d[0] @ d[1])) / n
+    return float(np.degrees(np.arccos(np.clip(cosang, 0, 1))))
+
+
+def _vp_pairs(
+    b0: np.ndarray, b1: np.ndarray, objects0: dict, objects1: dict
+) -> tuple[np.ndarray, np.ndarray]:
+    """The plane's (vertical, horizontal) VP pairs voted by the supporting box pairs."""
+    vps0 = np.asarray(objects0.get("vps", np.zeros((0, 3))), np.float64).reshape(-1, 3)
+    vps1 = np.asarray(objects1.get("vps", np.zeros((0, 3))), np.float64).reshape(-1, 3)
+    bv0 = np.asarray(objects0.get("box_vps", np.zeros((0, 2))), np.int64).reshape(-1, 2)
+    bv1 = np.asarray(objects1.get("box_vps", np.zeros((0, 2))), np.int64).reshape(-1, 2)
+    out0, out1 = [], []
+    if len(vps0) == 0 or len(vps1) == 0 or len(bv0) <= b0.max() or len(bv1) <= b1.max():
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    for kind in range(2):
+        a, b = bv0[b0, kind], bv1[b1, kind]
+        good = (a >= 0) & (a < len(vps0)) & (b >= 0) & (b < len(vps1))
+        if not good.any():
+            continue
+        pairs, counts = np.unique(np.stack([a[good], b[good]], 1), axis=0, return_counts=True)
+        best = pairs[np.argmax(counts)]
+        out0.append(vps0[best[0]])
+        out1.append(vps1[best[1]])
+    return np.array(out0).reshape(-1, 3), np.array(out1).reshape(-1, 3)
+
+
+def refit_homography(
+    H_init: np.ndarray,
+    quads0: np.ndarray,
+    quads1: np.ndarray,
+    vp0: np.ndarray | None,
+    vp1: np.ndarray | None,
+    conf: dict,
+) -> tuple[np.ndarray, bool]:
+    """Refit on all supporting box corners (+ consistent VP pairs); returns (H, vp_used)."""
+    p0, p1 = quads0.reshape(-1, 2), quads1.reshape(-1, 2)
+    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
+    H_box = fit_homography(p0, p1)
+    if H_box is None or not homography_ok(H_box[None], p0[None], **lim)[0]:
+        H_box = H_init
+    if not conf["vp_constraint"] or vp0 is None or len(vp0) == 0:
+        return H_box, False
+    c0 = p0.mean(0)
+    c1, _ = project(H_box, c0[None])
+    keep = [
+        _vp_direction_angle(H_box @ v0, v1, c1[0]) < conf["vp_max_angle"]
+        for v0, v1 in zip(vp0, vp1)
+    ]
+    if not any(keep):
+        return H_box, False
+    keep = np.array(keep)
+    H_vp = fit_homography(p0, p1, vp0=vp0[keep], vp1=vp1[keep], vp_weight=conf["vp_weight"])
+    if H_vp is None or not homography_ok(H_vp[None], p0[None], **lim)[0]:
+        return H_box, False
+    return H_vp, True
+
+
+def _local_optimization(
+    b0: np.ndarray,
+    b1: np.ndarray,
+    quality: float,
+    q0: np.ndarray,
+    q1: np.ndarray,
+    free0: np.ndarray,
+    free1: np.ndarray,
+    conf: dict,
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """Refit on the support and re-score on the free boxes while the support grows."""
+    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
+    for _ in range(int(conf["lo_iterations"])):
+        H_fit = fit_homography(q0[b0].reshape(-1, 2), q1[b1].reshape(-1, 2))
+        if H_fit is None or not homography_ok(H_fit[None], q0[b0].reshape(1, -1, 2), **lim)[0]:
+            break
+        hyp, i0, i1, iou = score_hypotheses(
+            H_fit[None], q0, q1, conf["iou_threshold"], free0, free1
+        )
+        keep = _greedy_one_to_one(hyp, i0, i1, iou, 1, len(q0), len(q1))
+        if keep.sum() <= len(b0):
+            break
+        b0, b1, quality = i0[keep], i1[keep], float(iou[keep].sum())
+    return b0, b1, quality
+
+
+def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None) -> BoxMatches:
+    """Greedy object matching of the paper (Sec. 3.2) with a VP-constrained refit per homography."""
+    conf = {**BOX_MATCH_DEFAULTS, **(conf or {})}
+    q0 = np.asarray(objects0["boxes"], np.float64).reshape(-1, 4, 2)
+    q1 = np.asarray(objects1["boxes"], np.float64).reshape(-1, 4, 2)
+    m0, m1 = len(q0), len(q1)
+    if m0 < 2 or m1 < 2:
+        return BoxMatches()
+    d0 = np.asarray(objects0.get("box_descriptors", np.zeros((0, m0))), np.float64)
+    d1 = np.asarray(objects1.get("box_descriptors", np.zeros((0, m1))), np.float64)
+    d0, d1 = d0.reshape(-1, m0), d1.reshape(-1, m1)
+    valid0, valid1 = is_valid_quad(q0), is_valid_quad(q1)
+    q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
+    pairs, H, ok = box_hypotheses(q0, q1, d0, d1, conf["K"])
+    ok &= valid0[pairs[:, 0]] & valid1[pairs[:, 1]]
+    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
+    if ok.any():
+        ok[ok] &= homography_ok(H[ok], q0[pairs[ok, 0]], **lim)
+    pairs, H = pairs[ok], H[ok]
+    nh = len(H)
+    hyp, i0, i1, iou = score_hypotheses(H, q0, q1, conf["iou_threshold"], valid0, valid1)
+    logger.debug(f"Box matching: {m0}x{m1} boxes, {nh} hypotheses, {len(hyp)} IoU pairs")
+    used0, used1 = np.zeros(m0, bool), np.zeros(m1, bool)
+    alive_h = np.ones(nh, bool)
+    out_H, out_hyp, out_pairs, out_support, out_vp = [], [], [], [], []
+    while alive_h.any() and len(out_H) < conf["max_homographies"]:
+        live = alive_h[hyp] & ~used0[i0] & ~used1[i1]
+        idx = np.nonzero(live)[0]
+        keep = idx[_greedy_one_to_one(hyp[idx], i0[idx], i1[idx], iou[idx], nh, m0, m1)]
+        support = np.bincount(hyp[keep], minlength=nh)
+        quality = np.bincount(hyp[keep], weights=iou[keep], minlength=nh)
+        support[~alive_h] = 0
+        ranked = np.lexsort((-quality, -support))[: max(1, int(conf["lo_candidates"]))]
+        ranked = ranked[support[ranked] >= conf["min_support"]]
+        if len(ranked) == 0:
+            break
+        # local optimisation of the top hypotheses; the largest refined support wins
+        # (a facade grid shifted by one window scores almost as well as the truth before it)
+        best_lo = None
+        for cand in ranked:
+            sel = keep[hyp[keep] == cand]
+            lo = _local_optimization(
+                i0[sel],
+                i1[sel],
+                float(iou[sel].sum()),
+                q0,
+                q1,
+                valid0 & ~used0,
+                valid1 & ~used1,
+                conf,
+            )
+            if best_lo is None or (len(lo[0]), lo[2]) > (len(best_lo[1][0]), best_lo[1][2]):
+                best_lo = (int(cand), lo)
+        best, (b0, b1, _) = best_lo
+        vp0, vp1 = _vp_pairs(b0, b1, objects0, objects1)
+        H_fit, vp_used = refit_homography(H[best], q0[b0], q1[b1], vp0, vp1, conf)
+        h_id = len(out_H)
+        out_H.append(H_fit)
+        out_hyp.append(H[best])
+        out_pairs.append(np.stack([b0, b1, np.full(len(b0), h_id)], 1))
+        out_support.append(len(b0))
+        out_vp.append(vp_used)
+        used0[b0] = True
+        used1[b1] = True
+        # hypotheses generated by a box now explained are redundant with the kept homography
+        alive_h &= ~used0[pairs[:, 0]] & ~used1[pairs[:, 1]]
+    if not out_H:
+        return BoxMatches()
+    return BoxMatches(
+        homographies=np.stack(out_H),
+        hypotheses=np.stack(out_hyp),
+        box_pairs=np.concatenate(out_pairs).astype(np.int64),
+        support=np.array(out_support, np.int64),
+        vp_used=np.array(out_vp, np.uint8),
+    )

@@ -1,0 +1,149 @@
+"""Synthetic planar-facade image pairs with exact ground truth, for tests and benchmarks."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .homography import project
+
+
+def _unit(x: np.ndarray, axis: int = 0) -> np.ndarray:
+    return x / np.maximum(np.linalg.norm(x, axis=axis, keepdims=True), 1e-12)
+
+
+def _facade_to_image(rng: np.random.Generator, size: tuple[int, int], jitter: float):
+    """A homography from facade coordinates [0,1]^2 onto most of a (W, H) image."""
+    w, h = size
+    base = np.array([[0.12, 0.1], [0.88, 0.1], [0.88, 0.9], [0.12, 0.9]]) * [w, h]
+    dst = base + rng.uniform(-jitter, jitter, (4, 2)) * [w, h]
+    src = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], np.float64)
+    import cv2
+
+    return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(
+        np.float64
+    )
+
+
+def make_facade_pair(
+    seed: int = 0,
+    image_size: tuple[int, int] = (1024, 768),
+    grid: tuple[int, int] = (4, 6),
+    corner_noise: float = 1.5,
+    n_distractors: int = 4,
+    n_points: int = 3000,
+    n_clutter: int = 1000,
+    kp_noise: float = 0.5,
+    desc_dim: int = 128,
+    desc_noise0: float = 0.3,
+    desc_noise1: float = 3.0,
+    box_desc_noise: float = 0.5,
+    vp_noise_deg: float = 0.5,
+    perspective: float = 0.08,
+) -> dict:
+    """One facade seen by two views: window quads, VPs, keypoints, descriptors, GT matches.
+
+    Descriptors of image 1 are normalize(d + desc_noise1·u) for the true descriptor d and a
+    random unit u (night-like when desc_noise1 is large). Returns a dict with H (true
+    image-0-to-image-1 homography), objects0/1 (object-store layout), kp0/1 (N,2),
+    desc0/1 (D,N) float32, gt (M,2) index pairs, and facade_pts0 (points for H error).
+    """
+    rng = np.random.default_rng(seed)
+    G0 = _facade_to_image(rng, image_size, perspective)
+    G1 = _facade_to_image(rng, image_size, perspective)
+    H = G1 @ np.linalg.inv(G0)
+    H /= H[2, 2]
+    rows, cols = grid
+    u0 = (np.arange(cols) + 0.25) / cols
+    v0 = (np.arange(rows) + 0.2) / rows
+    uu, vv = np.meshgrid(u0, v0)
+    du, dv = 0.5 / cols, 0.55 / rows
+    tl = np.stack([uu.ravel(), vv.ravel()], 1)
+    rect = np.stack([tl, tl + [du, 0], tl + [du, dv], tl + [0, dv]], 1)  # (M,4,2) facade
+    m = len(rect)
+    q0, _ = project(G0, rect.reshape(-1, 2))
+    q1, _ = project(G1, rect.reshape(-1, 2))
+    q0 = q0.reshape(m, 4, 2) + rng.normal(0, corner_noise, (m, 4, 2))
+    q1 = q1.reshape(m, 4, 2) + rng.normal(0, corner_noise, (m, 4, 2))
+    e = _unit(rng.normal(size=(64, m)))
+    bd0 = _unit(e + box_desc_noise * _unit(rng.normal(size=(64, m))))
+    bd1 = _unit(e + box_desc_noise * _unit(rng.normal(size=(64, m))))
+
+    def distractors(n: int) -> np.ndarray:
+        c = rng.uniform([50, 50], [image_size[0] - 50, image_size[1] - 50], (n, 1, 2))
+        s = rng.uniform(15, 40, (n, 1, 1))
+        return c + s * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)[None]
+
+    q0 = np.concatenate([q0, distractors(n_distractors)])
+    q1 = np.concatenate([q1, distractors(n_distractors)])
+    bd0 = np.concatenate([bd0, _unit(rng.normal(size=(64, n_distractors)))], 1)
+    bd1 = np.concatenate([bd1, _unit(rng.normal(size=(64, n_distractors)))], 1)
+    perm = rng.permutation(len(q1))  # shuffle image-1 boxes
+    q1, bd1 = q1[perm], bd1[:, perm]
+    box_gt = np.stack([np.arange(m), np.argsort(perm)[:m]], 1)
+
+    f = float(max(image_size))
+    K = np.array([[f, 0, image_size[0] / 2], [0, f, image_size[1] / 2], [0, 0, 1]])
+
+    def vps(G: np.ndarray) -> np.ndarray:
+        # noise on the Gaussian sphere of a camera with focal = image size (angular error)
+        v = np.stack([G @ [0.0, 1.0, 0.0], G @ [1.0, 0.0, 0.0]]) @ np.linalg.inv(K).T
+        v = _unit(v, axis=1)
+        v = _unit(v + np.radians(vp_noise_deg) * rng.normal(size=v.shape), axis=1)
+        return _unit(v @ K.T, axis=1)
+
+    def objects(q: np.ndarray, bd: np.ndarray, G: np.ndarray, is_window: np.ndarray) -> dict:
+        n = len(q)
+        box_vps = np.where(is_window[:, None], np.array([[0, 1]]), -1).astype(np.int16)
+        return {
+            "boxes": q.astype(np.float32),
+            "box_scores": np.ones(n, np.float32),
+            "box_source": np.zeros(n, np.uint8),
+            "box_descriptors": bd.astype(np.float32),
+            "vps": vps(G),
+            "vp_kinds": np.array([0, 1], np.int8),
+            "box_vps": box_vps,
+            "box_plane": np.where(is_window, 0, -1).astype(np.int16),
+        }
+
+    win0 = np.arange(len(q0)) < m
+    win1 = perm < m
+    # keypoints: facade points seen in both, plus clutter in each image
+    fp = rng.uniform(0, 1, (n_points, 2))
+    k0, _ = project(G0, fp)
+    k1, _ = project(G1, fp)
+    k0 = k0 + rng.normal(0, kp_noise, k0.shape)
+    k1 = k1 + rng.normal(0, kp_noise, k1.shape)
+    c0 = rng.uniform([0, 0], image_size, (n_clutter, 2))
+    c1 = rng.uniform([0, 0], image_size, (n_clutter, 2))
+    d = _unit(rng.normal(size=(desc_dim, n_points)))
+    d0 = _unit(d + desc_noise0 * _unit(rng.normal(size=d.shape)))
+    d1 = _unit(d + desc_noise1 * _unit(rng.normal(size=d.shape)))
+    kp0 = np.concatenate([k0, c0])
+    kp1 = np.concatenate([k1, c1])
+    desc0 = np.concatenate([d0, _unit(rng.normal(size=(desc_dim, n_clutter)))], 1)
+    desc1 = np.concatenate([d1, _unit(rng.normal(size=(desc_dim, n_clutter)))], 1)
+    p0, p1 = rng.permutation(len(kp0)), rng.permutation(len(kp1))
+    kp0, desc0, kp1, desc1 = kp0[p0], desc0[:, p0], kp1[p1], desc1[:, p1]
+    inv0, inv1 = np.argsort(p0), np.argsort(p1)
+    gt = np.stack([inv0[:n_points], inv1[:n_points]], 1)
+    return {
+        "H": H,
+        "objects0": objects(q0, bd0, G0, win0),
+        "objects1": objects(q1, bd1, G1, win1),
+        "box_gt": box_gt,
+        "kp0": kp0.astype(np.float32),
+        "kp1": kp1.astype(np.float32),
+        "desc0": desc0.astype(np.float32),
+        "desc1": desc1.astype(np.float32),
+        "gt": gt,
+        "facade_pts0": project(G0, rng.uniform(0, 1, (200, 2)))[0],
+        "image_size": image_size,
+    }
+
+
+def recall_precision(matches0: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
+    """Recall of GT pairs and precision of matches (a match is correct if it is a GT pair)."""
+    matches0 = np.asarray(matches0)
+    correct = matches0[gt[:, 0]] == gt[:, 1]
+    n = int((matches0 >= 0).sum())
+    return float(correct.mean()) if len(gt) else 0.0, float(correct.sum() / max(n, 1))

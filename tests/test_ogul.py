@@ -1,0 +1,406 @@
+"""Tests of the OGuL matcher: box matching, VP refit, guided matching, fallback, degeneracy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
+from ogul_hloc.matchers.ogul import OGuL
+from ogul_hloc.ogul.homography import (
+    corner_error,
+    fit_homography,
+    homography_from_quads,
+    homography_ok,
+    project,
+)
+from ogul_hloc.ogul.object_matching import match_boxes
+from ogul_hloc.ogul.polygon import is_valid_quad, quad_iou
+from ogul_hloc.ogul.synthetic import make_facade_pair, recall_precision
+from ogul_hloc.utils.io import empty_objects, write_group
+
+torch.set_num_threads(1)
+
+
+def _data(s: dict, objects: bool = True) -> dict:
+    d = {
+        "keypoints0": torch.from_numpy(s["kp0"])[None],
+        "keypoints1": torch.from_numpy(s["kp1"])[None],
+        "descriptors0": torch.from_numpy(s["desc0"])[None],
+        "descriptors1": torch.from_numpy(s["desc1"])[None],
+        "name0": "a.png",
+        "name1": "b.png",
+    }
+    if objects:
+        d["objects0"], d["objects1"] = s["objects0"], s["objects1"]
+    return d
+
+
+@pytest.fixture(scope="module")
+def night_pair() -> dict:
+    return make_facade_pair(1, grid=(3, 4), n_points=1500, n_clutter=1000, desc_noise1=3.0)
+
+
+def _square(x: float, y: float, s: float) -> np.ndarray:
+    return np.array([[x, y], [x + s, y], [x + s, y + s], [x, y + s]], np.float64)
+
+
+def test_quad_iou_known_values():
+    a = _square(0, 0, 2)[None]
+    b = _square(1, 1, 2)[None]
+    diamond = np.array([[[1, -1], [3, 1], [1, 3], [-1, 1]]], np.float64)  # area 8, contains a
+    assert quad_iou(a, b)[0, 0] == pytest.approx(1 / 7)
+    assert quad_iou(a, a)[0, 0] == pytest.approx(1.0)
+    assert quad_iou(a, a + [10, 0])[0, 0] == 0.0
+    assert quad_iou(a, diamond)[0, 0] == pytest.approx(4 / 8)
+    flipped = a[:, ::-1]
+    assert not is_valid_quad(flipped)[0] and is_valid_quad(a)[0]
+    assert quad_iou(flipped, a)[0, 0] == 0.0
+    assert quad_iou(np.zeros((0, 4, 2)), a).shape == (0, 1)
+
+
+def test_homography_from_quads_exact_and_degenerate():
+    rng = np.random.default_rng(0)
+    H = np.array([[1.1, 0.05, 30], [-0.03, 0.95, -12], [2e-4, -1e-4, 1.0]])
+    q0 = np.stack([_square(*rng.uniform(0, 500, 2), rng.uniform(20, 80)) for _ in range(6)])
+    q1 = project(H, q0.reshape(-1, 2))[0].reshape(6, 4, 2)
+    collinear = np.array([[[0, 0], [1, 0], [2, 0], [3, 0]]], np.float64)
+    Hs, ok = homography_from_quads(np.concatenate([q0, collinear]), np.concatenate([q1, collinear]))
+    assert ok[:6].all() and not ok[6]
+    for Hi in Hs[:6]:
+        assert corner_error(Hi, H, q0.reshape(-1, 2)) < 1e-6
+    # a mirror (corner order reversed) is rejected by the sanity check
+    mirror = np.diag([-1.0, 1.0, 1.0])
+    assert homography_ok(np.stack([H, mirror]), q0[0]).tolist() == [True, False]
+
+
+def test_box_matching_recovers_homography():
+    s = make_facade_pair(0, corner_noise=1.5, n_distractors=6)
+    res = match_boxes(s["objects0"], s["objects1"])
+    assert len(res) >= 1
+    n_windows = len(s["box_gt"])
+    assert res.support[0] >= max(2, int(0.8 * n_windows))
+    b0, b1 = res.boxes_of(0)
+    gt = dict(map(tuple, s["box_gt"]))
+    correct = np.mean([gt.get(int(i)) == int(j) for i, j in zip(b0, b1)])
+    assert correct >= 0.95
+    assert corner_error(res.homographies[0], s["H"], s["facade_pts0"]) < 2.0
+    # boxes of one homography are used once
+    assert len(np.unique(res.box_pairs[:, 0])) == len(res.box_pairs)
+    assert len(np.unique(res.box_pairs[:, 1])) == len(res.box_pairs)
+
+
+def test_vp_constraint_improves_accuracy_under_corner_noise():
+    # two windows only (the minimal support), noisy corners, accurate VPs
+    err_box, err_vp, used = [], [], []
+    for seed in range(10):
+        s = make_facade_pair(seed, corner_noise=4.0, vp_noise_deg=0.3, grid=(1, 2))
+        for vp, errs in ((False, err_box), (True, err_vp)):
+            res = match_boxes(s["objects0"], s["objects1"], {"vp_constraint": vp})
+            assert len(res) >= 1
+            assert vp or not res.vp_used[0]
+            used.append(bool(res.vp_used[0]))
+            errs.append(corner_error(res.homographies[0], s["H"], s["facade_pts0"]))
+    assert sum(used) >= 7  # the VP pairs pass the consistency gate in most pairs
+    assert np.median(err_vp) < 0.95 * np.median(err_box)
+    assert np.mean(err_vp) <= np.mean(err_box)
+
+
+def test_vp_fit_handles_vps_at_infinity():
+    H = np.array([[1.2, 0.1, 5], [0.0, 0.9, 3], [0.0, 0.0, 1.0]])  # affine: VPs stay at infinity
+    p0 = np.concatenate([_square(0, 0, 50), _square(100, 20, 40)])
+    p1 = project(H, p0)[0]
+    v0 = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])
+    v1 = v0 @ H.T
+    Hf = fit_homography(p0, p1, vp0=v0, vp1=v1, vp_weight=4.0)
+    assert corner_error(Hf, H, p0) < 1e-6
+
+
+def test_guided_matching_beats_nn_by_night(night_pair):
+    s = night_pair
+    data = _data(s)
+    out = OGuL({"additional_matches": False})(data)
+    m0 = out["matches0"][0].numpy()
+    rec_g, prec_g = recall_precision(m0, s["gt"])
+    rec_nn, _ = recall_precision(NearestNeighbor()(data)["matches0"][0].numpy(), s["gt"])
+    rec_nr, _ = recall_precision(
+        NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].numpy(), s["gt"]
+    )
+    assert rec_g > 0.8 and prec_g > 0.7
+    assert rec_g > 2 * rec_nn and rec_g > 10 * rec_nr
+    src = out["diagnostics"]["match_source"]
+    assert ((src == 1) == (m0 >= 0)).all()
+    # one-to-one
+    assert len(np.unique(m0[m0 >= 0])) == int((m0 >= 0).sum())
+
+
+def test_additional_matches_only_on_unused_features(night_pair):
+    s = night_pair
+    out = OGuL({"nn": {"ratio_threshold": 0.95}})(_data(s))
+    m0 = out["matches0"][0].numpy()
+    src = out["diagnostics"]["match_source"]
+    assert (src == 2).any() and (src == 1).any()
+    assert ((src > 0) == (m0 >= 0)).all()
+    assert len(np.unique(m0[m0 >= 0])) == int((m0 >= 0).sum())
+    sc = out["matching_scores0"][0].numpy()
+    assert (sc[m0 >= 0] > 0).all() and (sc[m0 < 0] == 0).all()
+
+
+def test_refinement_on_guided_matches_pays_with_noisy_boxes():
+    s = make_facade_pair(0, corner_noise=4.0, desc_noise1=5.0, grid=(2, 3), n_points=1500)
+    data = _data(s)
+    res = {}
+    for refine in (False, True):
+        conf = {"refine_guided": refine, "r_search": 20, "r_search_refined": 4}
+        out = OGuL({**conf, "additional_matches": False})(data)
+        d = out["diagnostics"]
+        res[refine] = recall_precision(out["matches0"][0].numpy(), s["gt"]) + (
+            corner_error(d["homographies"][0], s["H"], s["facade_pts0"]),
+        )
+        assert d["homography_refined"][0] == refine
+    assert res[True][0] > res[False][0] + 0.1
+    assert res[True][2] < 0.5 * res[False][2]
+
+
+@pytest.mark.parametrize("n_boxes", [0, 1])
+@pytest.mark.parametrize("ratio", [None, 0.9])
+def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio):
+    s = night_pair
+    data = _data(s)
+    objs = {
+        k: (v[:n_boxes] if k != "box_descriptors" else v[:, :n_boxes])
+        for k, v in s["objects0"].items()
+    }
+    objs.update({k: s["objects0"][k] for k in ("vps", "vp_kinds")})
+    data["objects0"] = objs
+    out = OGuL({"nn": {"ratio_threshold": ratio}})(data)
+    ref = NearestNeighbor({"ratio_threshold": ratio})(data)
+    assert torch.equal(out["matches0"], ref["matches0"])
+    assert torch.equal(out["matching_scores0"], ref["matching_scores0"])
+    assert (out["diagnostics"]["match_source"] == 2 * (ref["matches0"][0].numpy() >= 0)).all()
+    assert out["diagnostics"]["homographies"].shape == (0, 3, 3)
+
+
+def _check_output(out: dict, n0: int, n1: int) -> None:
+    m0 = out["matches0"]
+    assert m0.shape == (1, n0) and out["matching_scores0"].shape == (1, n0)
+    assert ((m0 >= -1) & (m0 < max(n1, 1))).all()
+    assert np.isfinite(out["matching_scores0"].numpy()).all()
+    assert out["diagnostics"]["match_source"].shape == (n0,)
+
+
+def test_degenerate_inputs_do_not_crash(night_pair):
+    s = night_pair
+    n0, n1 = len(s["kp0"]), len(s["kp1"])
+    model = OGuL()
+    # identical boxes: every box the same quad
+    same = {k: np.array(v) for k, v in s["objects1"].items()}
+    same["boxes"] = np.repeat(same["boxes"][:1], len(same["boxes"]), 0)
+    out = model({**_data(s), "objects0": same, "objects1": same})
+    _check_output(out, n0, n1)
+    # NaN box descriptors, NaN local descriptors, and NaN box corners
+    nan_obj = {k: np.array(v, dtype=v.dtype) for k, v in s["objects0"].items()}
+    nan_obj["box_descriptors"][:] = np.nan
+    nan_obj["boxes"][0] = np.nan
+    d = _data(s)
+    d["descriptors0"] = d["descriptors0"].clone()
+    d["descriptors0"][..., :10] = float("nan")
+    out = model({**d, "objects0": nan_obj})
+    _check_output(out, n0, n1)
+    # non-finite keypoints are never guided
+    d = _data(s)
+    d["keypoints0"] = d["keypoints0"].clone()
+    d["keypoints1"] = d["keypoints1"].clone()
+    d["keypoints0"][0, :5] = float("nan")
+    d["keypoints1"][0, :5] = float("inf")
+    out = model(d)
+    _check_output(out, n0, n1)
+    assert (out["diagnostics"]["match_source"][:5] != 1).all()
+    # boxes far outside the image
+    far = {k: np.array(v) for k, v in s["objects1"].items()}
+    far["boxes"] = far["boxes"] + 1e5
+    out = model({**_data(s), "objects1": far})
+    _check_output(out, n0, n1)
+    assert not (out["diagnostics"]["match_source"] == 1).any()  # nothing projects near kp1
+    # zero keypoints on one side
+    d = _data(s)
+    d["keypoints1"] = torch.zeros(1, 0, 2)
+    d["descriptors1"] = torch.zeros(1, 128, 0)
+    out = model(d)
+    _check_output(out, n0, 0)
+    assert (out["matches0"] == -1).all()
+    d = _data(s)
+    d["keypoints0"] = torch.zeros(1, 0, 2)
+    d["descriptors0"] = torch.zeros(1, 128, 0)
+    _check_output(model(d), 0, n1)
+    # no boxes at all, empty store layout
+    out = model({**_data(s), "objects0": empty_objects(64), "objects1": empty_objects(64)})
+    _check_output(out, n0, n1)
+
+
+def test_objects_from_store_and_data_dict_wins(tmp_path, night_pair):
+    s = night_pair
+    path = tmp_path / "objects.h5"
+    write_group(path, "a.png", s["objects0"])
+    write_group(path, "b.png", s["objects1"])
+    write_group(path, "empty.png", empty_objects(64))
+    model = OGuL({"objects": str(path), "refine_guided": False})
+    from_store = model(_data(s, objects=False))
+    direct = OGuL({"refine_guided": False})(_data(s))
+    assert torch.equal(from_store["matches0"], direct["matches0"])
+    assert len(from_store["diagnostics"]["homographies"]) >= 1
+    # the data dict wins over the store
+    d = _data(s, objects=False)
+    d["objects0"] = empty_objects(64)
+    out = model(d)
+    assert len(out["diagnostics"]["homographies"]) == 0
+    with pytest.raises(ValueError, match="a.png"):
+        OGuL()(_data(s, objects=False))
+
+
+def test_viz_figures(tmp_path, night_pair):
+    from ogul_hloc.ogul.viz import plot_box_matches, plot_matches
+
+    s = night_pair
+    out = OGuL()(_data(s))
+    d = out["diagnostics"]
+    img = np.zeros((768, 1024, 3), np.uint8)
+    fig = plot_box_matches(
+        img,
+        img,
+        s["objects0"]["boxes"],
+        s["objects1"]["boxes"],
+        d["box_pairs"],
+        path=tmp_path / "boxes.png",
+    )
+    assert (tmp_path / "boxes.png").stat().st_size > 0
+    assert f"{len(d['box_pairs'])} box pairs" in fig._suptitle.get_text()
+    fig = plot_matches(
+        img,
+        img,
+        s["kp0"],
+        s["kp1"],
+        out["matches0"][0].numpy(),
+        color_by=d["match_source"],
+        path=tmp_path / "matches.png",
+    )
+    assert "guided" in fig._suptitle.get_text()
+    assert (tmp_path / "matches.png").stat().st_size > 0
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory):
+    synth = pytest.importorskip("ogul_hloc.synth", reason="synthetic city generator not available")
+    out = tmp_path_factory.mktemp("city")
+    synth.generate_city(out, synth.tiny_conf)
+    return synth.City.load(out)
+
+
+def _city_objects(city, name: str, ids: list[int]) -> dict:
+    """GT window quads as boxes, one-hot window-id box descriptors, GT VPs."""
+    meta = city.window_meta(name)
+    quads = np.asarray(city.windows(name), np.float32).reshape(-1, 4, 2)
+    vp = city.vps(name)
+    vps = np.array([vp["vertical"]] + list(vp["horizontal"]), np.float64).reshape(-1, 3)
+    hor = {p: i + 1 for i, ps in enumerate(vp.get("horizontal_plane_ids", [])) for p in ps}
+    desc = np.zeros((len(ids), len(meta)), np.float32)
+    box_vps = np.full((len(meta), 2), -1, np.int16)
+    for k, m in enumerate(meta):
+        desc[ids.index(m["id"]), k] = 1.0
+        box_vps[k] = (0, hor.get(m["plane"], -1))
+    return {
+        "boxes": quads,
+        "box_descriptors": desc,
+        "vps": vps,
+        "vp_kinds": np.array([0] + [1] * (len(vps) - 1), np.int8),
+        "box_vps": box_vps,
+    }
+
+
+def _rootsift(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    import cv2
+
+    gray = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if img.ndim == 3 else img
+    kps, desc = cv2.SIFT_create(nfeatures=2000, contrastThreshold=0.01).detectAndCompute(gray, None)
+    xy = np.array([k.pt for k in kps], np.float32).reshape(-1, 2)
+    if desc is None:
+        return xy, np.zeros((128, 0), np.float32)
+    desc = np.sqrt(desc / np.maximum(desc.sum(1, keepdims=True), 1e-12))
+    return xy, np.ascontiguousarray(desc.T.astype(np.float32))
+
+
+def test_guided_matching_on_synthetic_city_night(city):
+    night = [n for n in city.names_query if "night" in n]
+    pairs = []
+    for q in night:
+        ids_q = {m["id"] for m in city.window_meta(q)}
+        for db in city.names_db:
+            common = ids_q & {m["id"] for m in city.window_meta(db)}
+            pairs.append((len(common), q, db))
+    n_common, q, db = max(pairs)
+    if n_common < 3:
+        pytest.skip("no night query shares 3 windows with a database image in the tiny city")
+    ids = sorted({m["id"] for n in (q, db) for m in city.window_meta(n)})
+    kp0, d0 = _rootsift(city.image(q))
+    kp1, d1 = _rootsift(city.image(db))
+    gt = city.gt_matches(q, db, kp0, kp1)
+    assert len(gt) >= 20
+    data = {
+        "keypoints0": torch.from_numpy(kp0)[None],
+        "keypoints1": torch.from_numpy(kp1)[None],
+        "descriptors0": torch.from_numpy(d0)[None],
+        "descriptors1": torch.from_numpy(d1)[None],
+        "objects0": _city_objects(city, q, ids),
+        "objects1": _city_objects(city, db, ids),
+        "name0": q,
+        "name1": db,
+    }
+    gt_set = set(map(tuple, gt.tolist()))
+
+    def n_true(m0: np.ndarray) -> int:
+        return sum((i, int(j)) in gt_set for i, j in enumerate(m0) if j >= 0)
+
+    out = OGuL({"K": 1, "additional_matches": False})(data)
+    assert len(out["diagnostics"]["homographies"]) >= 1
+    true_guided = n_true(out["matches0"][0].numpy())
+    true_nn = n_true(NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].numpy())
+    assert true_guided >= 5 and true_guided >= 3 * max(true_nn, 1)
+
+
+def test_local_optimization_keeps_a_dense_facade_in_one_homography():
+    s = make_facade_pair(1, grid=(5, 9), n_distractors=5, n_points=10, n_clutter=10)
+    gt = dict(map(tuple, s["box_gt"]))
+    res = match_boxes(s["objects0"], s["objects1"])
+    b0, b1 = res.boxes_of(0)
+    assert len(b0) >= 40
+    assert np.mean([gt.get(int(i)) == int(j) for i, j in zip(b0, b1)]) == 1.0
+    assert corner_error(res.homographies[0], s["H"], s["facade_pts0"]) < 1.0
+    # without it, noisy single-window hypotheses split the facade into several homographies
+    plain = match_boxes(s["objects0"], s["objects1"], {"lo_iterations": 0})
+    assert plain.support[0] < len(b0) and len(plain) > len(res)
+
+
+def test_guided_mutual_check_raises_precision(night_pair):
+    s = night_pair
+    res = {}
+    for mutual in (False, True):
+        conf = {"guided_mutual": mutual, "r_search": 20, "additional_matches": False}
+        res[mutual] = recall_precision(OGuL(conf)(_data(s))["matches0"][0].numpy(), s["gt"])
+    assert res[True][1] > res[False][1]
+    assert res[True][0] > 0.7
+
+
+def test_own_iou_agrees_with_geometry_quads():
+    quads = pytest.importorskip("ogul_hloc.geometry.quads", reason="geometry.quads not available")
+    rng = np.random.default_rng(3)
+    c = rng.uniform(0, 100, (40, 1, 2))
+    base = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64) * rng.uniform(
+        5, 30, (40, 1, 1)
+    )
+    q = c + base + rng.normal(0, 2, (40, 4, 2))
+    q = q[is_valid_quad(q)]
+    ours = quad_iou(q[:20], q[20:])
+    theirs = np.asarray(quads.quad_iou(q[:20], q[20:]))
+    assert ours.shape == theirs.shape and (ours > 0).any()
+    np.testing.assert_allclose(ours, theirs, atol=1e-5)
