@@ -10,10 +10,38 @@ from pathlib import Path
 
 from . import evaluate, logger, pipeline
 
+_OGUL = {"features": "sift", "matcher": "ogul", "objects": "windownet-raw"}
+
+
+def _ablation(matcher: dict | None = None, objects: dict | None = None, tag: str = "") -> dict:
+    conf = dict(_OGUL)
+    if matcher:
+        conf["matcher"] = {"preset": "ogul", "output": f"matches-ogul-{tag}", "model": matcher}
+    if objects:
+        conf["objects"] = {
+            "preset": "windownet-raw",
+            "output": f"objects-windownet-raw-{tag}",
+            **objects,
+        }
+    return conf
+
+
 DEMO_METHODS = {
     "sift+nn-mutual": {"features": "sift", "matcher": "NN-mutual"},
     "sift+nn-ratio": {"features": "sift", "matcher": "NN-ratio"},
-    "sift+ogul": {"features": "sift", "matcher": "ogul", "objects": "windownet-raw"},
+    "sift+adalam": {"features": "sift", "matcher": "adalam"},
+    "sift+ogul": dict(_OGUL),
+    # ablations (paper tables 2-4 and the additions beyond the paper)
+    "sift+ogul-O": _ablation(objects={"geometry": {"sources": ["O"]}}, tag="O"),
+    "sift+ogul-OA": _ablation(objects={"geometry": {"sources": ["OA"]}}, tag="OA"),
+    "sift+ogul-R": _ablation(objects={"geometry": {"sources": ["R"]}}, tag="R"),
+    "sift+ogul-RA": _ablation(objects={"geometry": {"sources": ["RA"]}}, tag="RA"),
+    "sift+ogul-noVP": _ablation(matcher={"vp_constraint": False}, tag="noVP"),
+    "sift+ogul-noadd": _ablation(matcher={"additional_matches": False}, tag="noadd"),
+    "sift+ogul-nocheck": _ablation(matcher={"nn_check": False}, tag="nocheck"),
+    "sift+ogul-refine": _ablation(matcher={"refine_guided": True}, tag="refine"),
+    "sift+ogul-mser": dict(_OGUL, objects="mser-raw"),
+    "sift+ogul-aliked-desc": dict(_OGUL, objects="windownet-aliked"),
 }
 DEFAULT_METHODS = ("sift+nn-mutual", "sift+nn-ratio", "sift+ogul")
 

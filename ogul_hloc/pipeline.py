@@ -131,6 +131,8 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
         )
 
     tag = f"{conf['features']['output']}_{conf['matcher']['output']}"
+    if conf["objects"] is not None:  # matches depend on the boxes too
+        tag += f"_{conf['objects'].get('output', 'objects')}"
     t = time.time()
     sfm_matches = match_features.main(
         conf["matcher"], sfm_pairs, features, matches=outputs / f"{tag}_db.h5"

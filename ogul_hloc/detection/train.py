@@ -256,11 +256,24 @@ def train(
     config: dict | None = None,
     log_every: int = 20,
     meta_extra: dict | None = None,
+    init: Path | None = None,
 ) -> dict:
-    """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`."""
+    """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
+
+    With ``init``, training continues from the weights of an earlier checkpoint.
+    """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model = build_model(config or DEFAULT_CONFIG)
+    if init is not None:
+        ckpt = torch.load(init, map_location="cpu", weights_only=False)
+        model = build_model(ckpt.get("config"))
+        model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
+        prev = ckpt.get("meta", {})
+        meta_extra = {**(meta_extra or {}), "init": str(init),
+                      "init_steps": prev.get("steps"), "init_elapsed_s": prev.get("elapsed_s")}
+        logger.info("Continuing from %s (%s steps)", init, prev.get("steps"))
+    else:
+        model = build_model(config or DEFAULT_CONFIG)
     nparam = sum(p.numel() for p in model.parameters())
     logger.info("WindowNet %s, %.2f M params", model.config, nparam / 1e6)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
@@ -331,9 +344,11 @@ def train(
     return {"steps": step, "elapsed_s": time.time() - t0, "history": history}
 
 
-def calibrate(weights: Path, data: Path, names: list[str], out_json: Path | None = None) -> dict:
-    """Evaluate on validation names, choose the recall-favouring operating threshold (max F2
-    at IoU 0.5, ×1+×2) and store it in the checkpoint."""
+def calibrate(
+    weights: Path, data: Path, names: list[str], out_json: Path | None = None, beta: float = 3.0
+) -> dict:
+    """Evaluate on validation names, choose the recall-favouring operating threshold (max
+    F_beta at IoU 0.5, ×1+×2; beta 3 as labels are incomplete) and store it in the checkpoint."""
     from .detector import WindowDetector, detect
     from .evaluate import choose_threshold, evaluate_detections, split_day_night
     from .labelme import label_path, read_label_boxes, read_rgb
@@ -347,8 +362,8 @@ def calibrate(weights: Path, data: Path, names: list[str], out_json: Path | None
         preds[n] = detect(img, det, scales=(1.0, 2.0), score_threshold=0.02)
         t_total += time.time() - t
         gts[n] = read_label_boxes(label_path(data, n))
-    thr = choose_threshold(preds, gts, beta=2.0)
-    res = {"score_threshold": thr, "time_per_image_s": t_total / max(len(names), 1)}
+    thr = choose_threshold(preds, gts, beta=beta)
+    res = {"score_threshold": thr, "beta": beta, "time_per_image_s": t_total / max(len(names), 1)}
     for part, sub in split_day_night(list(names)).items():
         if not sub:
             continue
@@ -386,6 +401,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--split", type=Path, default=None, help="split JSON (default: committed)")
     ap.add_argument("--no-calibrate", action="store_true")
     ap.add_argument("--calibrate-only", action="store_true")
+    ap.add_argument("--beta", type=float, default=3.0, help="F_beta for the operating threshold")
+    ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint")
     args = ap.parse_args(argv)
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(1)
@@ -396,10 +413,10 @@ def main(argv: list[str] | None = None) -> None:
         train(
             samples, args.out, minutes=args.minutes, max_steps=args.steps, batch=args.batch,
             crop=args.crop, lr=args.lr, seed=args.seed, ckpt_minutes=args.ckpt_minutes,
-            meta_extra={"n_train_images": len(names), "threads": args.threads},
+            meta_extra={"n_train_images": len(names), "threads": args.threads}, init=args.init,
         )  # fmt: skip
     if not args.no_calibrate:
-        calibrate(args.out, args.data, split["val"], args.out.with_suffix(".val.json"))
+        calibrate(args.out, args.data, split["val"], args.out.with_suffix(".val.json"), args.beta)
 
 
 if __name__ == "__main__":

@@ -74,6 +74,12 @@ class OGuL(BaseModel):
       match again within ``r_search_refined`` (5 px).
     - ``additional_matches`` (True): NN matching (``nn`` sub-conf: ratio_threshold,
       distance_threshold, do_mutual_check) among the features not guided-matched.
+    - ``nn_check`` (True): beyond the paper, drop a homography when at least
+      ``nn_check_min_matches`` confident NN matches (mutual, ratio ``nn_check_ratio``) lie in its
+      support and fewer than ``nn_check_min_fraction`` of them agree with it within
+      ``nn_check_radius`` px (a facade grid shifted by one window, say).
+    - ``keep_confident_nn`` (True): beyond the paper, those confident NN matches are kept before
+      guided matching (which then fills in the rest); False gives the paper's order.
     - ``fallback_nn`` (True): with no homography (e.g. < 2 boxes in an image) return plain NN.
     - ``return_diagnostics`` (True): add ``diagnostics`` (numpy arrays): homographies (H,3,3),
       box_homographies (H,3,3) (before refinement on features), box_pairs (P,3)
@@ -97,6 +103,9 @@ class OGuL(BaseModel):
         "nn_check_min_matches": 12,
         "nn_check_min_fraction": 0.3,
         "nn_check_radius": 20.0,
+        # keep confident NN matches (mutual + ratio nn_check_ratio) before guided matching, so
+        # OGuL only adds where appearance alone is ambiguous (paper order: False)
+        "keep_confident_nn": True,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
 
@@ -142,8 +151,11 @@ class OGuL(BaseModel):
             b0, _ = boxes.boxes_of(h)
             hulls.append(convex_hull(obj0["boxes"][b0].reshape(-1, 2)))
         vetoed = np.zeros(len(boxes), bool)
+        conf_nn = None
+        if len(boxes) and (self.conf["nn_check"] or self.conf["keep_confident_nn"]):
+            conf_nn = self._confident_nn(sim)
         if len(boxes) and self.conf["nn_check"]:
-            vetoed = self._appearance_veto(kp0, kp1, sim, boxes.homographies, hulls)
+            vetoed = self._appearance_veto(kp0, kp1, conf_nn, boxes.homographies, hulls)
             if vetoed.any():
                 keep = np.nonzero(~vetoed)[0]
                 boxes = _subset_boxes(boxes, keep)
@@ -151,8 +163,20 @@ class OGuL(BaseModel):
                 g["homographies"] = boxes.homographies
                 g["refined"] = np.zeros(len(boxes), np.uint8)
         if len(boxes):
-            g = guided_matching(kp0, kp1, sim.numpy(), boxes.homographies, hulls, self.conf)
-            gm = g["matches0"] >= 0
+            pre0 = pre1 = None
+            if self.conf["keep_confident_nn"] and self.conf["additional_matches"]:
+                conf_nn = self._with_consistent_mutual(kp0, kp1, sim, conf_nn, boxes, hulls)
+                keep = conf_nn >= 0
+                m0[torch.from_numpy(keep)] = torch.from_numpy(conf_nn[keep])
+                rows = torch.from_numpy(np.nonzero(keep)[0])
+                s0[rows] = (sim[rows, torch.from_numpy(conf_nn[keep])] + 1) / 2
+                source[keep] = SOURCE_ADDITIONAL
+                pre0, pre1 = keep, np.zeros(n1, bool)
+                pre1[conf_nn[keep]] = True
+            g = guided_matching(
+                kp0, kp1, sim.numpy(), boxes.homographies, hulls, self.conf, pre0, pre1
+            )
+            gm = (g["matches0"] >= 0) & (source == 0)
             m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
             s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])
             source[gm] = SOURCE_GUIDED
@@ -184,14 +208,39 @@ class OGuL(BaseModel):
             }
         return out
 
-    def _appearance_veto(self, kp0, kp1, sim, Hs, hulls) -> np.ndarray:
-        """(H,) True for homographies that most confident NN matches in their support reject."""
-        c = self.conf
+    def _confident_nn(self, sim) -> np.ndarray:
+        """Mutual NN matches passing the ratio test nn_check_ratio, as matches0 (N0,)."""
         n0, n1 = sim.shape
         m, _ = nn_on_remaining(
-            sim, np.zeros(n0, bool), np.zeros(n1, bool), c["nn_check_ratio"], None, True
+            sim, np.zeros(n0, bool), np.zeros(n1, bool), self.conf["nn_check_ratio"], None, True
         )
-        m = m.numpy() if isinstance(m, torch.Tensor) else np.asarray(m)
+        return m.numpy() if isinstance(m, torch.Tensor) else np.asarray(m)
+
+    def _with_consistent_mutual(self, kp0, kp1, sim, conf_nn, boxes, hulls) -> np.ndarray:
+        """Confident NN matches plus mutual NN matches that a kept homography agrees with."""
+        n0, n1 = sim.shape
+        mut, _ = nn_on_remaining(sim, np.zeros(n0, bool), np.zeros(n1, bool), None, None, True)
+        mut = mut.numpy() if isinstance(mut, torch.Tensor) else np.asarray(mut)
+        out = conf_nn.copy()
+        idx = np.nonzero((mut >= 0) & (out < 0))[0]
+        if len(idx) == 0:
+            return out
+        p0 = np.concatenate([kp0[idx], np.ones((len(idx), 1))], 1)
+        agree = np.zeros(len(idx), bool)
+        for H, hull in zip(boxes.homographies, hulls):
+            inside = in_support(
+                kp0[idx], hull, self.conf["support_margin"], self.conf["support_margin_px"]
+            )
+            q = p0 @ np.asarray(H).T
+            with np.errstate(divide="ignore", invalid="ignore"):
+                err = np.linalg.norm(q[:, :2] / q[:, 2:3] - kp1[mut[idx]], axis=1)
+            agree |= inside & (np.nan_to_num(err, nan=np.inf) < self.conf["r_search"])
+        out[idx[agree]] = mut[idx[agree]]
+        return out
+
+    def _appearance_veto(self, kp0, kp1, m, Hs, hulls) -> np.ndarray:
+        """(H,) True for homographies that most confident NN matches in their support reject."""
+        c = self.conf
         idx = np.nonzero(m >= 0)[0]
         veto = np.zeros(len(Hs), bool)
         if len(idx) < c["nn_check_min_matches"]:

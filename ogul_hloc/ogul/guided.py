@@ -208,10 +208,13 @@ def guided_matching(
     homographies: np.ndarray,
     hulls: list[np.ndarray],
     conf: dict | None = None,
+    used0: np.ndarray | None = None,
+    used1: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Guided matching with each homography inside its support hull, in the given order.
 
-    Returns matches0 (N0,), scores0 (N0,) in [0, 1], homography (N0,) id or -1, the final
+    Features flagged in ``used0`` / ``used1`` (already matched) are left out. Returns
+    matches0 (N0,), scores0 (N0,) in [0, 1], homography (N0,) id or -1, the final
     homographies (refined where accepted) and refined (H,) flags.
     """
     conf = {**GUIDED_DEFAULTS, **(conf or {})}
@@ -229,11 +232,14 @@ def guided_matching(
     # non-finite keypoints: image 1 far away from any projection, image 0 outside any support
     kp1 = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
     tree1 = cKDTree(kp1)
-    used1 = np.zeros(n1, bool)
+    used0 = np.zeros(n0, bool) if used0 is None else np.asarray(used0, bool)
+    used1 = np.zeros(n1, bool) if used1 is None else np.asarray(used1, bool).copy()
     args = (conf["guided_ratio_threshold"], conf["max_candidates"], conf["guided_mutual"], kp1)
     for h, (H, hull) in enumerate(zip(final_H, hulls)):
         sel = np.nonzero(
-            (m0 < 0) & in_support(kp0, hull, conf["support_margin"], conf["support_margin_px"])
+            (m0 < 0)
+            & ~used0
+            & in_support(kp0, hull, conf["support_margin"], conf["support_margin_px"])
         )[0]
         i0, i1, s = guided_pass(kp0, tree1, n1, sim, H, sel, used1, conf["r_search"], *args)
         if conf["refine_guided"] and len(i0):
