@@ -14,6 +14,7 @@ from ogul_hloc.utils.parsers import ParseError, parse_pairs, write_pairs
 
 def hloc_style_get_matches(path, name0, name1):
     """An independent reader following hloc's documented layout (key lookup + reversal)."""
+
     def key(a, b, sep):
         return sep.join((a.replace("/", "-"), b.replace("/", "-")))
 
@@ -106,7 +107,9 @@ def test_atomic_write_leaves_no_half_group(tmp_path, monkeypatch):
 
     monkeypatch.setattr(h5py.Group, "create_dataset", flaky)
     with pytest.raises(KeyboardInterrupt):
-        io.write_group(path, "half.png", {"keypoints": np.zeros((3, 2)), "descriptors": np.zeros(3)})
+        io.write_group(
+            path, "half.png", {"keypoints": np.zeros((3, 2)), "descriptors": np.zeros(3)}
+        )
     monkeypatch.setattr(h5py.Group, "create_dataset", real)
     assert io.names_in_store(path) == {"ok.png"}
     io.write_group(path, "half.png", {"keypoints": np.zeros((3, 2))})

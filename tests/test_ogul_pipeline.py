@@ -35,7 +35,9 @@ def test_ogul_matches_are_read_by_hloc_readers(city, tmp_path):
         extract_features.confs["sift"], images, image_list=names, feature_path=tmp_path / "f.h5"
     )
     objects = detect_objects.main(
-        detect_objects.confs["windownet-raw"], images, image_list=names,
+        detect_objects.confs["windownet-raw"],
+        images,
+        image_list=names,
         objects_path=tmp_path / "objects.h5",
     )
     conf = copy.deepcopy(match_features.confs["ogul"])
@@ -65,7 +67,9 @@ def make_wxbs_folder(city, root, n=2):
         scene = root / "WGLBS" / f"synth{i}"
         scene.mkdir(parents=True)
         for name, stem in ((ref, "01"), (q, "02")):
-            cv2.imwrite(str(scene / f"{stem}.png"), cv2.cvtColor(city.image(name), cv2.COLOR_RGB2BGR))
+            cv2.imwrite(
+                str(scene / f"{stem}.png"), cv2.cvtColor(city.image(name), cv2.COLOR_RGB2BGR)
+            )
         h, w = city.depth(ref).shape
         gy, gx = np.mgrid[10:h:25, 10:w:25]
         xy = np.stack([gx.ravel(), gy.ravel()], 1).astype(float)
@@ -82,10 +86,20 @@ def test_wxbs_benchmark_contract(city, tmp_path):
     root = tmp_path / "wxbs"
     pairs = make_wxbs_folder(city, root)
     out = tmp_path / "res.json"
-    rc = cli_main([
-        "benchmark", "wxbs", "--root", str(root), "--out", str(out),
-        "--methods", "sift+nn-mutual,sift+ogul-rawdesc", "--work-dir", str(tmp_path / "work"),
-    ])
+    rc = cli_main(
+        [
+            "benchmark",
+            "wxbs",
+            "--root",
+            str(root),
+            "--out",
+            str(out),
+            "--methods",
+            "sift+nn-mutual,sift+ogul-rawdesc",
+            "--work-dir",
+            str(tmp_path / "work"),
+        ]
+    )
     assert rc == 0
     res = json.loads(out.read_text())
     assert res["thresholds"] == list(range(20))
@@ -102,8 +116,9 @@ def test_wxbs_benchmark_contract(city, tmp_path):
     q = [n for n in city.names_query if "night" in n][0]
     ref = city.images[q].get("ref_db", city.names_db[0])
     R, t = city.relative_pose(ref, q)
-    F = fundamental_from_poses(calibration_matrix(city.camera(ref)),
-                               calibration_matrix(city.camera(q)), R, t)
+    F = fundamental_from_poses(
+        calibration_matrix(city.camera(ref)), calibration_matrix(city.camera(q)), R, t
+    )
     assert wxbs.pair_recall(F, corrs)[1] > 0.99
 
 

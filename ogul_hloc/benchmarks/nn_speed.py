@@ -27,7 +27,9 @@ def run(sizes=(2048, 4096, 8192), dim: int = 128, repeats: int = 3, threads: int
     rows = []
     for n in sizes:
         d0 = torch.nn.functional.normalize(torch.randn(n, dim, generator=g), dim=1)
-        d1 = torch.nn.functional.normalize(d0 + 0.5 / dim**0.5 * torch.randn(n, dim, generator=g), dim=1)
+        d1 = torch.nn.functional.normalize(
+            d0 + 0.5 / dim**0.5 * torch.randn(n, dim, generator=g), dim=1
+        )
         ours = _time(lambda d0=d0, d1=d1: nn_match(d0.t(), d1.t(), ratio_threshold=0.8), repeats)
         kor = _time(lambda d0=d0, d1=d1: match_smnn(d0, d1, 0.8), repeats)
         m, _ = nn_match(d0.t(), d1.t(), ratio_threshold=0.8)

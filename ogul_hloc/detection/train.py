@@ -269,8 +269,12 @@ def train(
         model = build_model(ckpt.get("config"))
         model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
         prev = ckpt.get("meta", {})
-        meta_extra = {**(meta_extra or {}), "init": str(init),
-                      "init_steps": prev.get("steps"), "init_elapsed_s": prev.get("elapsed_s")}
+        meta_extra = {
+            **(meta_extra or {}),
+            "init": str(init),
+            "init_steps": prev.get("steps"),
+            "init_elapsed_s": prev.get("elapsed_s"),
+        }
         logger.info("Continuing from %s (%s steps)", init, prev.get("steps"))
     else:
         model = build_model(config or DEFAULT_CONFIG)
