@@ -209,12 +209,8 @@ def test_committed_weights_detect_drawn_facade():
         assert np.all(s >= det.score_threshold)
 
 
-@pytest.mark.xfail(
-    reason="issue-4 target: recall50 >= 0.8 on the synthetic city's day views; the committed "
-    "WindowNet (68 min, 1300 steps on a contended CPU) reached 0.74 at its operating threshold",
-    strict=False,
-)
 def test_committed_weights_detect_synthetic_city(tmp_path):
+    """Issue 4: the trained detector finds the GT window quads of synthetic renders (>= 0.8)."""
     det = load_window_detector()
     items = _synthetic_city(tmp_path)
     if items is None:
