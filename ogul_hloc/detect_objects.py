@@ -24,8 +24,8 @@ import numpy as np
 from . import logger
 from .detection.descriptors import DenseBackbone, describe_boxes, get_backbone, quad_areas
 from .utils import io
+from .utils.io import list_images
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png")
 SOURCE_NAMES = {v: k for k, v in io.BOX_SOURCES.items()}
 SOURCE_COLOURS = {"O": "tab:blue", "OA": "tab:green", "R": "tab:orange", "RA": "tab:red"}
 
@@ -541,37 +541,6 @@ def _in_plane_columns(quads: np.ndarray, columns: Any, width: int) -> np.ndarray
 # --------------------------------------------------------------------------------------------
 # Stage entry point
 # --------------------------------------------------------------------------------------------
-
-
-def list_images(
-    image_dir: str | Path, image_list: str | Path | Iterable[str] | None = None
-) -> list[str]:
-    """Image names relative to image_dir with '/' (recursive jpg/jpeg/png) or from a list/file."""
-    image_dir = Path(image_dir)
-    if image_list is not None:
-        if isinstance(image_list, (str, Path)):
-            lp = Path(image_list)
-            if not lp.exists():
-                raise FileNotFoundError(f"Image list does not exist: {lp}")
-            names = [ln.strip().split()[0] for ln in lp.read_text().splitlines() if ln.strip()]
-        else:
-            names = [str(n) for n in image_list]
-        missing = [n for n in names if not (image_dir / n).exists()]
-        if missing:
-            raise FileNotFoundError(
-                f"{len(missing)} images of the list are missing under {image_dir}: {missing[:10]}"
-            )
-        return names
-    if not image_dir.is_dir():
-        raise FileNotFoundError(f"Image directory does not exist: {image_dir}")
-    names = sorted(
-        p.relative_to(image_dir).as_posix()
-        for p in image_dir.rglob("*")
-        if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
-    )
-    if not names:
-        raise ValueError(f"No images (jpg/jpeg/png) found under {image_dir}")
-    return names
 
 
 def run_pipeline(

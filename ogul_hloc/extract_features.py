@@ -12,8 +12,7 @@ from tqdm import tqdm
 
 from . import logger
 from .utils.base_model import dynamic_load, merge_confs
-from .utils.io import names_in_store, read_image, write_group
-from .utils.parsers import parse_image_list
+from .utils.io import list_images, names_in_store, read_image, write_group
 
 confs = {
     "sift": {
@@ -42,23 +41,6 @@ confs = {
         "preprocessing": {"grayscale": False, "resize_max": 1024},
     },
 }
-
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".JPG", ".JPEG", ".PNG", ".bmp", ".tif", ".tiff")
-
-
-def list_images(image_dir: str | Path) -> list[str]:
-    """All images under a folder, as '/'-joined paths relative to it, sorted."""
-    root = Path(image_dir)
-    if not root.is_dir():
-        raise FileNotFoundError(f"Image folder does not exist: {root}")
-    names = sorted(
-        p.relative_to(root).as_posix()
-        for p in root.rglob("*")
-        if p.is_file() and p.suffix in IMAGE_EXTENSIONS
-    )
-    if not names:
-        raise ValueError(f"No images found under {root}")
-    return names
 
 
 def load_image_tensor(path: Path, grayscale: bool, resize_max: int | None):
@@ -100,12 +82,7 @@ def main(
             raise ValueError("Give export_dir or feature_path")
         feature_path = Path(export_dir) / f"{conf['output']}.h5"
     feature_path = Path(feature_path)
-    if image_list is None:
-        names = list_images(image_dir)
-    elif isinstance(image_list, (str, Path)):
-        names = parse_image_list(image_list)
-    else:
-        names = list(image_list)
+    names = list_images(image_dir, image_list)
     done = set() if overwrite else names_in_store(feature_path)
     todo = [n for n in names if n not in done]
     if not todo:
@@ -129,9 +106,10 @@ def main(
         if "scales" in pred:
             pred["scales"] = pred["scales"] * scale.mean()
         pred["image_size"] = size
-        for k in ("descriptors", "scores", "scales", "oris", "keypoints"):
-            if k in pred and as_half and pred[k].dtype == np.float32 and k != "keypoints":
-                pred[k] = pred[k].astype(np.float16)
+        if as_half:  # keypoints stay float32, as in hloc
+            for k in ("descriptors", "scores", "scales", "oris"):
+                if k in pred and pred[k].dtype == np.float32:
+                    pred[k] = pred[k].astype(np.float16)
         write_group(feature_path, name, pred)
     logger.info("Finished extraction into %s", feature_path)
     return feature_path

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import uuid
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +17,42 @@ TMP_ROOT = "__ogul_tmp__"
 
 class StoreError(RuntimeError):
     """An HDF5 store is unreadable, foreign, or lacks a requested item."""
+
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff")
+
+
+def list_images(
+    image_dir: str | Path, image_list: str | Path | Iterable[str] | None = None
+) -> list[str]:
+    """Image names relative to image_dir ('/'-joined, recursive, sorted) or from a list/file.
+
+    Names of a list that are missing under image_dir raise an error naming them.
+    """
+    image_dir = Path(image_dir)
+    if image_list is not None:
+        if isinstance(image_list, (str, Path)):
+            from .parsers import parse_image_list
+
+            names = parse_image_list(image_list)
+        else:
+            names = [str(n) for n in image_list]
+        missing = [n for n in names if not (image_dir / n).exists()]
+        if missing:
+            raise FileNotFoundError(
+                f"{len(missing)} images of the list are missing under {image_dir}: {missing[:10]}"
+            )
+        return names
+    if not image_dir.is_dir():
+        raise FileNotFoundError(f"Image folder does not exist: {image_dir}")
+    names = sorted(
+        p.relative_to(image_dir).as_posix()
+        for p in image_dir.rglob("*")
+        if p.suffix.lower() in IMAGE_EXTENSIONS and p.is_file()
+    )
+    if not names:
+        raise ValueError(f"No images ({', '.join(IMAGE_EXTENSIONS)}) found under {image_dir}")
+    return names
 
 
 def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
