@@ -17,9 +17,10 @@ from .utils.parsers import parse_image_list, parse_retrieval, rigid_to_qt, write
 
 def point3d_ids_of_image(image: pycolmap.Image) -> np.ndarray:
     """Per-keypoint 3D point id of a reference image (-1 where untriangulated)."""
-    ids = np.array(
-        [p.point3D_id if p.has_point3D() else -1 for p in image.points2D], dtype=np.int64
-    )
+    ids = np.full(image.num_points2D(), -1, dtype=np.int64)
+    idx = np.asarray(image.get_observation_point2D_idxs(), dtype=np.int64)
+    if len(idx):
+        ids[idx] = [image.points2D[int(i)].point3D_id for i in idx]
     return ids
 
 
@@ -29,24 +30,29 @@ class QueryLocalizer:
     def __init__(self, reconstruction: pycolmap.Reconstruction, conf: dict | None = None):
         self.rec = reconstruction
         self.conf = {"ransac": {"max_error": 12.0}, "min_inliers": 6, **(conf or {})}
-        self._p3d_ids: dict[int, np.ndarray] = {}
+        self._p3d: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.name_to_id = {im.name: iid for iid, im in reconstruction.images.items()}
 
-    def p3d_ids(self, image_id: int) -> np.ndarray:
-        """Cached per-keypoint 3D ids of a reference image."""
-        if image_id not in self._p3d_ids:
-            self._p3d_ids[image_id] = point3d_ids_of_image(self.rec.images[image_id])
-        return self._p3d_ids[image_id]
+    def p3d(self, image_id: int) -> tuple[np.ndarray, np.ndarray]:
+        """Cached per-keypoint 3D ids (-1 none) and 3D positions (NaN none) of a reference image."""
+        if image_id not in self._p3d:
+            ids = point3d_ids_of_image(self.rec.images[image_id])
+            xyz = np.full((len(ids), 3), np.nan)
+            has = np.nonzero(ids >= 0)[0]
+            if len(has):
+                xyz[has] = [self.rec.points3D[int(i)].xyz for i in ids[has]]
+            self._p3d[image_id] = (ids, xyz)
+        return self._p3d[image_id]
 
     def correspondences(self, qname, db_names, features, matches, features_ref=None):
-        """2D keypoint indices of the query and 3D point ids matched to them."""
+        """2D keypoint indices of the query, 3D point ids and positions matched to them."""
         kpq = get_keypoints(features, qname)
-        q_idx, p_ids = [], []
+        q_idx, p_ids, p_xyz = [], [], []
         for db_name in db_names:
             if db_name not in self.name_to_id:
                 raise KeyError(f"Retrieved image '{db_name}' is not in the reference model")
             db_id = self.name_to_id[db_name]
-            ids = self.p3d_ids(db_id)
+            ids, xyz = self.p3d(db_id)
             m, _ = get_matches(matches, qname, db_name)
             if len(m) == 0:
                 continue
@@ -59,17 +65,17 @@ class QueryLocalizer:
             valid = pid >= 0
             q_idx.append(m[valid, 0])
             p_ids.append(pid[valid])
+            p_xyz.append(xyz[m[valid, 1]])
         if not q_idx:
-            return kpq, np.zeros(0, int), np.zeros(0, int)
-        return kpq, np.concatenate(q_idx), np.concatenate(p_ids)
+            return kpq, np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3))
+        return kpq, np.concatenate(q_idx), np.concatenate(p_ids), np.concatenate(p_xyz)
 
-    def localize(self, camera, kpq, q_idx, p_ids) -> dict | None:
+    def localize(self, camera, kpq, q_idx, p_ids, pts3d) -> dict | None:
         """PnP (LO-RANSAC + refinement) on the gathered 2D-3D correspondences."""
         if len(q_idx) < self.conf["min_inliers"]:
             return None
-        # one 3D point per query keypoint: keep the first (hloc keeps all; duplicates are fine)
+        # a query keypoint may match several 3D points (hloc keeps all; duplicates are fine)
         pts2d = kpq[q_idx] + 0.5
-        pts3d = np.array([self.rec.points3D[int(i)].xyz for i in p_ids])
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = float(self.conf["ransac"]["max_error"])
         est.ransac.random_seed = 0
@@ -106,8 +112,8 @@ def main(
     failed = 0
     for qname, camera in tqdm(queries_list, desc="localize", unit="query"):
         db_names = retrieval_dict.get(qname, [])
-        kpq, q_idx, p_ids = localizer.correspondences(qname, db_names, features, matches)
-        ret = localizer.localize(camera, kpq, q_idx, p_ids)
+        kpq, q_idx, p_ids, p_xyz = localizer.correspondences(qname, db_names, features, matches)
+        ret = localizer.localize(camera, kpq, q_idx, p_ids, p_xyz)
         if ret is None:
             failed += 1
             # hloc writes the pose of the best database image when PnP fails
