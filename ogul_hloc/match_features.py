@@ -82,10 +82,6 @@ def make_data(feats0: dict, feats1: dict, name0: str, name1: str) -> dict:
     return data
 
 
-def _present_names(path: Path) -> set[str]:
-    return names_in_store(path)
-
-
 def find_unique_new_pairs(pairs: list[tuple[str, str]], match_path: Path | None, overwrite: bool):
     """Drop duplicate pairs (either order) and pairs already in the matches file."""
     seen: set[tuple[str, str]] = set()
@@ -136,12 +132,12 @@ def main(
     features_r = Path(features_ref) if features_ref is not None else features_q
     matches = Path(matches)
     pair_list = parse_pairs(pairs)
-    names_q, names_r = _present_names(features_q), _present_names(features_r)
-    with open(pairs) as f:
-        lines = [ln.strip() for ln in f]
+    names_q = names_in_store(features_q)
+    names_r = names_q if features_r == features_q else names_in_store(features_r)
     for a, b in pair_list:
         for name, present, path in ((a, names_q, features_q), (b, names_r, features_r)):
             if name not in present:
+                lines = pairs.read_text().splitlines()
                 lineno = next(
                     (i + 1 for i, ln in enumerate(lines) if ln.split()[:2] == [a, b]), "?"
                 )
