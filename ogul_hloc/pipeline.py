@@ -36,11 +36,26 @@ default_pipeline_conf: dict[str, Any] = {
 }
 
 
-def _weights_for(conf: dict, weights_dir: str | None) -> dict:
-    model = conf.get("model", {})
-    if model.get("name") == "aliked" and model.get("weights") is None and weights_dir:
-        model["weights"] = str(Path(weights_dir) / "aliked")
-    return conf
+def apply_weights_dir(features: dict, objects: dict | None, weights_dir) -> list[str]:
+    """Point ALIKED features / box descriptors without weights at weights_dir/aliked.
+
+    Returns what still has no weights path (empty when everything is set).
+    """
+    missing = []
+    model = features.get("model", {})
+    if model.get("name") == "aliked" and model.get("weights") is None:
+        if weights_dir:
+            model["weights"] = str(Path(weights_dir) / "aliked")
+        else:
+            missing.append("ALIKED local features")
+    desc = (objects or {}).get("descriptor", {})
+    if desc.get("backbone") == "aliked" and desc.get("weights") is None:
+        if weights_dir:
+            name = desc.get("model_name", "aliked-n16")
+            desc["weights"] = str(Path(weights_dir) / "aliked" / f"{name}.pth")
+        else:
+            missing.append("ALIKED box descriptors")
+    return missing
 
 
 def resolve(conf: dict | str) -> dict:
@@ -48,10 +63,7 @@ def resolve(conf: dict | str) -> dict:
     if isinstance(conf, (str, Path)):
         conf = load_conf(conf)
     conf = merge_confs(default_pipeline_conf, conf)
-    conf["features"] = _weights_for(
-        resolve_stage_conf(conf["features"], extract_features.confs, "features"),
-        conf["weights_dir"],
-    )
+    conf["features"] = resolve_stage_conf(conf["features"], extract_features.confs, "features")
     conf["matcher"] = resolve_stage_conf(conf["matcher"], match_features.confs, "matcher")
     if conf["matcher"]["model"]["name"] == "ogul" and conf["objects"] is None:
         conf["objects"] = "windownet-aliked"
@@ -59,9 +71,8 @@ def resolve(conf: dict | str) -> dict:
         from . import detect_objects
 
         conf["objects"] = resolve_stage_conf(conf["objects"], detect_objects.confs, "objects")
-        desc = conf["objects"].get("descriptor", {})
-        if desc.get("weights") is None and conf["weights_dir"] and desc.get("backbone") == "aliked":
-            desc["weights"] = str(Path(conf["weights_dir"]) / "aliked" / "aliked-n16.pth")
+    # without weights_dir, ALIKED looks for its weights itself (and says where it looked)
+    apply_weights_dir(conf["features"], conf["objects"], conf["weights_dir"])
     if conf["name"] is None:
         conf["name"] = f"{conf['features']['output']}+{conf['matcher']['output']}"
     return conf

@@ -18,8 +18,8 @@ import cv2
 import numpy as np
 
 from .. import extract_features, logger, match_features
+from ..pipeline import apply_weights_dir
 from ..utils.base_model import merge_confs
-from ..utils.io import get_keypoints, get_matches
 from ..utils.parsers import write_pairs
 
 THRESHOLDS = list(range(20))
@@ -172,10 +172,6 @@ def _method_confs(method: str, weights_dir: Path | None):
         raise KeyError(f"Unknown WxBS method '{method}'; choose from {sorted(METHODS)}")
     spec = METHODS[method]
     fconf = deepcopy(extract_features.confs[spec["features"]])
-    if fconf["model"]["name"] == "aliked":
-        if weights_dir is None:
-            raise ValueError(f"Method {method} needs --weights-dir (a folder holding aliked/)")
-        fconf["model"]["weights"] = str(Path(weights_dir) / "aliked")
     mconf = merge_confs(
         match_features.confs[spec["matcher"]], {"model": spec.get("matcher_conf", {})}
     )
@@ -186,11 +182,12 @@ def _method_confs(method: str, weights_dir: Path | None):
         oconf = merge_confs(detect_objects.confs[spec["objects"]], spec.get("objects_conf", {}))
         if spec.get("tag"):
             oconf["output"] = f"{oconf['output']}-{spec['tag']}"
-        desc = oconf.get("descriptor", {})
-        if desc.get("backbone") == "aliked" and desc.get("weights") is None:
-            if weights_dir is None:
-                raise ValueError(f"Method {method} needs --weights-dir for ALIKED box descriptors")
-            desc["weights"] = str(Path(weights_dir) / "aliked" / "aliked-n16.pth")
+    missing = apply_weights_dir(fconf, oconf, weights_dir)
+    if missing:
+        raise ValueError(
+            f"Method {method} needs --weights-dir (a folder holding aliked/) for "
+            + " and ".join(missing)
+        )
     return fconf, mconf, oconf
 
 
@@ -229,14 +226,14 @@ def run(
         cache = match_features.FeatureCache()
         per_pair = {}
         for pid, a, b, corrs_path in pairs:
-            data = match_features.make_data(cache.get(feats, a), cache.get(feats, b), a, b)
+            f0, f1 = cache.get(feats, a), cache.get(feats, b)
+            data = match_features.make_data(f0, f1, a, b)
             t = time.perf_counter()
             pred = model(data)
             dt = time.perf_counter() - t
             m0 = pred["matches0"][0].numpy()
             idx = np.where(m0 > -1)[0]
-            kp0, kp1 = get_keypoints(feats, a), get_keypoints(feats, b)
-            p0, p1 = kp0[idx], kp1[m0[idx]]
+            p0, p1 = f0["keypoints"][idx], f1["keypoints"][m0[idx]]
             F = estimate_f(p0, p1)
             per_pair[pid] = {
                 "recall": pair_recall(F, load_corrs(corrs_path)),
@@ -244,7 +241,6 @@ def run(
                 "match_time_s": float(dt),
             }
         result["methods"][method] = {"pairs": per_pair}
-        _ = get_matches  # matches are evaluated in memory; the store API stays importable
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(format_summary(result))
