@@ -14,17 +14,7 @@ def find_nn(sim: torch.Tensor, ratio_thresh: float | None, distance_thresh: floa
         return -torch.ones(n0, dtype=torch.long), torch.zeros(n0)
     k = 2 if (ratio_thresh is not None and n1 >= 2) else 1
     sim_nn, ind_nn = sim.topk(k, dim=-1, largest=True)
-    # descriptors are L2-normalised: squared distance = 2 - 2 sim
-    dist_nn = (2 * (1 - sim_nn)).clamp(min=0).sqrt()
-    matches = ind_nn[:, 0].clone()
-    mask = torch.ones(n0, dtype=torch.bool)
-    if k == 2:
-        mask &= dist_nn[:, 0] <= ratio_thresh * dist_nn[:, 1]
-    if distance_thresh is not None:
-        mask &= dist_nn[:, 0] <= distance_thresh
-    matches[~mask] = -1
-    scores = torch.where(mask, (sim_nn[:, 0] + 1) / 2, torch.zeros_like(sim_nn[:, 0]))
-    return matches, scores
+    return select_matches(sim_nn, ind_nn, ratio_thresh, distance_thresh)
 
 
 def mutual_check(m0: torch.Tensor, m1: torch.Tensor) -> torch.Tensor:
@@ -43,10 +33,7 @@ def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
     row_s = torch.empty(n0, k)
     row_i = torch.empty(n0, k, dtype=torch.long)
     if n0 <= block:
-        sim = d0.t() @ d1
-        row_s, row_i = sim.topk(k, dim=1)
-        col_s, col_i = sim.topk(kc, dim=0)
-        return row_s, row_i, col_s.t(), col_i.t()
+        return top2(d0.t() @ d1)
     col_s = torch.full((kc, n1), -float("inf"))
     col_i = torch.zeros((kc, n1), dtype=torch.long)
     for start in range(0, n0, block):
@@ -61,7 +48,16 @@ def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
     return row_s, row_i, col_s.t(), col_i.t()
 
 
-def _select(sim_nn, ind_nn, ratio_thresh, distance_thresh):
+def top2(sim: torch.Tensor):
+    """Top-2 similarities/indices per row and per column of a precomputed similarity matrix."""
+    n0, n1 = sim.shape
+    row_s, row_i = sim.topk(min(2, n1), dim=1)
+    col_s, col_i = sim.topk(min(2, n0), dim=0)
+    return row_s, row_i, col_s.t(), col_i.t()
+
+
+def select_matches(sim_nn, ind_nn, ratio_thresh, distance_thresh):
+    """Matches and scores from each row's top-1/top-2 (N, k) similarities and indices."""
     n = sim_nn.shape[0]
     dist_nn = (2 * (1 - sim_nn)).clamp(min=0).sqrt()
     mask = torch.ones(n, dtype=torch.bool)
@@ -94,9 +90,9 @@ def nn_match(
     if block is None:  # keep each similarity block under ~256 MB
         block = max(256, (1 << 26) // max(n1, 1))
     row_s, row_i, col_s, col_i = _blockwise_top2(desc0, desc1, block)
-    m0, s0 = _select(row_s, row_i, ratio_threshold, distance_threshold)
+    m0, s0 = select_matches(row_s, row_i, ratio_threshold, distance_threshold)
     if do_mutual_check:
-        m1, _ = _select(col_s, col_i, ratio_threshold, distance_threshold)
+        m1, _ = select_matches(col_s, col_i, ratio_threshold, distance_threshold)
         m0 = mutual_check(m0, m1)
         s0 = torch.where(m0 > -1, s0, torch.zeros_like(s0))
     return m0, s0

@@ -16,6 +16,7 @@ from ..ogul.guided import (
 )
 from ..ogul.object_matching import BOX_MATCH_DEFAULTS, match_boxes
 from ..utils.base_model import BaseModel
+from .nearest_neighbor import mutual_check, select_matches, top2
 
 SOURCE_NONE, SOURCE_GUIDED, SOURCE_ADDITIONAL = 0, 1, 2
 
@@ -151,9 +152,9 @@ class OGuL(BaseModel):
             b0, _ = boxes.boxes_of(h)
             hulls.append(convex_hull(obj0["boxes"][b0].reshape(-1, 2)))
         vetoed = np.zeros(len(boxes), bool)
-        conf_nn = None
+        conf_nn = mut_nn = None
         if len(boxes) and (self.conf["nn_check"] or self.conf["keep_confident_nn"]):
-            conf_nn = self._confident_nn(sim)
+            conf_nn, mut_nn = self._full_nn(sim)
         if len(boxes) and self.conf["nn_check"]:
             vetoed = self._appearance_veto(kp0, kp1, conf_nn, boxes.homographies, hulls)
             if vetoed.any():
@@ -165,7 +166,7 @@ class OGuL(BaseModel):
         if len(boxes):
             pre0 = pre1 = None
             if self.conf["keep_confident_nn"] and self.conf["additional_matches"]:
-                conf_nn = self._with_consistent_mutual(kp0, kp1, sim, conf_nn, boxes, hulls)
+                conf_nn = self._with_consistent_mutual(kp0, kp1, conf_nn, mut_nn, boxes, hulls)
                 keep = conf_nn >= 0
                 m0[torch.from_numpy(keep)] = torch.from_numpy(conf_nn[keep])
                 rows = torch.from_numpy(np.nonzero(keep)[0])
@@ -208,34 +209,43 @@ class OGuL(BaseModel):
             }
         return out
 
-    def _confident_nn(self, sim) -> np.ndarray:
-        """Mutual NN matches passing the ratio test nn_check_ratio, as matches0 (N0,)."""
-        n0, n1 = sim.shape
-        m, _ = nn_on_remaining(
-            sim, np.zeros(n0, bool), np.zeros(n1, bool), self.conf["nn_check_ratio"], None, True
-        )
-        return m.numpy() if isinstance(m, torch.Tensor) else np.asarray(m)
+    def _full_nn(self, sim) -> tuple[np.ndarray, np.ndarray]:
+        """Mutual NN matches0 on the full matrix: with the ratio test nn_check_ratio, and without.
 
-    def _with_consistent_mutual(self, kp0, kp1, sim, conf_nn, boxes, hulls) -> np.ndarray:
-        """Confident NN matches plus mutual NN matches that a kept homography agrees with."""
+        Both come from one top-2 pass over the rows and the columns of ``sim``.
+        """
         n0, n1 = sim.shape
-        mut, _ = nn_on_remaining(sim, np.zeros(n0, bool), np.zeros(n1, bool), None, None, True)
-        mut = mut.numpy() if isinstance(mut, torch.Tensor) else np.asarray(mut)
+        if n0 == 0 or n1 == 0:
+            none = -np.ones(n0, np.int64)
+            return none, none.copy()
+        row_s, row_i, col_s, col_i = top2(sim)
+        out = []
+        for ratio, k in ((self.conf["nn_check_ratio"], 2), (None, 1)):
+            m0, _ = select_matches(row_s[:, :k], row_i[:, :k], ratio, None)
+            m1, _ = select_matches(col_s[:, :k], col_i[:, :k], ratio, None)
+            out.append(mutual_check(m0, m1).numpy())
+        return out[0], out[1]
+
+    def _agreement(self, p0, p1, H, hull) -> tuple[np.ndarray, np.ndarray]:
+        """Per match p0 -> p1: inside H's support, and |H(p0) - p1| in px (inf if undefined)."""
+        inside = in_support(p0, hull, self.conf["support_margin"], self.conf["support_margin_px"])
+        q = np.concatenate([p0, np.ones((len(p0), 1))], 1) @ np.asarray(H).T
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(q[:, :2] / q[:, 2:3] - p1, axis=1)
+        return inside, np.nan_to_num(err, nan=np.inf)
+
+    def _with_consistent_mutual(self, kp0, kp1, conf_nn, mut_nn, boxes, hulls) -> np.ndarray:
+        """Confident NN matches plus mutual NN matches that a kept homography agrees with."""
         out = conf_nn.copy()
-        idx = np.nonzero((mut >= 0) & (out < 0))[0]
+        idx = np.nonzero((mut_nn >= 0) & (out < 0))[0]
         if len(idx) == 0:
             return out
-        p0 = np.concatenate([kp0[idx], np.ones((len(idx), 1))], 1)
+        p0, p1 = kp0[idx], kp1[mut_nn[idx]]
         agree = np.zeros(len(idx), bool)
         for H, hull in zip(boxes.homographies, hulls):
-            inside = in_support(
-                kp0[idx], hull, self.conf["support_margin"], self.conf["support_margin_px"]
-            )
-            q = p0 @ np.asarray(H).T
-            with np.errstate(divide="ignore", invalid="ignore"):
-                err = np.linalg.norm(q[:, :2] / q[:, 2:3] - kp1[mut[idx]], axis=1)
-            agree |= inside & (np.nan_to_num(err, nan=np.inf) < self.conf["r_search"])
-        out[idx[agree]] = mut[idx[agree]]
+            inside, err = self._agreement(p0, p1, H, hull)
+            agree |= inside & (err < self.conf["r_search"])
+        out[idx[agree]] = mut_nn[idx[agree]]
         return out
 
     def _appearance_veto(self, kp0, kp1, m, Hs, hulls) -> np.ndarray:
@@ -246,15 +256,11 @@ class OGuL(BaseModel):
         if len(idx) < c["nn_check_min_matches"]:
             return veto
         p0, p1 = kp0[idx], kp1[m[idx]]
-        ph = np.concatenate([p0, np.ones((len(p0), 1))], 1)
         for h, (H, hull) in enumerate(zip(Hs, hulls)):
-            inside = in_support(p0, hull, c["support_margin"], c["support_margin_px"])
+            inside, err = self._agreement(p0, p1, H, hull)
             if inside.sum() < c["nn_check_min_matches"]:
                 continue
-            q = ph[inside] @ np.asarray(H).T
-            with np.errstate(divide="ignore", invalid="ignore"):
-                err = np.linalg.norm(q[:, :2] / q[:, 2:3] - p1[inside], axis=1)
-            frac = float(np.mean(np.nan_to_num(err, nan=np.inf) < c["nn_check_radius"]))
+            frac = float(np.mean(err[inside] < c["nn_check_radius"]))
             veto[h] = frac < c["nn_check_min_fraction"]
         return veto
 
