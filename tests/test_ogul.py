@@ -17,24 +17,14 @@ from ogul_hloc.ogul.homography import (
 )
 from ogul_hloc.ogul.object_matching import match_boxes
 from ogul_hloc.ogul.polygon import is_valid_quad, quad_iou
-from ogul_hloc.ogul.synthetic import make_facade_pair, recall_precision
+from ogul_hloc.ogul.synthetic import make_facade_pair, matcher_data, recall_precision
 from ogul_hloc.utils.io import empty_objects, write_group
 
 torch.set_num_threads(1)
 
 
 def _data(s: dict, objects: bool = True) -> dict:
-    d = {
-        "keypoints0": torch.from_numpy(s["kp0"])[None],
-        "keypoints1": torch.from_numpy(s["kp1"])[None],
-        "descriptors0": torch.from_numpy(s["desc0"])[None],
-        "descriptors1": torch.from_numpy(s["desc1"])[None],
-        "name0": "a.png",
-        "name1": "b.png",
-    }
-    if objects:
-        d["objects0"], d["objects1"] = s["objects0"], s["objects1"]
-    return d
+    return matcher_data(s, objects)
 
 
 @pytest.fixture(scope="module")

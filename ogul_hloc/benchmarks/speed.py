@@ -9,62 +9,23 @@ import numpy as np
 import torch
 
 from ..match_features import build_matcher, confs
+from ..ogul.synthetic import make_facade_pair, matcher_data
 
 
-def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0, dim: int = 128) -> dict:
-    """A facade-like pair: keypoints and window quads related by a known homography."""
-    rng = np.random.default_rng(seed)
-    w, h = 1024, 768
-    H = np.array([[0.9, 0.05, 40.0], [-0.03, 0.95, 20.0], [1e-5, 2e-5, 1.0]])
-    kp0 = rng.uniform([0, 0], [w, h], (num_kp, 2))
-    p = np.c_[kp0, np.ones(num_kp)] @ H.T
-    kp1 = p[:, :2] / p[:, 2:] + rng.normal(0, 1.0, (num_kp, 2))
-    d0 = rng.normal(size=(dim, num_kp))
-    d1 = d0 + rng.normal(0, 1.2, (dim, num_kp))
-    perm = rng.permutation(num_kp)
-    cols = int(np.ceil(np.sqrt(num_boxes * w / h)))
-    rows = int(np.ceil(num_boxes / cols))
-    bw, bh = w / cols * 0.5, h / rows * 0.5
-    ij = np.stack(np.meshgrid(np.arange(cols), np.arange(rows)), -1).reshape(-1, 2)[:num_boxes]
-    x0 = ij[:, 0] * w / cols + bw / 2
-    y0 = ij[:, 1] * h / rows + bh / 2
-    q0 = np.stack(
-        [np.c_[x0, y0], np.c_[x0 + bw, y0], np.c_[x0 + bw, y0 + bh], np.c_[x0, y0 + bh]], 1
+def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
+    """A facade pair (ogul.synthetic) with num_kp keypoints (3/4 on the facade) and num_boxes
+    boxes per image (a window grid plus distractors), as a matcher data dict."""
+    cols = max(1, int(np.sqrt(num_boxes * 4 / 3)))
+    rows = max(1, num_boxes // cols)
+    n_points = (3 * num_kp) // 4
+    pair = make_facade_pair(
+        seed,
+        grid=(rows, cols),
+        n_distractors=num_boxes - rows * cols,
+        n_points=n_points,
+        n_clutter=num_kp - n_points,
     )
-    qh = np.concatenate([q0, np.ones((*q0.shape[:2], 1))], -1) @ H.T
-    q1 = qh[..., :2] / qh[..., 2:] + rng.normal(0, 1.0, q0.shape)
-    bd0 = rng.normal(size=(64, num_boxes))
-    bd1 = bd0 + rng.normal(0, 0.5, bd0.shape)
-
-    def objects(q, bd):
-        return {
-            "boxes": q.astype(np.float32),
-            "box_scores": np.ones(len(q), np.float32),
-            "box_source": np.ones(len(q), np.uint8),
-            "box_descriptors": (bd / np.linalg.norm(bd, axis=0)).astype(np.float32),
-            "vps": np.zeros((0, 3)),
-            "vp_kinds": np.zeros(0, np.int8),
-            "box_vps": -np.ones((len(q), 2), np.int16),
-            "box_plane": -np.ones(len(q), np.int16),
-        }
-
-    def t(x):
-        return torch.from_numpy(np.asarray(x, np.float32))[None]
-
-    return {
-        "name0": "a",
-        "name1": "b",
-        "keypoints0": t(kp0),
-        "keypoints1": t(kp1[perm]),
-        "descriptors0": t(d0 / np.linalg.norm(d0, axis=0)),
-        "descriptors1": t((d1 / np.linalg.norm(d1, axis=0))[:, perm]),
-        "scores0": t(np.ones(num_kp)),
-        "scores1": t(np.ones(num_kp)),
-        "image_size0": t([w, h]),
-        "image_size1": t([w, h]),
-        "objects0": objects(q0, bd0),
-        "objects1": objects(q1, bd1),
-    }
+    return matcher_data(pair)
 
 
 def _time(model, data, repeats: int) -> float:

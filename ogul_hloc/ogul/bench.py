@@ -19,7 +19,7 @@ from ..matchers.nearest_neighbor import NearestNeighbor
 from ..matchers.ogul import OGuL
 from .guided import convex_hull, guided_matching, similarity_matrix
 from .homography import corner_error, fit_homography, project
-from .synthetic import make_facade_pair, recall_precision
+from .synthetic import make_facade_pair, matcher_data, recall_precision
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 NIGHT_PAIRS = ["berlin", "charlottenburg", "church", "him", "maidan", "ministry", "silasveta2"]
@@ -27,16 +27,7 @@ NIGHT_PAIRS += ["warsaw"]
 
 
 def _data(s: dict) -> dict:
-    return {
-        "keypoints0": torch.from_numpy(s["kp0"])[None],
-        "keypoints1": torch.from_numpy(s["kp1"])[None],
-        "descriptors0": torch.from_numpy(s["desc0"])[None],
-        "descriptors1": torch.from_numpy(s["desc1"])[None],
-        "objects0": s["objects0"],
-        "objects1": s["objects1"],
-        "name0": "synthetic0",
-        "name1": "synthetic1",
-    }
+    return matcher_data(s, names=("synthetic0", "synthetic1"))
 
 
 def timing(reps: int = 7) -> None:

@@ -141,6 +141,25 @@ def make_facade_pair(
     }
 
 
+def matcher_data(
+    pair: dict, objects: bool = True, names: tuple[str, str] = ("a.png", "b.png")
+) -> dict:
+    """The matcher data dict (hloc layout, batch 1) of a ``make_facade_pair`` result."""
+    import torch
+
+    w, h = pair["image_size"]
+    data = {"name0": names[0], "name1": names[1]}
+    for i in (0, 1):
+        n = len(pair[f"kp{i}"])
+        data[f"keypoints{i}"] = torch.from_numpy(pair[f"kp{i}"])[None]
+        data[f"descriptors{i}"] = torch.from_numpy(pair[f"desc{i}"])[None]
+        data[f"scores{i}"] = torch.ones(1, n)
+        data[f"image_size{i}"] = torch.tensor([[w, h]], dtype=torch.float32)
+        if objects:
+            data[f"objects{i}"] = pair[f"objects{i}"]
+    return data
+
+
 def recall_precision(matches0: np.ndarray, gt: np.ndarray) -> tuple[float, float]:
     """Recall of GT pairs and precision of matches (a match is correct if it is a GT pair)."""
     matches0 = np.asarray(matches0)
