@@ -394,3 +394,60 @@ def test_own_iou_agrees_with_geometry_quads():
     theirs = np.asarray(quads.quad_iou(q[:20], q[20:]))
     assert ours.shape == theirs.shape and (ours > 0).any()
     np.testing.assert_allclose(ours, theirs, atol=1e-5)
+
+
+def _nn_on_submatrix(sim, used0, used1, ratio, dist, mutual):
+    """Reference: NN on the explicit sub-matrix of unused rows and columns."""
+    from ogul_hloc.matchers.nearest_neighbor import find_nn, mutual_check
+
+    rem0 = torch.from_numpy(np.nonzero(~used0)[0])
+    rem1 = torch.from_numpy(np.nonzero(~used1)[0])
+    sub = sim[rem0][:, rem1]
+    m, s = find_nn(sub, ratio, dist)
+    if mutual and sub.numel():
+        m = mutual_check(m, find_nn(sub.t(), ratio, dist)[0])
+    out = torch.full((sim.shape[0],), -1, dtype=torch.long)
+    ok = m >= 0
+    out[rem0[ok]] = rem1[m[ok]]
+    return out, torch.where(out >= 0, torch.zeros(len(out)).index_put_((rem0,), s), 0.0)
+
+
+@pytest.mark.parametrize("k", [None, 2, 3, 8])
+def test_nn_on_remaining_reusing_full_topk_equals_submatrix_nn(k):
+    from ogul_hloc.matchers.nearest_neighbor import topk_rows_cols
+    from ogul_hloc.ogul.guided import nn_on_remaining
+
+    rng = np.random.default_rng(k or 0)
+    for t in range(60):
+        n0, n1 = rng.integers(1, 80, 2)
+        sim = torch.from_numpy(rng.standard_normal((n0, n1)).astype(np.float32))
+        used0, used1 = rng.random(n0) < rng.random(), rng.random(n1) < rng.random()
+        args = ([None, 0.8][t % 2], [None, 1.2][(t // 2) % 2], bool((t // 4) % 2))
+        ref = _nn_on_submatrix(sim, used0, used1, *args)
+        top = None if k is None else topk_rows_cols(sim, k)
+        got = nn_on_remaining(sim, used0, used1, *args, top=top)
+        assert torch.equal(ref[0], got[0])
+        assert torch.allclose(ref[1], got[1])
+
+
+def test_batched_homography_fit_equals_single_fits():
+    from ogul_hloc.ogul.homography import fit_homographies
+
+    rng = np.random.default_rng(3)
+    counts = [4, 9, 16]
+    p0 = np.zeros((3, 16, 2))
+    p1 = np.zeros((3, 16, 2))
+    mask = np.zeros((3, 16), bool)
+    for b, n in enumerate(counts):
+        H = np.eye(3) + rng.normal(0, [[0.1, 0.1, 20], [0.1, 0.1, 20], [1e-4, 1e-4, 0]])
+        p0[b, :n] = rng.uniform(0, 500, (n, 2))
+        p1[b, :n] = project(H, p0[b, :n])[0] + rng.normal(0, 0.5, (n, 2))
+        p0[b, n:] = 1e6  # padding must not count
+        mask[b, :n] = True
+    H_b, ok = fit_homographies(p0, p1, mask)
+    assert ok.all()
+    for b, n in enumerate(counts):
+        H_s = fit_homography(p0[b, :n], p1[b, :n])
+        assert corner_error(H_b[b], H_s, p0[b, :n]) < 1e-6
+    _, ok = fit_homographies(p0[:1, :3], p1[:1, :3], mask[:1, :3])
+    assert not ok[0]  # fewer than 4 pairs

@@ -28,15 +28,21 @@ def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
     return matcher_data(pair)
 
 
-def _time(model, data, repeats: int) -> float:
-    model(data)
-    t = time.perf_counter()
+def _time_pair(models: list, data: dict, repeats: int) -> list[float]:
+    """Fastest of ``repeats`` runs per model, the models alternating (after one warm-up run
+    each), so that load from other processes hits all of them alike."""
+    best = [float("inf")] * len(models)
+    for m in models:
+        m(data)
     for _ in range(repeats):
-        model(data)
-    return (time.perf_counter() - t) / repeats
+        for k, m in enumerate(models):
+            t = time.perf_counter()
+            m(data)
+            best[k] = min(best[k], time.perf_counter() - t)
+    return best
 
 
-def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 3, threads: int = 1):
+def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 5, threads: int = 1):
     """Rows of {keypoints, boxes, nn_s, ogul_s, ratio} measured in one run."""
     torch.set_num_threads(threads)
     nn = build_matcher(confs["NN-ratio"])
@@ -45,8 +51,7 @@ def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 3, threads: 
     for n in kps:
         for m in boxes:
             data = synthetic_pair(n, m)
-            t_nn = _time(nn, data, repeats)
-            t_ogul = _time(ogul, data, repeats)
+            t_nn, t_ogul = _time_pair([nn, ogul], data, repeats)
             rows.append(
                 {"keypoints": n, "boxes": m, "nn_s": t_nn, "ogul_s": t_ogul, "ratio": t_ogul / t_nn}
             )
@@ -58,7 +63,7 @@ def cli(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(prog="ogul benchmark speed", description=__doc__)
     p.add_argument("--keypoints", default="2048,4096,8192")
     p.add_argument("--boxes", default="10,50,200")
-    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
     rows = run(

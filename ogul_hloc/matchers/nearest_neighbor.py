@@ -50,9 +50,14 @@ def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
 
 def top2(sim: torch.Tensor):
     """Top-2 similarities/indices per row and per column of a precomputed similarity matrix."""
+    return topk_rows_cols(sim, 2)
+
+
+def topk_rows_cols(sim: torch.Tensor, k: int):
+    """Sorted top-k similarities/indices per row (N0, k) and per column (N1, k) of a matrix."""
     n0, n1 = sim.shape
-    row_s, row_i = sim.topk(min(2, n1), dim=1)
-    col_s, col_i = sim.topk(min(2, n0), dim=0)
+    row_s, row_i = sim.topk(min(k, n1), dim=1)
+    col_s, col_i = sim.topk(min(k, n0), dim=0)
     return row_s, row_i, col_s.t(), col_i.t()
 
 

@@ -16,7 +16,7 @@ from ..ogul.guided import (
 )
 from ..ogul.object_matching import BOX_MATCH_DEFAULTS, match_boxes
 from ..utils.base_model import BaseModel
-from .nearest_neighbor import mutual_check, select_matches, top2
+from .nearest_neighbor import mutual_check, select_matches, topk_rows_cols
 
 SOURCE_NONE, SOURCE_GUIDED, SOURCE_ADDITIONAL = 0, 1, 2
 
@@ -152,9 +152,11 @@ class OGuL(BaseModel):
             b0, _ = boxes.boxes_of(h)
             hulls.append(convex_hull(obj0["boxes"][b0].reshape(-1, 2)))
         vetoed = np.zeros(len(boxes), bool)
-        conf_nn = mut_nn = None
+        conf_nn = mut_nn = top = None
         if len(boxes) and (self.conf["nn_check"] or self.conf["keep_confident_nn"]):
-            conf_nn, mut_nn = self._full_nn(sim)
+            # top-8: the NN pass on the remaining features reuses it for most rows / columns
+            top = topk_rows_cols(sim, 8) if n0 and n1 else None
+            conf_nn, mut_nn = self._full_nn(top, n0)
         if len(boxes) and self.conf["nn_check"]:
             vetoed = self._appearance_veto(kp0, kp1, conf_nn, boxes.homographies, hulls)
             if vetoed.any():
@@ -185,7 +187,7 @@ class OGuL(BaseModel):
             used0 = source > 0
             used1 = np.zeros(n1, bool)
             used1[m0[m0 >= 0].numpy()] = True
-            a0, a_s = nn_on_remaining(sim, used0, used1, *nn_args)
+            a0, a_s = nn_on_remaining(sim, used0, used1, *nn_args, top=top)
             add = (a0 >= 0) & (m0 < 0)
             m0[add] = a0[add]
             s0[add] = a_s[add]
@@ -209,16 +211,15 @@ class OGuL(BaseModel):
             }
         return out
 
-    def _full_nn(self, sim) -> tuple[np.ndarray, np.ndarray]:
+    def _full_nn(self, top, n0: int) -> tuple[np.ndarray, np.ndarray]:
         """Mutual NN matches0 on the full matrix: with the ratio test nn_check_ratio, and without.
 
-        Both come from one top-2 pass over the rows and the columns of ``sim``.
+        Both come from ``top``, one top-2 pass over the rows and the columns of the similarity.
         """
-        n0, n1 = sim.shape
-        if n0 == 0 or n1 == 0:
+        if top is None:
             none = -np.ones(n0, np.int64)
             return none, none.copy()
-        row_s, row_i, col_s, col_i = top2(sim)
+        row_s, row_i, col_s, col_i = top
         out = []
         for ratio, k in ((self.conf["nn_check_ratio"], 2), (None, 1)):
             m0, _ = select_matches(row_s[:, :k], row_i[:, :k], ratio, None)

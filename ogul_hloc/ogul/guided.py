@@ -10,7 +10,7 @@ import torch
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .. import logger
-from ..matchers.nearest_neighbor import find_nn, mutual_check
+from ..matchers.nearest_neighbor import select_matches
 from .homography import homography_ok, project
 
 GUIDED_DEFAULTS = {
@@ -256,6 +256,46 @@ def guided_matching(
     return out
 
 
+def _top_on_remaining(
+    sim: torch.Tensor,
+    top_s: torch.Tensor | None,
+    top_i: torch.Tensor | None,
+    rows: torch.Tensor,
+    cols: torch.Tensor,
+    col_free: np.ndarray,
+    k: int,
+    transposed: bool = False,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Top-k (similarity, index) of the given rows of ``sim`` (of its columns if
+    ``transposed``) over the free entries ``cols`` of the other axis.
+
+    Rows whose precomputed full-matrix top-k partners are all free keep them (the maximum over a
+    subset that contains the full maximum is the same); only the others are recomputed.
+    """
+    k = min(k, len(cols))
+    s = torch.empty(len(rows), k, dtype=sim.dtype)
+    i = torch.empty(len(rows), k, dtype=torch.long)
+    dirty = torch.ones(len(rows), dtype=torch.bool)
+    if top_s is not None and top_s.shape[1] >= k and k > 0:
+        # the first k free partners in a row's sorted top list are its top k among the free
+        ts, ti = top_s[rows], top_i[rows]
+        free = torch.from_numpy(col_free)[ti]
+        first = free & (free.cumsum(1) <= k)
+        dirty = first.sum(1) < k
+        clean = ~dirty
+        s[clean] = ts[clean][first[clean]].view(-1, k)
+        i[clean] = ti[clean][first[clean]].view(-1, k)
+    if dirty.any() and k > 0:
+        d = rows[torch.nonzero(dirty)[:, 0]]
+        if transposed:  # rows of sim are contiguous: select them first, reduce over dim 0
+            ds, di = sim.index_select(0, cols).index_select(1, d).topk(k, dim=0)
+            ds, di = ds.t(), di.t()
+        else:
+            ds, di = sim.index_select(0, d).index_select(1, cols).topk(k, dim=1)
+        s[dirty], i[dirty] = ds, cols[di]
+    return s, i
+
+
 def nn_on_remaining(
     sim: torch.Tensor,
     used0: np.ndarray,
@@ -263,29 +303,37 @@ def nn_on_remaining(
     ratio_threshold: float | None,
     distance_threshold: float | None,
     do_mutual_check: bool,
+    top: tuple[torch.Tensor, ...] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """NN matching (as ``nn_match``) among the unused features, on a precomputed similarity.
 
-    Works on the sub-matrix of unused rows and columns (cost shrinks with the guided matches);
-    with nothing used the result equals ``nn_match`` on the same descriptors exactly.
+    ``top`` = (row_s, row_i, col_s, col_i), the full matrix's sorted top-k (k ≥ 2) per row and
+    per column (``nearest_neighbor.top2``, ``topk_rows_cols``): a row or column with enough
+    unused partners in its list reuses it, so only the others are searched again. The result
+    is NN on the sub-matrix of unused rows and columns (``nn_match`` when nothing is used),
+    up to the order of exactly tied similarities.
     """
     n0, n1 = sim.shape
-    sub = sim
-    rem0 = rem1 = None
-    if used0.any() or used1.any():
-        rem0 = torch.from_numpy(np.nonzero(~used0)[0])
-        rem1 = torch.from_numpy(np.nonzero(~used1)[0])
-        sub = sim.index_select(0, rem0).index_select(1, rem1)
-    m0, s0 = find_nn(sub, ratio_threshold, distance_threshold)
-    if do_mutual_check and sub.shape[0] and sub.shape[1]:
-        m1, _ = find_nn(sub.t(), ratio_threshold, distance_threshold)
-        m0 = mutual_check(m0, m1)
-        s0 = torch.where(m0 > -1, s0, torch.zeros_like(s0))
-    if rem0 is None:
-        return m0, s0
     out_m = torch.full((n0,), -1, dtype=torch.long)
-    out_s = torch.zeros(n0, dtype=s0.dtype)
-    ok = m0 >= 0
-    out_m[rem0[ok]] = rem1[m0[ok]]
-    out_s[rem0[ok]] = s0[ok]
+    out_s = torch.zeros(n0, dtype=sim.dtype)
+    free0, free1 = ~np.asarray(used0, bool), ~np.asarray(used1, bool)
+    rem0 = torch.from_numpy(np.nonzero(free0)[0])
+    rem1 = torch.from_numpy(np.nonzero(free1)[0])
+    if len(rem0) == 0 or len(rem1) == 0:
+        return out_m, out_s
+    k = 2 if ratio_threshold is not None else 1
+    row_s, row_i, col_s, col_i = top if top is not None else (None,) * 4
+    rs, ri = _top_on_remaining(sim, row_s, row_i, rem0, rem1, free1, k)
+    m, s = select_matches(rs, ri, ratio_threshold, distance_threshold)
+    if do_mutual_check:
+        cs, ci = _top_on_remaining(sim, col_s, col_i, rem1, rem0, free0, k, True)
+        mc, _ = select_matches(cs, ci, ratio_threshold, distance_threshold)
+        back = torch.full((n1,), -1, dtype=torch.long)
+        back[rem1] = mc
+        ok = m >= 0
+        ok[ok.clone()] = back[m[ok]] == rem0[ok]
+        m = torch.where(ok, m, torch.full_like(m, -1))
+        s = torch.where(ok, s, torch.zeros_like(s))
+    out_m[rem0] = m
+    out_s[rem0] = s.to(out_s.dtype)
     return out_m, out_s

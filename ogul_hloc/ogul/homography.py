@@ -122,6 +122,41 @@ def fit_homography(
     return H / _scale(H)
 
 
+def fit_homographies(
+    p0: np.ndarray, p1: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Batched unweighted normalised DLT: (B,N,2) point pairs where mask (B,N) is True.
+
+    Returns (B,3,3) homographies and ok (B,): at least 4 finite pairs and a finite solution.
+    """
+    p0 = np.asarray(p0, np.float64)
+    p1 = np.asarray(p1, np.float64)
+    m = np.asarray(mask, bool) & np.isfinite(p0).all(-1) & np.isfinite(p1).all(-1)
+    p0, p1 = np.nan_to_num(p0), np.nan_to_num(p1)
+    wts = m.astype(np.float64)
+    cnt = np.maximum(wts.sum(1), 1.0)
+
+    def transform(p: np.ndarray) -> np.ndarray:
+        c = (p * wts[..., None]).sum(1) / cnt[:, None]
+        d = (np.linalg.norm(p - c[:, None], axis=-1) * wts).sum(1) / cnt
+        sc = np.sqrt(2) / np.maximum(d, 1e-12)
+        T = np.zeros((len(p), 3, 3))
+        T[:, 0, 0] = T[:, 1, 1] = sc
+        T[:, 0, 2], T[:, 1, 2] = -sc * c[:, 0], -sc * c[:, 1]
+        T[:, 2, 2] = 1.0
+        return T
+
+    T0, T1 = transform(p0), transform(p1)
+    x0 = to_homogeneous(p0) @ np.swapaxes(T0, -1, -2)
+    x1 = to_homogeneous(p1) @ np.swapaxes(T1, -1, -2)
+    A = dlt_rows(x0, x1) * np.repeat(wts, 2, axis=1)[..., None]
+    h, _ = _solve(A)
+    H = np.linalg.inv(T1) @ h.reshape(-1, 3, 3) @ T0
+    H = H / _scale(H)[:, None, None]
+    ok = (m.sum(1) >= 4) & np.isfinite(H).all((1, 2))
+    return np.nan_to_num(H), ok
+
+
 def jacobian_det(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Local area scale det(J) of (...,3,3) H at (..., N, 2) points, and w (sign-normalised H)."""
     x = to_homogeneous(np.asarray(pts, np.float64)) @ np.swapaxes(H, -1, -2)

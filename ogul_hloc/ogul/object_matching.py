@@ -8,7 +8,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .. import logger
-from .homography import fit_homography, homography_from_quads, homography_ok, project
+from .homography import (
+    fit_homographies,
+    fit_homography,
+    homography_from_quads,
+    homography_ok,
+    project,
+)
 from .polygon import aabb, is_valid_quad, polygon_area, quad_iou_pairs
 
 BOX_MATCH_DEFAULTS = {
@@ -108,11 +114,12 @@ def score_hypotheses(
     iou_threshold: float,
     valid0: np.ndarray | None = None,
     valid1: np.ndarray | None = None,
-    max_neighbors: int = 8,
+    max_neighbors: int = 4,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All (hypothesis, box0, box1) pairs with IoU(H box0, box1) > threshold, vectorized.
 
-    Each projected box is compared with the ``max_neighbors`` detected boxes of nearest centre.
+    Each projected box is compared with the ``max_neighbors`` detected boxes of nearest centre
+    (a detected box more than half covered by the projection is, in practice, among them).
 
     Returns flat arrays hyp, i0, i1, iou. Projected boxes that are flipped, non-convex or cross
     the line at infinity cannot support.
@@ -123,34 +130,42 @@ def score_hypotheses(
         return empty
     valid0 = np.ones(m0, bool) if valid0 is None else valid0
     valid1 = np.ones(len(quads1), bool) if valid1 is None else valid1
+    idx1 = np.nonzero(valid1)[0]
+    if len(idx1) == 0:
+        return empty
     pts = np.broadcast_to(quads0.reshape(1, -1, 2), (nh, m0 * 4, 2))
     proj, w = project(H, pts)
     proj = proj.reshape(nh * m0, 4, 2)
     ok = (w.reshape(nh * m0, 4) > 0).all(1) & np.tile(valid0, nh)
-    ok[ok] = is_valid_quad(proj[ok])
     flat = np.nonzero(ok)[0]
-    if len(flat) == 0 or not valid1.any():
+    # projected boxes that miss the bounds of every detected box cannot overlap one
+    box1 = aabb(quads1)
+    reach = np.concatenate([box1[idx1, :2].min(0), box1[idx1, 2:].max(0)])
+    b0 = aabb(proj[flat])
+    hit = (b0[:, 2] > reach[0]) & (b0[:, 3] > reach[1]) & (b0[:, 0] < reach[2])
+    hit &= b0[:, 1] < reach[3]
+    flat, b0 = flat[hit], b0[hit]
+    convex = is_valid_quad(proj[flat])
+    flat, b0 = flat[convex], b0[convex]
+    if len(flat) == 0:
         return empty
-    # candidates: the detected boxes with the nearest centres, then an axis-aligned-box bound
-    idx1 = np.nonzero(valid1)[0]
+    pq = proj[flat]
     k = min(max_neighbors, len(idx1))
-    _, nb = cKDTree(quads1[idx1].mean(1)).query(proj[flat].mean(1), k=k)
-    flat = np.repeat(flat, k)
+    _, nb = cKDTree(quads1[idx1].mean(1)).query(pq.mean(1), k=k)
+    r = np.repeat(np.arange(len(flat)), k)
     j = idx1[nb.reshape(-1)]
-    box0, box1 = aabb(proj[ok]), aabb(quads1)
-    pos = np.cumsum(ok) - 1  # row of each valid projected box in box0
-    area0, area1 = polygon_area(proj[ok]), polygon_area(quads1)
-    r = pos[flat]
-    lo = np.maximum(box0[r, :2], box1[j, :2])
-    hi = np.minimum(box0[r, 2:], box1[j, 2:])
+    area0, area1 = polygon_area(pq), polygon_area(quads1)
+    lo = np.maximum(b0[r, :2], box1[j, :2])
+    hi = np.minimum(b0[r, 2:], box1[j, 2:])
     inter_ub = np.clip(hi - lo, 0, None).prod(-1)
     need = iou_threshold / (1 + iou_threshold) * (area0[r] + area1[j])
     keep = (inter_ub > need) & (inter_ub > 0)  # IoU > t needs inter > t/(1+t)·(a0 + a1)
-    flat, j = flat[keep], j[keep]
-    iou = quad_iou_pairs(proj[flat], quads1[j])
+    r, j = r[keep], j[keep]
+    iou = quad_iou_pairs(pq[r], quads1[j])
     good = iou > iou_threshold
-    flat, j, iou = flat[good], j[good], iou[good]
-    return flat // m0, flat % m0, j, iou
+    r, j, iou = r[good], j[good], iou[good]
+    f = flat[r]
+    return f // m0, f % m0, j, iou
 
 
 def _vp_direction_angle(v_pred: np.ndarray, v_obs: np.ndarray, c: np.ndarray) -> float:
@@ -220,29 +235,43 @@ def refit_homography(
 
 
 def _local_optimization(
-    b0: np.ndarray,
-    b1: np.ndarray,
-    quality: float,
+    cands: list[tuple[np.ndarray, np.ndarray, float]],
     q0: np.ndarray,
     q1: np.ndarray,
     free0: np.ndarray,
     free1: np.ndarray,
     conf: dict,
-) -> tuple[np.ndarray, np.ndarray, float]:
-    """Refit on the support and re-score on the free boxes while the support grows."""
+) -> list[tuple[np.ndarray, np.ndarray, float]]:
+    """Per candidate (box0, box1, quality): refit on its support and re-score on the free boxes
+    while the support grows. All candidates are scored together in one call per iteration."""
     lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
+    out = list(cands)
+    active = list(range(len(out)))
     for _ in range(int(conf["lo_iterations"])):
-        H_fit = fit_homography(q0[b0].reshape(-1, 2), q1[b1].reshape(-1, 2))
-        if H_fit is None or not homography_ok(H_fit[None], q0[b0].reshape(1, -1, 2), **lim)[0]:
+        if not active:
             break
-        hyp, i0, i1, iou = score_hypotheses(
-            H_fit[None], q0, q1, conf["iou_threshold"], free0, free1
-        )
-        keep = _greedy_one_to_one(hyp, i0, i1, iou, 1, len(q0), len(q1))
-        if keep.sum() <= len(b0):
+        # corners of each active candidate's support, padded by repeating its first box
+        n = max(len(out[c][0]) for c in active)
+        sel0 = np.stack([np.resize(out[c][0], n) for c in active])
+        sel1 = np.stack([np.resize(out[c][1], n) for c in active])
+        mask = np.repeat(np.arange(n)[None] < [[len(out[c][0])] for c in active], 4, axis=1)
+        pts0 = q0[sel0].reshape(len(active), -1, 2)
+        H_fit, ok = fit_homographies(pts0, q1[sel1].reshape(len(active), -1, 2), mask)
+        ok[ok] &= homography_ok(H_fit[ok], pts0[ok], **lim)
+        ids = [c for c, good in zip(active, ok) if good]
+        if not ids:
             break
-        b0, b1, quality = i0[keep], i1[keep], float(iou[keep].sum())
-    return b0, b1, quality
+        fits = H_fit[ok]
+        hyp, i0, i1, iou = score_hypotheses(fits, q0, q1, conf["iou_threshold"], free0, free1)
+        keep = _greedy_one_to_one(hyp, i0, i1, iou, len(fits), len(q0), len(q1))
+        hyp, i0, i1, iou = hyp[keep], i0[keep], i1[keep], iou[keep]
+        active = []
+        for h, c in enumerate(ids):
+            sel = hyp == h
+            if sel.sum() > len(out[c][0]):
+                out[c] = (i0[sel], i1[sel], float(iou[sel].sum()))
+                active.append(c)
+    return out
 
 
 def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None) -> BoxMatches:
@@ -283,19 +312,13 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None) -> Box
             break
         # local optimisation of the top hypotheses; the largest refined support wins
         # (a facade grid shifted by one window scores almost as well as the truth before it)
-        best_lo = None
+        cands = []
         for cand in ranked:
             sel = keep[hyp[keep] == cand]
-            lo = _local_optimization(
-                i0[sel],
-                i1[sel],
-                float(iou[sel].sum()),
-                q0,
-                q1,
-                valid0 & ~used0,
-                valid1 & ~used1,
-                conf,
-            )
+            cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
+        los = _local_optimization(cands, q0, q1, valid0 & ~used0, valid1 & ~used1, conf)
+        best_lo = None
+        for cand, lo in zip(ranked, los):
             if best_lo is None or (len(lo[0]), lo[2]) > (len(best_lo[1][0]), best_lo[1][2]):
                 best_lo = (int(cand), lo)
         best, (b0, b1, _) = best_lo
