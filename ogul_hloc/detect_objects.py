@@ -500,7 +500,10 @@ class ObjectPipeline:
             pv = np.asarray(getattr(plane, "vp_ids", (-1, -1))).reshape(-1)
             pv = np.resize(pv, 2) if pv.size else np.array([-1, -1])
             keep = np.isfinite(q).all((1, 2))
-            cols = getattr(plane, "columns", None)
+            # the plane's own columns (a plane may be several runs of columns), else its span
+            cols = getattr(plane, "column_mask", None)
+            if cols is None:
+                cols = getattr(plane, "columns", None)
             if cols is not None:
                 keep &= _in_plane_columns(q, cols, image.shape[1])
             qs.append(q[keep])

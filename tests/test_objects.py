@@ -567,3 +567,15 @@ def test_import_unknown_image_errors(tmp_path):
     bad.write_text("sub/00.png 1 2 three 4\n")
     with pytest.raises(ValueError, match="bad.txt:1"):
         external.read_detections(bad)
+
+
+def test_rectified_boxes_kept_only_in_their_planes_columns():
+    from ogul_hloc.detect_objects import _in_plane_columns
+
+    quads = np.array(
+        [[[x - 5, 10], [x + 5, 10], [x + 5, 20], [x - 5, 20]] for x in (20, 50, 80)], np.float32
+    )
+    mask = np.zeros(100, bool)
+    mask[:30] = mask[70:] = True  # a plane made of two runs of columns
+    assert _in_plane_columns(quads, mask, 100).tolist() == [True, False, True]
+    assert _in_plane_columns(quads, (0, 99), 100).tolist() == [True, True, True]
