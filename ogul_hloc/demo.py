@@ -40,6 +40,9 @@ DEMO_METHODS = {
     "sift+ogul-noadd": _ablation(matcher={"additional_matches": False}, tag="noadd"),
     "sift+ogul-nocheck": _ablation(matcher={"nn_check": False}, tag="nocheck"),
     "sift+ogul-refine": _ablation(matcher={"refine_guided": True}, tag="refine"),
+    "sift+ogul-paper": _ablation(
+        matcher={"nn_check": False, "keep_confident_nn": False}, tag="paper"
+    ),
     "sift+ogul-mser": dict(_OGUL, objects="mser-raw"),
     "sift+ogul-aliked-desc": dict(_OGUL, objects="windownet-aliked"),
 }

@@ -83,11 +83,24 @@ METHODS: dict[str, dict[str, Any]] = {
         "objects": "windownet-aliked",
         "matcher_conf": {"additional_matches": False},
     },
-    "sift+ogul-norefine": {
+    "sift+ogul-refine": {
         "features": "sift",
         "matcher": "ogul",
         "objects": "windownet-aliked",
-        "matcher_conf": {"refine_guided": False},
+        "matcher_conf": {"refine_guided": True},
+    },
+    "sift+ogul-nocheck": {
+        "features": "sift",
+        "matcher": "ogul",
+        "objects": "windownet-aliked",
+        "matcher_conf": {"nn_check": False},
+    },
+    # the paper's order: no appearance check, guided matches first, NN only on the rest
+    "sift+ogul-paper": {
+        "features": "sift",
+        "matcher": "ogul",
+        "objects": "windownet-aliked",
+        "matcher_conf": {"nn_check": False, "keep_confident_nn": False},
     },
     "sift+ogul-avgpool": {"features": "sift", "matcher": "ogul", "objects": "windownet-aliked-avg"},
     "sift+ogul-rawdesc": {"features": "sift", "matcher": "ogul", "objects": "windownet-raw"},
