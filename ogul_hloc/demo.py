@@ -36,7 +36,7 @@ DEMO_METHODS = {
     "sift+ogul-OA": _ablation(objects={"geometry": {"sources": ["OA"]}}, tag="OA"),
     "sift+ogul-R": _ablation(objects={"geometry": {"sources": ["R"]}}, tag="R"),
     "sift+ogul-RA": _ablation(objects={"geometry": {"sources": ["RA"]}}, tag="RA"),
-    "sift+ogul-noVP": _ablation(matcher={"vp_constraint": False}, tag="noVP"),
+    "sift+ogul-VP": _ablation(matcher={"vp_constraint": True}, tag="VP"),
     "sift+ogul-noadd": _ablation(matcher={"additional_matches": False}, tag="noadd"),
     "sift+ogul-nocheck": _ablation(matcher={"nn_check": False}, tag="nocheck"),
     "sift+ogul-refine": _ablation(matcher={"refine_guided": True}, tag="refine"),

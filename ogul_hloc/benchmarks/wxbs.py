@@ -71,11 +71,11 @@ METHODS: dict[str, dict[str, Any]] = {
         "objects_conf": {"geometry": {"sources": ["RA"]}},
         "tag": "RA",
     },
-    "sift+ogul-noVP": {
+    "sift+ogul-VP": {
         "features": "sift",
         "matcher": "ogul",
         "objects": "windownet-aliked",
-        "matcher_conf": {"vp_constraint": False},
+        "matcher_conf": {"vp_constraint": True},
     },
     "sift+ogul-noadd": {
         "features": "sift",

@@ -53,10 +53,13 @@ class OGuL(BaseModel):
       and re-scored on the free boxes while its support grows (local optimisation), so a
       facade is not split into several homographies by noisy single-box hypotheses; the
       ``lo_candidates`` (10) best hypotheses are optimised and the largest support is kept.
-    - ``vp_constraint`` (True): refit each homography on its boxes with the plane's vertical /
-      horizontal VP pairs as homogeneous correspondences; ``vp_weight`` (4.0) weight of one VP
-      relative to one corner; ``vp_max_angle`` (10°) a VP pair is used only if the box-only fit
-      predicts it within that angle.
+    - ``vp_constraint`` (False): refit each homography on its boxes with the plane's vertical /
+      horizontal VP pairs as homogeneous correspondences (the paper's refit); ``vp_weight``
+      (4.0) weight of one VP relative to one corner; ``vp_max_angle`` (10°) a VP pair is used
+      only if the box-only fit predicts it within that angle. Off by default: with the shipped
+      detector the box-only refit measured better on the WxBS night pairs (SIFT 0.325 vs 0.273
+      at 10 px; ALIKED 0.639 vs 0.628) and on the synthetic city by night (25 / 40 / 60 vs
+      20 / 30 / 60), equal by day; it helps on synthetic pairs with exact VPs and noisy corners.
     - ``max_scale`` (8), ``max_condition`` (50): degenerate-homography limits (linear scale
       anywhere on the support, condition number in normalised frames); flips and the line at
       infinity crossing the support are always rejected.

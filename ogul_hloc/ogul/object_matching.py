@@ -21,7 +21,7 @@ BOX_MATCH_DEFAULTS = {
     "K": 5,
     "iou_threshold": 0.5,
     "min_support": 2,
-    "vp_constraint": True,
+    "vp_constraint": False,
     "vp_weight": 4.0,
     "vp_max_angle": 10.0,
     "max_scale": 8.0,
