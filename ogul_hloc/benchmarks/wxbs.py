@@ -34,77 +34,42 @@ NIGHT_PAIRS = {
     "WGLBS/warsaw",
 }
 
+_SIFT_OGUL = {"features": "sift", "matcher": "ogul", "objects": "windownet-aliked"}
+
+
+def _boxes(*sources: str) -> dict[str, Any]:
+    """sift+ogul with only the given box sources (its own object store, tagged)."""
+    tag = "".join(sources)
+    return {**_SIFT_OGUL, "objects_conf": {"geometry": {"sources": list(sources)}}, "tag": tag}
+
+
+def _matcher(**conf: Any) -> dict[str, Any]:
+    """sift+ogul with matcher-conf overrides (same object store)."""
+    return {**_SIFT_OGUL, "matcher_conf": conf}
+
+
 # method name -> feature/matcher/objects presets and their overrides
 METHODS: dict[str, dict[str, Any]] = {
     "sift+nn-mutual": {"features": "sift", "matcher": "NN-mutual"},
     "sift+nn-ratio": {"features": "sift", "matcher": "NN-ratio"},
     "sift+adalam": {"features": "sift", "matcher": "adalam"},
-    "sift+ogul": {"features": "sift", "matcher": "ogul", "objects": "windownet-aliked"},
+    "sift+ogul": dict(_SIFT_OGUL),
     "aliked+nn-mutual": {"features": "aliked-n16", "matcher": "NN-mutual"},
     "aliked+ogul": {"features": "aliked-n16", "matcher": "ogul", "objects": "windownet-aliked"},
-    # ablations (paper tables 2-4, plus the guided refinement beyond the paper)
-    "sift+ogul-O": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "objects_conf": {"geometry": {"sources": ["O"]}},
-        "tag": "O",
-    },
-    "sift+ogul-OA": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "objects_conf": {"geometry": {"sources": ["OA"]}},
-        "tag": "OA",
-    },
-    "sift+ogul-R": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "objects_conf": {"geometry": {"sources": ["R"]}},
-        "tag": "R",
-    },
-    "sift+ogul-RA": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "objects_conf": {"geometry": {"sources": ["RA"]}},
-        "tag": "RA",
-    },
-    "sift+ogul-VP": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "matcher_conf": {"vp_constraint": True},
-    },
-    "sift+ogul-noadd": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "matcher_conf": {"additional_matches": False},
-    },
-    "sift+ogul-refine": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "matcher_conf": {"refine_guided": True},
-    },
-    "sift+ogul-nocheck": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "matcher_conf": {"nn_check": False},
-    },
+    # ablations (paper tables 2-4, and the additions beyond the paper)
+    "sift+ogul-O": _boxes("O"),
+    "sift+ogul-OA": _boxes("OA"),
+    "sift+ogul-R": _boxes("R"),
+    "sift+ogul-RA": _boxes("RA"),
+    "sift+ogul-VP": _matcher(vp_constraint=True),
+    "sift+ogul-noadd": _matcher(additional_matches=False),
+    "sift+ogul-refine": _matcher(refine_guided=True),
+    "sift+ogul-nocheck": _matcher(nn_check=False),
     # the paper's order: no appearance check, guided matches first, NN only on the rest
-    "sift+ogul-paper": {
-        "features": "sift",
-        "matcher": "ogul",
-        "objects": "windownet-aliked",
-        "matcher_conf": {"nn_check": False, "keep_confident_nn": False},
-    },
-    "sift+ogul-avgpool": {"features": "sift", "matcher": "ogul", "objects": "windownet-aliked-avg"},
-    "sift+ogul-rawdesc": {"features": "sift", "matcher": "ogul", "objects": "windownet-raw"},
-    "sift+ogul-mser": {"features": "sift", "matcher": "ogul", "objects": "mser-raw"},
+    "sift+ogul-paper": _matcher(nn_check=False, keep_confident_nn=False),
+    "sift+ogul-avgpool": {**_SIFT_OGUL, "objects": "windownet-aliked-avg"},
+    "sift+ogul-rawdesc": {**_SIFT_OGUL, "objects": "windownet-raw"},
+    "sift+ogul-mser": {**_SIFT_OGUL, "objects": "mser-raw"},
 }
 DEFAULT_METHODS = (
     "sift+nn-mutual",
