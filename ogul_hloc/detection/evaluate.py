@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
-import cv2
 import numpy as np
 
+from ..geometry.quads import quad_iou as geometry_quad_iou
 from .labelme import is_night
 
 Detections = tuple[np.ndarray, np.ndarray]  # (boxes or quads, scores)
@@ -25,33 +25,16 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
 
 
-def _convex(q: np.ndarray) -> np.ndarray:
-    """Convex hull of a quad as float32 (K,1,2) (robust to corner order / slight concavity)."""
-    return cv2.convexHull(np.ascontiguousarray(q, np.float32).reshape(-1, 1, 2))
-
-
 def quad_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise IoU (N,M) of quads a (N,4,2) and b (M,4,2), by convex polygon intersection."""
-    a = np.asarray(a, np.float32).reshape(-1, 4, 2)
-    b = np.asarray(b, np.float32).reshape(-1, 4, 2)
-    out = np.zeros((len(a), len(b)), np.float64)
-    if len(a) == 0 or len(b) == 0:
-        return out
-    # bounding boxes prune the pairs that cannot overlap (vectorized), exact IoU for the rest
-    ba = np.concatenate([a.min(1), a.max(1)], 1)
-    bb = np.concatenate([b.min(1), b.max(1)], 1)
-    cand = np.argwhere(box_iou(ba, bb) > 0)
-    if len(cand) == 0:
-        return out
-    ha = [_convex(q) for q in a]
-    hb = [_convex(q) for q in b]
-    area_a = np.array([cv2.contourArea(h) for h in ha])
-    area_b = np.array([cv2.contourArea(h) for h in hb])
-    for i, j in cand:
-        inter, _ = cv2.intersectConvexConvex(ha[i], hb[j])
-        union = area_a[i] + area_b[j] - inter
-        out[i, j] = inter / union if union > 0 else 0.0
-    return out
+    """Pairwise IoU (N,M) of convex quads a (N,4,2) and b (M,4,2), in any corner order."""
+
+    def by_angle(q: np.ndarray) -> np.ndarray:  # corners in angular order around the centre
+        q = np.asarray(q, np.float64).reshape(-1, 4, 2)
+        d = q - q.mean(1, keepdims=True)
+        order = np.argsort(np.arctan2(d[..., 1], d[..., 0]), axis=1)
+        return np.take_along_axis(q, order[..., None], axis=1)
+
+    return geometry_quad_iou(by_angle(a), by_angle(b))
 
 
 def match_image(

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["quad_iou", "polygon_area", "boxes_to_quads", "quads_to_boxes"]
+__all__ = [
+    "boxes_to_quads",
+    "convex_intersection_area",
+    "polygon_area",
+    "quad_iou",
+    "quads_to_boxes",
+]
 
 
 def boxes_to_quads(boxes_xyxy: np.ndarray) -> np.ndarray:
@@ -41,7 +47,7 @@ def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
 
 
-def _intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) -> np.ndarray:
+def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) -> np.ndarray:
     """Area of the intersection of paired convex CCW quads (P, 4, 2) x (P, 4, 2).
 
     The intersection is the convex hull of the vertices of each quad inside the other and of
@@ -107,7 +113,7 @@ def quad_iou(quads_a: np.ndarray, quads_b: np.ndarray, chunk: int = 16384) -> np
     ia, ib = np.nonzero(ov)
     for s in range(0, len(ia), chunk):
         i, j = ia[s : s + chunk], ib[s : s + chunk]
-        inter = np.minimum(_intersection_area(qa[i], qb[j]), np.minimum(area_a[i], area_b[j]))
+        inter = np.minimum(convex_intersection_area(qa[i], qb[j]), np.minimum(area_a[i], area_b[j]))
         union = area_a[i] + area_b[j] - inter
         out[i, j] = np.where(union > 0, inter / np.where(union > 0, union, 1), 0.0)
     return out

@@ -17,6 +17,11 @@ def find_nn(sim: torch.Tensor, ratio_thresh: float | None, distance_thresh: floa
     return select_matches(sim_nn, ind_nn, ratio_thresh, distance_thresh)
 
 
+def normalize_descriptors(desc: torch.Tensor) -> torch.Tensor:
+    """D×N descriptors as float32, L2-normalised per column, NaN (e.g. zero columns) to 0."""
+    return torch.nan_to_num(torch.nn.functional.normalize(desc.float(), dim=0))
+
+
 def mutual_check(m0: torch.Tensor, m1: torch.Tensor) -> torch.Tensor:
     """Keep matches of m0 whose reverse match points back."""
     inds0 = torch.arange(m0.shape[-1])
@@ -90,8 +95,7 @@ def nn_match(
     n0, n1 = desc0.shape[1], desc1.shape[1]
     if n0 == 0 or n1 == 0:
         return -torch.ones(n0, dtype=torch.long), torch.zeros(n0)
-    desc0 = torch.nan_to_num(torch.nn.functional.normalize(desc0.float(), dim=0))
-    desc1 = torch.nan_to_num(torch.nn.functional.normalize(desc1.float(), dim=0))
+    desc0, desc1 = normalize_descriptors(desc0), normalize_descriptors(desc1)
     if block is None:  # keep each similarity block under ~256 MB
         block = max(256, (1 << 26) // max(n1, 1))
     row_s, row_i, col_s, col_i = _blockwise_top2(desc0, desc1, block)

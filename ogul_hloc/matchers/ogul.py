@@ -114,7 +114,7 @@ class OGuL(BaseModel):
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
 
     def _init(self, conf: dict) -> None:
-        self._store_cache: dict[str, dict] = {}
+        pass
 
     def _objects(self, data: dict, i: int) -> dict[str, np.ndarray]:
         key = f"objects{i}"

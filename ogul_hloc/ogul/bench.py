@@ -1,20 +1,22 @@
 """Quick measurements of the OGuL matcher (not tests).
 
-python -m ogul_hloc.ogul.bench timing   # OGuL vs NN run time, 4k keypoints, ~50 boxes
 python -m ogul_hloc.ogul.bench synth    # guided vs NN recall, refinement on/off (synthetic)
 python -m ogul_hloc.ogul.bench wglbs    # refinement on/off on the real WGLBS night pairs
+
+(OGuL versus NN run time: ``ogul benchmark speed``.)
 """
 
 from __future__ import annotations
 
 import sys
-import time
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
+from ..benchmarks.wxbs import NIGHT_PAIRS as WXBS_NIGHT_PAIRS
+from ..benchmarks.wxbs import estimate_f, pair_recall
 from ..matchers.nearest_neighbor import NearestNeighbor
 from ..matchers.ogul import OGuL
 from .guided import convex_hull, guided_matching, similarity_matrix
@@ -22,40 +24,11 @@ from .homography import corner_error, fit_homography, project
 from .synthetic import make_facade_pair, matcher_data, recall_precision
 
 SHARED = Path(__file__).resolve().parents[2].parent / "shared"
-NIGHT_PAIRS = ["berlin", "charlottenburg", "church", "him", "maidan", "ministry", "silasveta2"]
-NIGHT_PAIRS += ["warsaw"]
+NIGHT_PAIRS = sorted(p.split("/")[1] for p in WXBS_NIGHT_PAIRS if p.startswith("WGLBS/"))
 
 
 def _data(s: dict) -> dict:
     return matcher_data(s, names=("synthetic0", "synthetic1"))
-
-
-def timing(reps: int = 7) -> None:
-    """Median run time of OGuL and NN on a 4k-keypoint pair with 50 boxes (1 thread)."""
-    torch.set_num_threads(1)
-    cases = {"3k facade + 1k clutter kp": (3000, 1000), "500 facade + 3.5k clutter kp": (500, 3500)}
-    for case, (n_points, n_clutter) in cases.items():
-        s = make_facade_pair(
-            0, grid=(5, 9), n_distractors=5, n_points=n_points, n_clutter=n_clutter
-        )
-        print(f"{case}, {len(s['objects0']['boxes'])} boxes per image:")
-        _timing_case(_data(s), reps)
-
-
-def _timing_case(data: dict, reps: int) -> None:
-    for ratio in (None, 0.9):
-        nn = NearestNeighbor({"ratio_threshold": ratio})
-        og = OGuL({"nn": {"ratio_threshold": ratio}})
-        t_nn, t_og = [], []
-        for _ in range(reps):
-            t = time.perf_counter()
-            nn(data)
-            t_nn.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            og(data)
-            t_og.append(time.perf_counter() - t)
-        a, b = np.median(t_nn), np.median(t_og)
-        print(f"  ratio={ratio}: NN {a * 1e3:.0f} ms, OGuL {b * 1e3:.0f} ms, ratio {b / a:.2f}")
 
 
 def synth() -> None:
@@ -102,21 +75,11 @@ def _sift(path: Path, n: int = 4000) -> tuple[np.ndarray, np.ndarray]:
     return xy, desc.T.astype(np.float32)
 
 
-def _epi_recall(m0: np.ndarray, kp0, kp1, gt: np.ndarray, thresh: float = 10.0) -> float:
-    """WxBS protocol: MAGSAC F from the matches, recall of GT pairs at thresh px."""
+def _epi_recall(m0: np.ndarray, kp0, kp1, gt: np.ndarray, thresh: int = 10) -> float:
+    """WxBS protocol (``benchmarks.wxbs``): MAGSAC F from the matches, recall at thresh px."""
     sel = m0 >= 0
-    if sel.sum() < 8:
-        return 0.0
-    p0, p1 = kp0[sel], kp1[m0[sel]]
-    F, _ = cv2.findFundamentalMat(p0, p1, cv2.USAC_MAGSAC, 0.25, 0.999, 100000)
-    if F is None or F.shape != (3, 3):
-        return 0.0
-    x0 = np.c_[gt[:, :2], np.ones(len(gt))]
-    x1 = np.c_[gt[:, 2:], np.ones(len(gt))]
-    Fx0, Ftx1 = x0 @ F.T, x1 @ F
-    num = np.sum(x1 * Fx0, 1) ** 2
-    d2 = num * (1 / (Fx0[:, 0] ** 2 + Fx0[:, 1] ** 2) + 1 / (Ftx1[:, 0] ** 2 + Ftx1[:, 1] ** 2))
-    return float((np.sqrt(d2) <= thresh).mean())
+    F = estimate_f(kp0[sel], kp1[m0[sel]])
+    return pair_recall(F, gt, [thresh])[0]
 
 
 def wglbs(seeds: int = 3, corner_noise: float = 3.0, whole_image: bool = False) -> None:
@@ -208,6 +171,4 @@ def wglbs(seeds: int = 3, corner_noise: float = 3.0, whole_image: bool = False) 
 
 
 if __name__ == "__main__":
-    {"timing": timing, "synth": synth, "wglbs": wglbs}[
-        sys.argv[1] if len(sys.argv) > 1 else "timing"
-    ]()
+    {"synth": synth, "wglbs": wglbs}[sys.argv[1] if len(sys.argv) > 1 else "synth"]()

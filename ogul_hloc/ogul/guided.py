@@ -10,7 +10,8 @@ import torch
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .. import logger
-from ..matchers.nearest_neighbor import select_matches
+from ..geometry.quads import polygon_area
+from ..matchers.nearest_neighbor import normalize_descriptors, select_matches
 from .homography import homography_ok, project
 
 GUIDED_DEFAULTS = {
@@ -34,9 +35,7 @@ GUIDED_DEFAULTS = {
 
 def similarity_matrix(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
     """Cosine similarity (N0, N1) of D×N descriptors, computed exactly as ``nn_match`` does."""
-    desc0 = torch.nn.functional.normalize(desc0.float(), dim=0)
-    desc1 = torch.nn.functional.normalize(desc1.float(), dim=0)
-    return torch.nan_to_num(desc0).t() @ torch.nan_to_num(desc1)
+    return normalize_descriptors(desc0).t() @ normalize_descriptors(desc1)
 
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
@@ -49,8 +48,7 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
         hull = pts[ConvexHull(pts).vertices]
     except QhullError:
         return pts
-    area = 0.5 * np.sum(hull[:, 0] * np.roll(hull[:, 1], -1) - np.roll(hull[:, 0], -1) * hull[:, 1])
-    return hull if area >= 0 else hull[::-1]
+    return hull if polygon_area(hull) >= 0 else hull[::-1]
 
 
 def in_support(points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_px: float):
@@ -63,8 +61,7 @@ def in_support(points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_p
         return d <= margin_px + margin_rel * np.ptp(hull, axis=0).max(initial=0)
     nxt = np.roll(hull, -1, axis=0)
     e = nxt - hull
-    area = 0.5 * np.sum(hull[:, 0] * nxt[:, 1] - nxt[:, 0] * hull[:, 1])
-    margin = margin_rel * np.sqrt(max(area, 0.0)) + margin_px
+    margin = margin_rel * np.sqrt(max(float(polygon_area(hull)), 0.0)) + margin_px
     # signed distance to each edge line, positive inside for positively oriented polygons
     cross = e[None, :, 0] * (pts[:, None, 1] - hull[None, :, 1]) - e[None, :, 1] * (
         pts[:, None, 0] - hull[None, :, 0]

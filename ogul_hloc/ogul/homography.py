@@ -18,10 +18,18 @@ def project(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x[..., :2] / safe[..., None], w
 
 
-def normalization_transform(pts: np.ndarray) -> np.ndarray:
-    """(..., 3, 3) Hartley transforms: centroid to origin, mean distance sqrt(2)."""
-    c = pts.mean(-2)
-    d = np.linalg.norm(pts - c[..., None, :], axis=-1).mean(-1)
+def normalization_transform(pts: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
+    """(..., 3, 3) Hartley transforms: centroid to origin, mean distance sqrt(2).
+
+    ``weights`` (..., N), e.g. a 0/1 mask of padded points, weight the centroid and distance.
+    """
+    if weights is None:
+        c = pts.mean(-2)
+        d = np.linalg.norm(pts - c[..., None, :], axis=-1).mean(-1)
+    else:
+        cnt = np.maximum(weights.sum(-1), 1e-300)
+        c = (pts * weights[..., None]).sum(-2) / cnt[..., None]
+        d = (np.linalg.norm(pts - c[..., None, :], axis=-1) * weights).sum(-1) / cnt
     s = np.sqrt(2) / np.maximum(d, 1e-12)
     T = np.zeros(pts.shape[:-2] + (3, 3))
     T[..., 0, 0] = s
@@ -41,14 +49,10 @@ def dlt_rows(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
     return np.stack([r1, r2], -2).reshape(x0.shape[:-2] + (-1, 9))
 
 
-def _solve(A: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Null vectors of (..., R, 9) systems and the ratio of the two smallest singular values."""
-    AtA = np.swapaxes(A, -1, -2) @ A
-    w, v = np.linalg.eigh(AtA)  # ascending
-    h = v[..., :, 0]
-    w = np.clip(w, 0, None)
-    gap = np.sqrt(w[..., 0]) / np.maximum(np.sqrt(w[..., 1]), 1e-300)
-    return h, gap
+def _solve(A: np.ndarray) -> np.ndarray:
+    """Least-squares null vectors (..., 9) of (..., R, 9) systems."""
+    _, v = np.linalg.eigh(np.swapaxes(A, -1, -2) @ A)  # eigenvalues ascending
+    return v[..., :, 0]
 
 
 def homography_from_quads(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -115,7 +119,7 @@ def fit_homography(
         if good.any():
             Av = dlt_rows(v0[good][None], v1[good][None])[0] * vp_weight
             A = np.concatenate([A, Av], 0)
-    h, gap = _solve(A)
+    h = _solve(A)
     if not np.isfinite(h).all():
         return None
     H = np.linalg.inv(T1) @ h.reshape(3, 3) @ T0
@@ -134,23 +138,11 @@ def fit_homographies(
     m = np.asarray(mask, bool) & np.isfinite(p0).all(-1) & np.isfinite(p1).all(-1)
     p0, p1 = np.nan_to_num(p0), np.nan_to_num(p1)
     wts = m.astype(np.float64)
-    cnt = np.maximum(wts.sum(1), 1.0)
-
-    def transform(p: np.ndarray) -> np.ndarray:
-        c = (p * wts[..., None]).sum(1) / cnt[:, None]
-        d = (np.linalg.norm(p - c[:, None], axis=-1) * wts).sum(1) / cnt
-        sc = np.sqrt(2) / np.maximum(d, 1e-12)
-        T = np.zeros((len(p), 3, 3))
-        T[:, 0, 0] = T[:, 1, 1] = sc
-        T[:, 0, 2], T[:, 1, 2] = -sc * c[:, 0], -sc * c[:, 1]
-        T[:, 2, 2] = 1.0
-        return T
-
-    T0, T1 = transform(p0), transform(p1)
+    T0, T1 = normalization_transform(p0, wts), normalization_transform(p1, wts)
     x0 = to_homogeneous(p0) @ np.swapaxes(T0, -1, -2)
     x1 = to_homogeneous(p1) @ np.swapaxes(T1, -1, -2)
     A = dlt_rows(x0, x1) * np.repeat(wts, 2, axis=1)[..., None]
-    h, _ = _solve(A)
+    h = _solve(A)
     H = np.linalg.inv(T1) @ h.reshape(-1, 3, 3) @ T0
     H = H / _scale(H)[:, None, None]
     ok = (m.sum(1) >= 4) & np.isfinite(H).all((1, 2))

@@ -15,7 +15,7 @@ from .homography import (
     homography_ok,
     project,
 )
-from .polygon import aabb, is_valid_quad, polygon_area, quad_iou_pairs
+from .polygon import aabb, is_valid_quad, may_exceed_iou, polygon_area, quad_iou_pairs
 
 BOX_MATCH_DEFAULTS = {
     "K": 5,
@@ -155,11 +155,7 @@ def score_hypotheses(
     r = np.repeat(np.arange(len(flat)), k)
     j = idx1[nb.reshape(-1)]
     area0, area1 = polygon_area(pq), polygon_area(quads1)
-    lo = np.maximum(b0[r, :2], box1[j, :2])
-    hi = np.minimum(b0[r, 2:], box1[j, 2:])
-    inter_ub = np.clip(hi - lo, 0, None).prod(-1)
-    need = iou_threshold / (1 + iou_threshold) * (area0[r] + area1[j])
-    keep = (inter_ub > need) & (inter_ub > 0)  # IoU > t needs inter > t/(1+t)·(a0 + a1)
+    keep = may_exceed_iou(b0[r], box1[j], area0[r], area1[j], iou_threshold)
     r, j = r[keep], j[keep]
     iou = quad_iou_pairs(pq[r], quads1[j])
     good = iou > iou_threshold
