@@ -1,4 +1,4 @@
 features: aliked-n16
-matcher: ogul
+matcher: ogul-aliked
 objects: windownet-aliked
 weights_dir: ../shared/weights

@@ -29,11 +29,12 @@ BENCHMARKS = {
 
 def _demo(argv: list[str]) -> int:
     from . import demo
+    from .synth import CITY_CONFS
 
     p = argparse.ArgumentParser(prog="ogul demo", description=demo.main.__doc__)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--methods", default=",".join(demo.DEFAULT_METHODS))
-    p.add_argument("--city", default="default", choices=["default", "tiny"])
+    p.add_argument("--city", default="default", choices=sorted(CITY_CONFS))
     p.add_argument("--weights-dir", type=Path, default=None)
     a = p.parse_args(argv)
     demo.main(a.out, [m for m in a.methods.split(",") if m], a.city, a.weights_dir)
@@ -53,14 +54,14 @@ def _run(argv: list[str]) -> int:
 
 
 def _generate(argv: list[str]) -> int:
-    from .synth import default_conf, generate_city, tiny_conf
+    from .synth import CITY_CONFS, generate_city
 
     p = argparse.ArgumentParser(prog="ogul generate-city")
     p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--size", default="default", choices=["default", "tiny"])
+    p.add_argument("--size", default="default", choices=sorted(CITY_CONFS))
     p.add_argument("--seed", type=int, default=0)
     a = p.parse_args(argv)
-    conf = copy.deepcopy({"default": default_conf, "tiny": tiny_conf}[a.size])
+    conf = copy.deepcopy(CITY_CONFS[a.size])
     conf["seed"] = a.seed
     generate_city(a.out, conf)
     return 0

@@ -62,15 +62,11 @@ def main(
     weights_dir: str | Path | None = None,
 ) -> dict:
     """Generate (or reuse) the city under out/city and run each method; write results.json."""
-    from .synth import default_conf, generate_city, tiny_conf
+    from .synth import CITY_CONFS, generate_city
 
     out = Path(out)
     city_dir = out / "city"
-    city_conf = (
-        copy.deepcopy({"default": default_conf, "tiny": tiny_conf}[city])
-        if isinstance(city, str)
-        else city
-    )
+    city_conf = copy.deepcopy(CITY_CONFS[city]) if isinstance(city, str) else city
     t = time.time()
     if not (city_dir / "scene.json").exists():
         generate_city(city_dir, city_conf)

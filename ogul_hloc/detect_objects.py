@@ -23,6 +23,7 @@ import numpy as np
 
 from . import logger
 from .detection.descriptors import DenseBackbone, describe_boxes, get_backbone, quad_areas
+from .geometry.quads import quad_iou
 from .utils import io
 from .utils.io import list_images
 
@@ -192,45 +193,13 @@ def write_objects(
 # --------------------------------------------------------------------------------------------
 
 
-def _quad_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of quads a[i] and b[i] (convex polygons), via cv2.intersectConvexConvex."""
-    import cv2
-
-    out = np.zeros(len(a))
-    area_a, area_b = quad_areas(a), quad_areas(b)
-    for i in range(len(a)):
-        if area_a[i] <= 0 or area_b[i] <= 0:
-            continue
-        try:
-            inter, _ = cv2.intersectConvexConvex(a[i].astype(np.float32), b[i].astype(np.float32))
-        except cv2.error:
-            inter = 0.0
-        union = area_a[i] + area_b[i] - inter
-        out[i] = inter / union if union > 0 else 0.0
-    return out
-
-
 def quad_iou_matrix(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
-    """(Ma, Mb) IoU of convex quads; ogul_hloc.geometry.quads.quad_iou when it imports."""
+    """(Ma, Mb) IoU of convex quads (ogul_hloc.geometry.quads.quad_iou, NaN -> 0)."""
     qa = np.asarray(qa, np.float64).reshape(-1, 4, 2)
     qb = np.asarray(qb, np.float64).reshape(-1, 4, 2)
     if len(qa) == 0 or len(qb) == 0:
         return np.zeros((len(qa), len(qb)))
-    try:
-        from .geometry.quads import quad_iou
-    except Exception:  # geometry package broken: fall back to OpenCV on overlapping pairs
-        quad_iou = None
-    if quad_iou is not None:
-        iou = np.asarray(quad_iou(qa, qb), np.float64)
-        if iou.shape == (len(qa), len(qb)):
-            return np.nan_to_num(iou)
-    iou = np.zeros((len(qa), len(qb)))
-    lo = np.maximum(qa.min(1)[:, None], qb.min(1)[None])
-    hi = np.minimum(qa.max(1)[:, None], qb.max(1)[None])
-    i, j = np.nonzero((hi > lo).all(-1))
-    if len(i):
-        iou[i, j] = _quad_iou_pairs(qa[i], qb[j])
-    return iou
+    return np.nan_to_num(np.asarray(quad_iou(qa, qb), np.float64))
 
 
 def fuse_boxes(

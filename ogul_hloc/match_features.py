@@ -38,6 +38,11 @@ confs = {
     },
     "adalam": {"output": "matches-adalam", "model": {"name": "adalam"}},
     "ogul": {"output": "matches-ogul", "model": {"name": "ogul"}},
+    # learned descriptors (ALIKED): mutual NN matches are kept, guided matches fill in
+    "ogul-aliked": {
+        "output": "matches-ogul-aliked",
+        "model": {"name": "ogul", "keep_mutual_nn": True},
+    },
 }
 
 

@@ -320,7 +320,9 @@ def test_fuse_boxes_removes_duplicates():
     assert len(dobj.fuse_boxes(q, np.ones(3), 0.5, max_boxes=1)) == 1
     iou = dobj.quad_iou_matrix(q, q)
     np.testing.assert_allclose(iou[0, 1], 90 / 110, atol=1e-6)
-    np.testing.assert_allclose(dobj._quad_iou_pairs(q[:1], q[1:2]), [90 / 110], atol=1e-6)
+    # corner order and orientation do not matter; disjoint quads give 0
+    np.testing.assert_allclose(dobj.quad_iou_matrix(q[:1, ::-1], np.roll(q[1:2], 1, 1)), 90 / 110)
+    assert iou[0, 2] == 0 and iou.shape == (3, 3)
 
 
 def test_plot_objects(tmp_path):

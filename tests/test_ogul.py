@@ -137,6 +137,26 @@ def test_additional_matches_only_on_unused_features(night_pair):
     assert (sc[m0 >= 0] > 0).all() and (sc[m0 < 0] == 0).all()
 
 
+def test_keep_mutual_nn_keeps_every_mutual_match_and_guided_fills_in(night_pair):
+    s = night_pair
+    data = _data(s)
+    nn = NearestNeighbor()(data)["matches0"][0].numpy()
+    has_nn = nn >= 0
+    out = OGuL({"keep_mutual_nn": True})(data)
+    m0 = out["matches0"][0].numpy()
+    src = out["diagnostics"]["match_source"]
+    assert (m0[has_nn] == nn[has_nn]).all()
+    # guided matches only where NN had none, and they are mostly right there
+    assert (src[has_nn] != 1).all() and (src == 1).sum() > 50
+    gt = dict(map(tuple, s["gt"]))
+    guided = np.nonzero(src == 1)[0]
+    assert np.mean([gt.get(int(i), -2) == m0[i] for i in guided]) > 0.5
+    assert len(np.unique(m0[m0 >= 0])) == int((m0 >= 0).sum())
+    # the default (SIFT) order replaces mutual NN matches inside the supports
+    d0 = OGuL()(data)["matches0"][0].numpy()
+    assert (d0[has_nn] != nn[has_nn]).any()
+
+
 def test_refinement_on_guided_matches_pays_with_noisy_boxes():
     s = make_facade_pair(0, corner_noise=4.0, desc_noise1=5.0, grid=(2, 3), n_points=1500)
     data = _data(s)

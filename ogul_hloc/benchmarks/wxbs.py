@@ -55,7 +55,11 @@ METHODS: dict[str, dict[str, Any]] = {
     "sift+adalam": {"features": "sift", "matcher": "adalam"},
     "sift+ogul": dict(_SIFT_OGUL),
     "aliked+nn-mutual": {"features": "aliked-n16", "matcher": "NN-mutual"},
-    "aliked+ogul": {"features": "aliked-n16", "matcher": "ogul", "objects": "windownet-aliked"},
+    "aliked+ogul": {
+        "features": "aliked-n16",
+        "matcher": "ogul-aliked",
+        "objects": "windownet-aliked",
+    },
     # ablations (paper tables 2-4, and the additions beyond the paper)
     "sift+ogul-O": _boxes("O"),
     "sift+ogul-OA": _boxes("OA"),

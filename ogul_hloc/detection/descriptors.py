@@ -26,6 +26,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .. import logger
+from ..geometry.quads import polygon_area
 
 BACKBONES = ("aliked", "d2net", "raw")
 POOLINGS = ("gem", "avg")
@@ -65,9 +66,7 @@ def square_to_quad_homographies(quads: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 def quad_areas(quads: np.ndarray) -> np.ndarray:
     """Absolute shoelace areas (M,) of quads (M,4,2)."""
-    q = np.asarray(quads, np.float64).reshape(-1, 4, 2)
-    x, y = q[..., 0], q[..., 1]
-    return 0.5 * np.abs((x * np.roll(y, -1, 1) - np.roll(x, -1, 1) * y).sum(1))
+    return np.abs(polygon_area(np.asarray(quads, np.float64).reshape(-1, 4, 2)))
 
 
 def quad_sample_points(quads: np.ndarray, grid: int = 16) -> tuple[np.ndarray, np.ndarray]:

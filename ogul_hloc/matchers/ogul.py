@@ -84,6 +84,12 @@ class OGuL(BaseModel):
       ``nn_check_radius`` px (a facade grid shifted by one window, say).
     - ``keep_confident_nn`` (True): beyond the paper, those confident NN matches are kept before
       guided matching (which then fills in the rest); False gives the paper's order.
+    - ``keep_mutual_nn`` (False): keep every mutual NN match before guided matching, so guided
+      matches only fill in features without one (conf ``ogul-aliked``). For a learned
+      descriptor whose mutual NN matches are mostly right by night (ALIKED on WxBS), replacing
+      them by guided matches of a wrong box homography cost more than the right ones gained
+      (aliked+ogul 0.606 vs 0.689 with this at 10 px, NN 0.685); for SIFT by night, whose mutual
+      NN matches are mostly wrong, replacing them is the gain (0.325 vs 0.273).
     - ``fallback_nn`` (True): with no homography (e.g. < 2 boxes in an image) return plain NN.
     - ``return_diagnostics`` (True): add ``diagnostics`` (numpy arrays): homographies (H,3,3),
       box_homographies (H,3,3) (before refinement on features), box_pairs (P,3)
@@ -110,6 +116,8 @@ class OGuL(BaseModel):
         # keep confident NN matches (mutual + ratio nn_check_ratio) before guided matching, so
         # OGuL only adds where appearance alone is ambiguous (paper order: False)
         "keep_confident_nn": True,
+        # keep all mutual NN matches, guided matches fill in the rest (for learned descriptors)
+        "keep_mutual_nn": False,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
 
@@ -239,7 +247,12 @@ class OGuL(BaseModel):
         return inside, np.nan_to_num(err, nan=np.inf)
 
     def _with_consistent_mutual(self, kp0, kp1, conf_nn, mut_nn, boxes, hulls) -> np.ndarray:
-        """Confident NN matches plus mutual NN matches that a kept homography agrees with."""
+        """Confident NN matches plus mutual NN matches that a kept homography agrees with.
+
+        With ``keep_mutual_nn`` every mutual NN match is kept.
+        """
+        if self.conf["keep_mutual_nn"]:
+            return np.where(mut_nn >= 0, mut_nn, conf_nn)
         out = conf_nn.copy()
         idx = np.nonzero((mut_nn >= 0) & (out < 0))[0]
         if len(idx) == 0:

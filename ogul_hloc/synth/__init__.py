@@ -1,5 +1,5 @@
 """Deterministic synthetic day/night city with exact ground truth (demo and test data)."""
 
-from .city import City, default_conf, generate_city, tiny_conf
+from .city import CITY_CONFS, City, default_conf, generate_city, large_conf, tiny_conf
 
-__all__ = ["City", "default_conf", "generate_city", "tiny_conf"]
+__all__ = ["CITY_CONFS", "City", "default_conf", "generate_city", "large_conf", "tiny_conf"]

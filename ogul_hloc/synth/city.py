@@ -84,6 +84,11 @@ tiny_conf: dict = {
     "tpm": 32.0,
 }
 
+# the default database with three times the queries: one query is 1.7 points, not 5
+large_conf: dict = {**default_conf, "num_queries_day": 60, "num_queries_night": 60}
+
+CITY_CONFS: dict[str, dict] = {"default": default_conf, "tiny": tiny_conf, "large": large_conf}
+
 KINDS = {"db": 0, "query_day": 1, "query_night": 2}
 
 
