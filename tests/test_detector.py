@@ -209,6 +209,24 @@ def test_committed_weights_detect_drawn_facade():
         assert np.all(s >= det.score_threshold)
 
 
+def test_mirrored_inference_is_mirror_equivariant():
+    # with the mirrored pass averaged in, detecting on a mirrored image gives the mirrored boxes
+    # (an image whose sides are multiples of 32 at each scale: no padding breaks the symmetry)
+    img, _ = render_facade(1, size=(384, 512))
+    det = WindowDetector.from_file(WEIGHTS_PATH, 512, flip_scales=(1.0, 2.0))
+    b, s = detect(img, det, score_threshold=0.1)
+    bm, sm = detect(np.ascontiguousarray(img[:, ::-1]), det, score_threshold=0.1)
+    assert len(b) >= 5 and len(b) == len(bm)
+    mirrored = np.stack([511 - bm[:, 2], bm[:, 1], 511 - bm[:, 0], bm[:, 3]], 1)
+    key = np.lexsort((b[:, 1], b[:, 0]))
+    keym = np.lexsort((mirrored[:, 1], mirrored[:, 0]))
+    np.testing.assert_allclose(mirrored[keym], b[key], atol=0.05)
+    np.testing.assert_allclose(sm[keym], s[key], atol=1e-4)
+    # without it the network alone is not equivariant
+    plain = WindowDetector.from_file(WEIGHTS_PATH, 512, flip_scales=())
+    assert not np.allclose(detect(img, plain, score_threshold=0.1)[1].sum(), s.sum(), atol=1e-3)
+
+
 def test_committed_weights_detect_synthetic_city(tmp_path):
     """Issue 4: the trained detector finds the GT window quads of synthetic renders (>= 0.8)."""
     det = load_window_detector()

@@ -81,6 +81,13 @@ def unscale_boxes(boxes: np.ndarray, fx: float, fy: float) -> np.ndarray:
     return b
 
 
+def mirror_output(out: torch.Tensor) -> torch.Tensor:
+    """Map a (5, h, w) WindowNet output of the mirrored input back onto the input's grid."""
+    out = out.flip(-1).clone()
+    out[3] = -out[3]  # the x offset changes sign; the padded width is a multiple of the stride
+    return out
+
+
 class WindowDetector:
     """The learned WindowNet detector (CenterNet-style, stride 4)."""
 
@@ -92,15 +99,20 @@ class WindowDetector:
         score_threshold: float = DEFAULT_WINDOWNET_THRESHOLD,
         base_size: int | None = 512,
         meta: dict | None = None,
+        flip_scales: tuple[float, ...] = (),
     ):
         self.model = model.eval()
         self.score_threshold = float(score_threshold)
         self.base_size = base_size
         self.meta = meta or {}
+        # scales at which the mirrored image is run too and the two outputs are averaged
+        self.flip_scales = tuple(float(f) for f in flip_scales)
 
     @classmethod
-    def from_file(cls, path: Path | str, base_size: int | None = 512) -> WindowDetector:
-        """Load a checkpoint written by `ogul_hloc.detection.train`."""
+    def from_file(
+        cls, path: Path | str, base_size: int | None = 512, flip_scales: tuple | None = None
+    ) -> WindowDetector:
+        """Load a checkpoint written by `ogul_hloc.detection.train` (flip_scales None: its own)."""
         path = Path(path)
         if not path.is_file():
             raise FileNotFoundError(f"window detector weights not found: {path}")
@@ -111,7 +123,9 @@ class WindowDetector:
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"cannot load window detector weights {path}: {e}") from e
         thr = ckpt.get("score_threshold", DEFAULT_WINDOWNET_THRESHOLD)
-        return cls(fuse_batchnorm(model.eval()), thr, base_size, ckpt.get("meta", {}))
+        if flip_scales is None:
+            flip_scales = tuple(ckpt.get("flip_scales", ()))
+        return cls(fuse_batchnorm(model.eval()), thr, base_size, ckpt.get("meta", {}), flip_scales)
 
     @torch.no_grad()
     def detect_single(
@@ -131,6 +145,8 @@ class WindowDetector:
         x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
         x = torch.nn.functional.pad(x, (0, pw, 0, ph))
         out = self.model(x[None])[0]
+        if scale in self.flip_scales:
+            out = (out + mirror_output(self.model(x.flip(-1)[None])[0])) / 2
         boxes, scores = decode(out, score_threshold=min_score, topk=1000)
         boxes = unscale_boxes(boxes.numpy(), fx, fy)
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, w - 0.5)
@@ -172,14 +188,23 @@ def detect(
 
 
 @lru_cache(maxsize=4)
-def _load_cached(path: str, base_size: int | None) -> WindowDetector:
-    return WindowDetector.from_file(path, base_size)
+def _load_cached(path: str, base_size: int | None, flip_scales: tuple | None) -> WindowDetector:
+    return WindowDetector.from_file(path, base_size, flip_scales)
 
 
-def load_window_detector(path: Path | str | None = None, base_size: int | None = 512):
-    """Load WindowNet (default: the committed `ogul_hloc/weights/windownet.pt`), cached."""
+def load_window_detector(
+    path: Path | str | None = None,
+    base_size: int | None = 512,
+    flip_scales: list[float] | tuple[float, ...] | None = None,
+):
+    """Load WindowNet (default: the committed `ogul_hloc/weights/windownet.pt`), cached.
+
+    ``flip_scales``: scales at which the mirrored image is also run and the outputs averaged
+    (None: the checkpoint's setting, chosen on the validation split).
+    """
     p = Path(path) if path is not None else WEIGHTS_PATH
-    det = _load_cached(str(p.resolve()), base_size)
+    flips = None if flip_scales is None else tuple(float(f) for f in flip_scales)
+    det = _load_cached(str(p.resolve()), base_size, flips)
     logger.debug("window detector %s, threshold %.3f", p, det.score_threshold)
     return det
 

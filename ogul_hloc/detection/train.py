@@ -349,15 +349,21 @@ def train(
 
 
 def calibrate(
-    weights: Path, data: Path, names: list[str], out_json: Path | None = None, beta: float = 3.0
+    weights: Path,
+    data: Path,
+    names: list[str],
+    out_json: Path | None = None,
+    beta: float = 3.0,
+    flip_scales: tuple[float, ...] = (2.0,),
 ) -> dict:
     """Evaluate on validation names, choose the recall-favouring operating threshold (max
-    F_beta at IoU 0.5, ×1+×2; beta 3 as labels are incomplete) and store it in the checkpoint."""
+    F_beta at IoU 0.5, ×1+×2; beta 3 as labels are incomplete) and store it in the checkpoint,
+    with the scales at which the mirrored image is averaged in (``flip_scales``)."""
     from .detector import WindowDetector, detect
     from .evaluate import choose_threshold, evaluate_detections, split_day_night
     from .labelme import label_path, read_label_boxes, read_rgb
 
-    det = WindowDetector.from_file(weights)
+    det = WindowDetector.from_file(weights, flip_scales=tuple(flip_scales))
     preds, gts = {}, {}
     t_total = 0.0
     for n in names:
@@ -368,6 +374,7 @@ def calibrate(
         gts[n] = read_label_boxes(label_path(data, n))
     thr = choose_threshold(preds, gts, beta=beta)
     res = {"score_threshold": thr, "beta": beta, "time_per_image_s": t_total / max(len(names), 1)}
+    res["flip_scales"] = list(det.flip_scales)
     for part, sub in split_day_night(list(names)).items():
         if not sub:
             continue
@@ -376,6 +383,7 @@ def calibrate(
                      "n_gt": r["n_gt"], "recall_all": r["recall_all"]}  # fmt: skip
     ckpt = torch.load(weights, map_location="cpu", weights_only=False)
     ckpt["score_threshold"] = thr
+    ckpt["flip_scales"] = list(det.flip_scales)
     ckpt["meta"]["validation"] = res
     tmp = Path(str(weights) + ".tmp")
     torch.save(ckpt, tmp)
@@ -407,7 +415,13 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--calibrate-only", action="store_true")
     ap.add_argument("--beta", type=float, default=3.0, help="F_beta for the operating threshold")
     ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint")
+    ap.add_argument(
+        "--flip-scales",
+        default="2",
+        help="scales at which the mirrored image is averaged in at inference (comma list, '' none)",
+    )
     args = ap.parse_args(argv)
+    flips = tuple(float(f) for f in args.flip_scales.split(",") if f.strip())
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(1)
     split = load_split(args.split) if args.split else load_split()
@@ -420,7 +434,8 @@ def main(argv: list[str] | None = None) -> None:
             meta_extra={"n_train_images": len(names), "threads": args.threads}, init=args.init,
         )  # fmt: skip
     if not args.no_calibrate:
-        calibrate(args.out, args.data, split["val"], args.out.with_suffix(".val.json"), args.beta)
+        out_json = args.out.with_suffix(".val.json")
+        calibrate(args.out, args.data, split["val"], out_json, args.beta, flips)
 
 
 if __name__ == "__main__":
