@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 from collections import OrderedDict
 from pathlib import Path
 
@@ -87,6 +88,35 @@ def make_data(feats0: dict, feats1: dict, name0: str, name1: str) -> dict:
     return data
 
 
+CONF_ATTR = "matcher_conf"
+# where a store lives does not change the matches
+_CONF_IGNORED = ("objects",)
+
+
+def conf_fingerprint(model_conf: dict) -> str:
+    """JSON of a matcher's resolved conf (defaults included), as stored in the matches file."""
+    c = {k: v for k, v in dict(model_conf).items() if k not in _CONF_IGNORED}
+    return json.dumps(c, sort_keys=True, default=str)
+
+
+def check_matcher_conf(path: Path, fingerprint: str, overwrite: bool) -> bool:
+    """Refuse to resume a matches file written with another matcher conf; True if it has none."""
+    if overwrite or not path.exists():
+        return True
+    with open_h5(path) as f:
+        old = f.attrs.get(CONF_ATTR)
+    if old is None:
+        return False  # an older file: resumed as before, left unlabelled
+    if old != fingerprint:
+        a, b = json.loads(old), json.loads(fingerprint)
+        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
+        raise StoreError(
+            f"{path} holds matches of another matcher conf (differs in {', '.join(diff)}); "
+            "pass overwrite=True (--overwrite) or write to a new file"
+        )
+    return True
+
+
 def find_unique_new_pairs(pairs: list[tuple[str, str]], match_path: Path | None, overwrite: bool):
     """Drop duplicate pairs (either order) and pairs already in the matches file."""
     seen: set[tuple[str, str]] = set()
@@ -150,12 +180,18 @@ def main(
                     f"{pairs}:{lineno}: pair ({a}, {b}): image '{name}' is missing from the "
                     f"features file {path}"
                 )
+    model = build_matcher(conf)
+    fingerprint = conf_fingerprint(model.conf)
+    label = check_matcher_conf(matches, fingerprint, overwrite)
     todo = find_unique_new_pairs(pair_list, matches, overwrite)
     if not todo:
         logger.info("Skipping matching: all pairs are in %s", matches)
         return matches
     logger.info("Matching %d pairs with %s into %s", len(todo), conf["model"]["name"], matches)
-    model = build_matcher(conf)
+    if label:
+        matches.parent.mkdir(parents=True, exist_ok=True)
+        with open_h5(matches, "a") as f:
+            f.attrs[CONF_ATTR] = fingerprint
     cache = FeatureCache()
     for a, b in tqdm(todo, desc="match", unit="pair"):
         data = make_data(cache.get(features_q, a), cache.get(features_r, b), a, b)

@@ -185,6 +185,28 @@ def test_empty_image_matches_without_crash(tmp_path):
         assert m.shape == (0, 2)
 
 
+def test_resuming_with_another_matcher_conf_is_refused(tmp_path):
+    for n, name in enumerate(("a.png", "b.png", "c.png")):
+        write_feats(tmp_path / "f.h5", name, 60, seed=n)
+    first = write_pairs(tmp_path / "p1.txt", [("a.png", "b.png")])
+    both = write_pairs(tmp_path / "p2.txt", [("a.png", "b.png"), ("a.png", "c.png")])
+    mp = tmp_path / "m.h5"
+    match_features.main(match_features.confs["NN-mutual"], first, tmp_path / "f.h5", matches=mp)
+    before = io.get_matches(mp, "a.png", "b.png")[0].copy()
+    # the same conf resumes (only the new pair is matched)
+    match_features.main(match_features.confs["NN-mutual"], both, tmp_path / "f.h5", matches=mp)
+    np.testing.assert_array_equal(io.get_matches(mp, "a.png", "b.png")[0], before)
+    assert io.get_matches(mp, "a.png", "c.png")[0].shape[1] == 2
+    # another conf (even with every pair present) names the file and the differing key
+    with pytest.raises(io.StoreError, match=r"m\.h5.*ratio_threshold"):
+        match_features.main(match_features.confs["NN-ratio"], both, tmp_path / "f.h5", matches=mp)
+    np.testing.assert_array_equal(io.get_matches(mp, "a.png", "b.png")[0], before)
+    ratio = match_features.confs["NN-ratio"]
+    match_features.main(ratio, both, tmp_path / "f.h5", matches=mp, overwrite=True)
+    assert len(io.get_matches(mp, "a.png", "b.png")[0]) <= len(before)
+    match_features.main(ratio, both, tmp_path / "f.h5", matches=mp)  # now labelled NN-ratio
+
+
 def test_malformed_pairs_line_reports_line_number(tmp_path):
     p = tmp_path / "pairs.txt"
     p.write_text("a.png b.png\n# comment\nc.png\n")
