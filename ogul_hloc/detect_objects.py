@@ -318,10 +318,15 @@ class ObjectPipeline:
     def attrs(self) -> dict[str, str]:
         """Group attrs: detector, geometry and descriptor settings as JSON strings."""
         return {
-            "detector": _json_attr(self.det_conf),
+            "detector": _json_attr({**self.det_conf, **self._detector_settings()}),
             "geometry": _json_attr(self.geo_conf),
             "descriptor": _json_attr({**self.desc_conf, **self.backbone.settings()}),
         }
+
+    def _detector_settings(self) -> dict[str, Any]:
+        """The loaded detector's effective settings (operating threshold, mirrored scales)."""
+        keys = ("score_threshold", "base_size", "flip_scales")
+        return {k: getattr(self.detector, k) for k in keys if hasattr(self.detector, k)}
 
     def _detect(self, image: np.ndarray, scales=None) -> tuple[np.ndarray, np.ndarray]:
         from .detection.detector import detect

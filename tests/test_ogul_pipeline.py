@@ -14,7 +14,9 @@ import pytest
 from ogul_hloc import detect_objects, extract_features, match_features
 from ogul_hloc.benchmarks import speed, wxbs
 from ogul_hloc.cli import main as cli_main
+from ogul_hloc.detection.detector import load_window_detector
 from ogul_hloc.synth import City, generate_city, tiny_conf
+from ogul_hloc.utils.io import read_objects
 from ogul_hloc.utils.parsers import write_pairs
 
 from .test_io import hloc_style_get_matches
@@ -40,6 +42,10 @@ def test_ogul_matches_are_read_by_hloc_readers(city, tmp_path):
         image_list=names,
         objects_path=tmp_path / "objects.h5",
     )
+    # the store records the detector's effective operating point
+    det_attrs = json.loads(read_objects(objects, db)["attrs"]["detector"])
+    thr = load_window_detector().score_threshold
+    assert det_attrs["score_threshold"] == pytest.approx(thr) and "flip_scales" in det_attrs
     conf = copy.deepcopy(match_features.confs["ogul"])
     conf["model"]["objects"] = str(objects)
     pairs = write_pairs(tmp_path / "pairs.txt", [(night, db), (db, db)])
