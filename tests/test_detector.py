@@ -275,21 +275,48 @@ def test_corrupt_image_error_names_file(tmp_path):
         read_rgb(tmp_path / "missing.png")
 
 
-def test_benchmark_on_generated_folder(tmp_path):
-    from ogul_hloc.benchmarks.detection import run_detection_benchmark
-
-    (tmp_path / "images").mkdir()
-    (tmp_path / "labels").mkdir()
+def labelme_folder(root: Path, n: int = 2) -> dict[str, int]:
+    """Rendered facades in LabelMeFacade layout (the second one named as a night image)."""
+    (root / "images").mkdir()
+    (root / "labels").mkdir()
     n_gt = {}
-    for i in range(2):
+    for i in range(n):
         img, boxes = render_facade(10 + i, (240, 320), rows=2, cols=3)
         lab = np.zeros_like(img)
         for x0, y0, x1, y1 in np.round(boxes + 0.5).astype(int):
             lab[y0:y1, x0:x1] = WINDOW_RGB
         name = f"facade{i}" if i == 0 else f"x_barcelona_spain_night_{i}"
-        cv2.imwrite(str(tmp_path / "images" / f"{name}.jpg"), img[..., ::-1])
-        cv2.imwrite(str(tmp_path / "labels" / f"{name}.png"), lab[..., ::-1])
+        cv2.imwrite(str(root / "images" / f"{name}.jpg"), img[..., ::-1])
+        cv2.imwrite(str(root / "labels" / f"{name}.png"), lab[..., ::-1])
         n_gt[f"{name}.jpg"] = len(boxes)
+    return n_gt
+
+
+def test_calibration_stores_a_threshold_per_inference_mode(tmp_path):
+    import shutil
+
+    from ogul_hloc.detection.train import calibrate
+
+    labelme_folder(tmp_path)
+    weights = tmp_path / "wn.pt"
+    shutil.copy(WEIGHTS_PATH, weights)
+    names = sorted(p.name for p in (tmp_path / "images").iterdir())
+    res = calibrate(weights, tmp_path, names, tmp_path / "wn.val.json", flip_scales=(2.0,))
+    assert set(res["modes"]) == {"plain", "mirror@2"} and res["flip_scales"] == [2.0]
+    assert json.loads((tmp_path / "wn.val.json").read_text())["modes"].keys() == res["modes"].keys()
+    for mode in res["modes"].values():
+        assert mode["day"]["recall50"] >= 0.8
+    det = WindowDetector.from_file(weights)
+    assert det.flip_scales == (2.0,)
+    assert det.score_threshold == pytest.approx(res["modes"]["mirror@2"]["score_threshold"])
+    plain = WindowDetector.from_file(weights, flip_scales=())
+    assert plain.score_threshold == pytest.approx(res["modes"]["plain"]["score_threshold"])
+
+
+def test_benchmark_on_generated_folder(tmp_path):
+    from ogul_hloc.benchmarks.detection import run_detection_benchmark
+
+    n_gt = labelme_folder(tmp_path)
     out = tmp_path / "res.json"
     res = run_detection_benchmark(tmp_path / "images", tmp_path / "labels", out, ("mser",))
     saved = json.loads(out.read_text())

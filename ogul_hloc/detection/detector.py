@@ -81,6 +81,13 @@ def unscale_boxes(boxes: np.ndarray, fx: float, fy: float) -> np.ndarray:
     return b
 
 
+def inference_mode(flip_scales: tuple[float, ...] | list[float]) -> str:
+    """Name of an inference mode in a checkpoint's thresholds: 'plain' or 'mirror@2' etc."""
+    if not flip_scales:
+        return "plain"
+    return "mirror@" + ",".join(f"{float(f):g}" for f in flip_scales)
+
+
 def mirror_output(out: torch.Tensor) -> torch.Tensor:
     """Map a (5, h, w) WindowNet output of the mirrored input back onto the input's grid."""
     out = out.flip(-1).clone()
@@ -125,6 +132,13 @@ class WindowDetector:
         thr = ckpt.get("score_threshold", DEFAULT_WINDOWNET_THRESHOLD)
         if flip_scales is None:
             flip_scales = tuple(ckpt.get("flip_scales", ()))
+        # each inference mode has its own calibrated threshold (older checkpoints: one)
+        mode = inference_mode(flip_scales)
+        thresholds = ckpt.get("score_thresholds", {})
+        if mode in thresholds:
+            thr = thresholds[mode]
+        elif tuple(flip_scales) != tuple(ckpt.get("flip_scales", ())):
+            logger.warning(f"{path}: no threshold calibrated for {mode}; using {thr:.3f}")
         return cls(fuse_batchnorm(model.eval()), thr, base_size, ckpt.get("meta", {}), flip_scales)
 
     @torch.no_grad()

@@ -357,33 +357,43 @@ def calibrate(
     flip_scales: tuple[float, ...] = (2.0,),
 ) -> dict:
     """Evaluate on validation names, choose the recall-favouring operating threshold (max
-    F_beta at IoU 0.5, ×1+×2; beta 3 as labels are incomplete) and store it in the checkpoint,
-    with the scales at which the mirrored image is averaged in (``flip_scales``)."""
-    from .detector import WindowDetector, detect
+    F_beta at IoU 0.5, ×1+×2; beta 3 as labels are incomplete) and store it in the checkpoint.
+
+    The default inference mode mirrors the image at ``flip_scales``; the plain mode (no mirror)
+    is calibrated too, so a conf that turns mirroring off gets its own threshold.
+    """
+    from .detector import WindowDetector, detect, inference_mode
     from .evaluate import choose_threshold, evaluate_detections, split_day_night
     from .labelme import label_path, read_label_boxes, read_rgb
 
-    det = WindowDetector.from_file(weights, flip_scales=tuple(flip_scales))
-    preds, gts = {}, {}
-    t_total = 0.0
-    for n in names:
-        img = read_rgb(Path(data) / "images" / n)
-        t = time.time()
-        preds[n] = detect(img, det, scales=(1.0, 2.0), score_threshold=0.02)
-        t_total += time.time() - t
-        gts[n] = read_label_boxes(label_path(data, n))
-    thr = choose_threshold(preds, gts, beta=beta)
-    res = {"score_threshold": thr, "beta": beta, "time_per_image_s": t_total / max(len(names), 1)}
-    res["flip_scales"] = list(det.flip_scales)
-    for part, sub in split_day_night(list(names)).items():
-        if not sub:
-            continue
-        r = evaluate_detections({k: preds[k] for k in sub}, {k: gts[k] for k in sub}, thr)
-        res[part] = {"ap50": r["ap50"], "recall50": r["recall50"], "n_images": len(sub),
-                     "n_gt": r["n_gt"], "recall_all": r["recall_all"]}  # fmt: skip
+    gts = {n: read_label_boxes(label_path(data, n)) for n in names}
+    images = {n: read_rgb(Path(data) / "images" / n) for n in names}
+    modes = [tuple(flip_scales)] + ([()] if flip_scales else [])
+    results = {}
+    for flips in modes:
+        det = WindowDetector.from_file(weights, flip_scales=flips)
+        preds = {}
+        t_total = 0.0
+        for n in names:
+            t = time.time()
+            preds[n] = detect(images[n], det, scales=(1.0, 2.0), score_threshold=0.02)
+            t_total += time.time() - t
+        thr = choose_threshold(preds, gts, beta=beta)
+        res = {"score_threshold": thr, "beta": beta}
+        res["time_per_image_s"] = t_total / max(len(names), 1)
+        res["flip_scales"] = list(det.flip_scales)
+        for part, sub in split_day_night(list(names)).items():
+            if not sub:
+                continue
+            r = evaluate_detections({k: preds[k] for k in sub}, {k: gts[k] for k in sub}, thr)
+            res[part] = {"ap50": r["ap50"], "recall50": r["recall50"], "n_images": len(sub),
+                         "n_gt": r["n_gt"], "recall_all": r["recall_all"]}  # fmt: skip
+        results[inference_mode(flips)] = res
+    res = {**results[inference_mode(modes[0])], "modes": results}
     ckpt = torch.load(weights, map_location="cpu", weights_only=False)
-    ckpt["score_threshold"] = thr
-    ckpt["flip_scales"] = list(det.flip_scales)
+    ckpt["score_threshold"] = res["score_threshold"]
+    ckpt["flip_scales"] = list(modes[0])
+    ckpt["score_thresholds"] = {k: r["score_threshold"] for k, r in results.items()}
     ckpt["meta"]["validation"] = res
     tmp = Path(str(weights) + ".tmp")
     torch.save(ckpt, tmp)
