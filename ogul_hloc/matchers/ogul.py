@@ -56,10 +56,12 @@ class OGuL(BaseModel):
     - ``vp_constraint`` (False): refit each homography on its boxes with the plane's vertical /
       horizontal VP pairs as homogeneous correspondences (the paper's refit); ``vp_weight``
       (4.0) weight of one VP relative to one corner; ``vp_max_angle`` (10°) a VP pair is used
-      only if the box-only fit predicts it within that angle. Off by default: with the shipped
+      only if the box-only fit predicts it within that angle. Off by default: with the previous
       detector the box-only refit measured better on the WxBS night pairs (SIFT 0.325 vs 0.273
-      at 10 px; ALIKED 0.639 vs 0.628) and on the synthetic city by night (25 / 40 / 60 vs
-      20 / 30 / 60), equal by day; it helps on synthetic pairs with exact VPs and noisy corners.
+      at 10 px) and on the synthetic city by night (25 / 40 / 60 vs 20 / 30 / 60); with the
+      shipped one the two are within noise (WxBS 0.305 vs 0.336, city night 30 / 50 / 70 vs
+      30 / 50 / 75 with the database model unchanged). It helps on synthetic pairs with exact
+      VPs and noisy corners.
     - ``max_scale`` (8), ``max_condition`` (50): degenerate-homography limits (linear scale
       anywhere on the support, condition number in normalised frames); flips and the line at
       infinity crossing the support are always rejected.
@@ -88,8 +90,9 @@ class OGuL(BaseModel):
       matches only fill in features without one (conf ``ogul-aliked``). For a learned
       descriptor whose mutual NN matches are mostly right by night (ALIKED on WxBS), replacing
       them by guided matches of a wrong box homography cost more than the right ones gained
-      (aliked+ogul 0.606 vs 0.689 with this at 10 px, NN 0.685); for SIFT by night, whose mutual
-      NN matches are mostly wrong, replacing them is the gain (0.325 vs 0.273).
+      (previous detector: aliked+ogul 0.606 vs 0.689 with this at 10 px, NN 0.685); for SIFT by
+      night, whose mutual NN matches are mostly wrong, replacing them is the gain (0.325 vs
+      0.273).
     - ``fallback_nn`` (True): with no homography (e.g. < 2 boxes in an image) return plain NN.
     - ``return_diagnostics`` (True): add ``diagnostics`` (numpy arrays): homographies (H,3,3),
       box_homographies (H,3,3) (before refinement on features), box_pairs (P,3)
