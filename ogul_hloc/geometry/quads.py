@@ -7,6 +7,7 @@ import numpy as np
 __all__ = [
     "boxes_to_quads",
     "convex_intersection_area",
+    "cross2d",
     "polygon_area",
     "quad_iou",
     "quads_to_boxes",
@@ -28,23 +29,23 @@ def quads_to_boxes(quads: np.ndarray) -> np.ndarray:
     return np.concatenate([q.min(1), q.max(1)], axis=1)
 
 
+def cross2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """z-component of the 2D cross product of (..., 2) arrays."""
+    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+
+
 def polygon_area(poly: np.ndarray, count: np.ndarray | None = None) -> np.ndarray:
     """Signed shoelace area of (..., V, 2) polygons; vertices beyond ``count`` are ignored."""
     p = np.asarray(poly, np.float64)
     v = p.shape[-2]
     if count is None:
         nxt = np.roll(p, -1, axis=-2)
-        return 0.5 * np.sum(p[..., 0] * nxt[..., 1] - nxt[..., 0] * p[..., 1], axis=-1)
+        return 0.5 * np.sum(cross2d(p, nxt), axis=-1)
     idx = np.arange(v)
     valid = idx < count[..., None]
     nxt_idx = np.where(idx + 1 < count[..., None], idx + 1, 0)
     nxt = np.take_along_axis(p, np.broadcast_to(nxt_idx[..., None], p.shape), axis=-2)
-    cr = p[..., 0] * nxt[..., 1] - nxt[..., 0] * p[..., 1]
-    return 0.5 * np.sum(np.where(valid, cr, 0.0), axis=-1)
-
-
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]
+    return 0.5 * np.sum(np.where(valid, cross2d(p, nxt), 0.0), axis=-1)
 
 
 def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) -> np.ndarray:
@@ -59,8 +60,8 @@ def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) 
     ea = np.roll(qa, -1, axis=1) - qa  # (P, 4, 2) edge vectors
     eb = np.roll(qb, -1, axis=1) - qb
     # vertices of a inside b (left of / on every edge of b) and vice versa
-    sa = _cross(eb[:, None], qa[:, :, None] - qb[:, None])  # (P, 4a, 4b)
-    sb = _cross(ea[:, None], qb[:, :, None] - qa[:, None])  # (P, 4b, 4a)
+    sa = cross2d(eb[:, None], qa[:, :, None] - qb[:, None])  # (P, 4a, 4b)
+    sb = cross2d(ea[:, None], qb[:, :, None] - qa[:, None])  # (P, 4b, 4a)
     scale_a = np.linalg.norm(eb, axis=-1)[:, None] * eps
     scale_b = np.linalg.norm(ea, axis=-1)[:, None] * eps
     in_a = np.all(sa >= -scale_a, axis=2)
@@ -68,11 +69,11 @@ def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) 
     # edge-edge crossings: a_i + t ea_i = b_j + u eb_j
     r, sv = ea[:, :, None], eb[:, None]  # (P, 4, 1, 2), (P, 1, 4, 2)
     d = qb[:, None] - qa[:, :, None]  # (P, 4, 4, 2)
-    den = _cross(r, sv)
+    den = cross2d(r, sv)
     ok_den = np.abs(den) > 1e-12
     den = np.where(ok_den, den, 1.0)
-    t = _cross(d, sv) / den
-    u = _cross(d, r) / den
+    t = cross2d(d, sv) / den
+    u = cross2d(d, r) / den
     hit = ok_den & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
     x = qa[:, :, None] + t[..., None] * r  # (P, 4, 4, 2)
     pts = np.concatenate([qa, qb, x.reshape(p_, 16, 2)], axis=1)  # (P, 24, 2)
@@ -85,8 +86,7 @@ def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) 
     ang = np.arctan2(pts[..., 1] - c[..., 1], pts[..., 0] - c[..., 0])
     order = np.argsort(ang, axis=1)
     pts = np.take_along_axis(pts, order[..., None], axis=1)
-    area = 0.5 * np.sum(_cross(pts, np.roll(pts, -1, axis=1)), axis=1)
-    return np.where(n >= 3, np.abs(area), 0.0)
+    return np.where(n >= 3, np.abs(polygon_area(pts)), 0.0)
 
 
 def quad_iou(quads_a: np.ndarray, quads_b: np.ndarray, chunk: int = 16384) -> np.ndarray:

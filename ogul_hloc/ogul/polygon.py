@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry.quads import _cross, convex_intersection_area, polygon_area
+from ..geometry.quads import convex_intersection_area, cross2d, polygon_area
 
 
 def is_valid_quad(quads: np.ndarray, min_area: float = 1e-6) -> np.ndarray:
@@ -15,7 +15,7 @@ def is_valid_quad(quads: np.ndarray, min_area: float = 1e-6) -> np.ndarray:
     finite = np.isfinite(quads).all(axis=(1, 2))
     q = np.nan_to_num(quads)
     e = np.roll(q, -1, axis=1) - q  # edges v_i -> v_{i+1}
-    turns = _cross(e, np.roll(e, -1, axis=1))  # (M, 4)
+    turns = cross2d(e, np.roll(e, -1, axis=1))  # (M, 4)
     scale = np.maximum(np.abs(e).max(axis=(1, 2)), 1e-12) ** 2
     convex = (turns > 1e-9 * scale[:, None]).all(1)
     return finite & convex & (polygon_area(q) > min_area)
