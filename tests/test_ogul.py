@@ -155,6 +155,9 @@ def test_keep_mutual_nn_keeps_every_mutual_match_and_guided_fills_in(night_pair)
     # the default (SIFT) order replaces mutual NN matches inside the supports
     d0 = OGuL()(data)["matches0"][0].numpy()
     assert (d0[has_nn] != nn[has_nn]).any()
+    # keep_mutual_nn acts on its own, without keep_confident_nn
+    alone = OGuL({"keep_mutual_nn": True, "keep_confident_nn": False})(data)["matches0"][0]
+    assert (alone.numpy() == m0).all()
 
 
 def test_refinement_on_guided_matches_pays_with_noisy_boxes():
@@ -162,7 +165,9 @@ def test_refinement_on_guided_matches_pays_with_noisy_boxes():
     data = _data(s)
     res = {}
     for refine in (False, True):
+        # similarity-only ranking: the distance prior alone already recovers part of the gap
         conf = {"refine_guided": refine, "r_search": 20, "r_search_refined": 4}
+        conf["guided_distance_weight"] = 0.0
         out = OGuL({**conf, "additional_matches": False})(data)
         d = out["diagnostics"]
         res[refine] = recall_precision(out["matches0"][0].numpy(), s["gt"]) + (
@@ -471,3 +476,29 @@ def test_batched_homography_fit_equals_single_fits():
         assert corner_error(H_b[b], H_s, p0[b, :n]) < 1e-6
     _, ok = fit_homographies(p0[:1, :3], p1[:1, :3], mask[:1, :3])
     assert not ok[0]  # fewer than 4 pairs
+
+
+def test_distance_weight_prefers_the_keypoint_at_the_projection():
+    from ogul_hloc.ogul.guided import guided_matching
+
+    rng = np.random.default_rng(0)
+    n = 200
+    kp0 = rng.uniform(100, 900, (n, 2))
+    H = np.array([[1.1, 0.05, 20.0], [-0.02, 0.95, -10.0], [0.0, 0.0, 1.0]])
+    true1, _ = project(H, kp0)
+    true1 = true1 + rng.normal(0, 0.5, (n, 2))  # the right keypoint: within a pixel
+    ang = rng.uniform(0, 2 * np.pi, n)
+    decoy1 = true1 + 8.0 * np.stack([np.cos(ang), np.sin(ang)], 1)  # 8 px away, inside r = 10
+    kp1 = np.concatenate([true1, decoy1])
+    # night-like similarities: the decoy is a little more similar than the right keypoint
+    sim = np.full((n, 2 * n), -1.0)
+    sim[np.arange(n), np.arange(n)] = 0.80
+    sim[np.arange(n), n + np.arange(n)] = 0.85
+    hull = np.array([[0.0, 0.0], [1000.0, 0.0], [1000.0, 1000.0], [0.0, 1000.0]])
+    right = {}
+    for w in (0.0, 0.3):
+        conf = {"r_search": 10.0, "guided_distance_weight": w}
+        m0 = guided_matching(kp0, kp1, sim, H[None], [hull], conf)["matches0"]
+        assert (m0 >= 0).all()
+        right[w] = float(np.mean(m0 == np.arange(n)))
+    assert right[0.0] == 0.0 and right[0.3] == 1.0

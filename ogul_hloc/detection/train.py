@@ -354,13 +354,14 @@ def calibrate(
     names: list[str],
     out_json: Path | None = None,
     beta: float = 3.0,
-    flip_scales: tuple[float, ...] = (2.0,),
+    flip_scales: tuple[float, ...] = (),
 ) -> dict:
     """Evaluate on validation names, choose the recall-favouring operating threshold (max
     F_beta at IoU 0.5, ×1+×2; beta 3 as labels are incomplete) and store it in the checkpoint.
 
-    The default inference mode mirrors the image at ``flip_scales``; the plain mode (no mirror)
-    is calibrated too, so a conf that turns mirroring off gets its own threshold.
+    The checkpoint's inference mode mirrors the image at ``flip_scales`` (default none: the
+    plain mode, as shipped); with flip scales the plain mode is calibrated too, so a conf that
+    turns mirroring off gets its own threshold.
     """
     from .detector import WindowDetector, detect, inference_mode
     from .evaluate import choose_threshold, evaluate_detections, split_day_night
@@ -427,8 +428,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint")
     ap.add_argument(
         "--flip-scales",
-        default="2",
-        help="scales at which the mirrored image is averaged in at inference (comma list, '' none)",
+        default="",
+        help="scales at which the mirrored image is averaged in at inference (comma list; "
+        "default none, the shipped plain mode)",
     )
     args = ap.parse_args(argv)
     flips = tuple(float(f) for f in args.flip_scales.split(",") if f.strip())

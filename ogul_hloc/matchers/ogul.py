@@ -66,6 +66,12 @@ class OGuL(BaseModel):
       anywhere on the support, condition number in normalised frames); flips and the line at
       infinity crossing the support are always rejected.
     - ``r_search`` (10 px): guided search radius around the projection.
+    - ``guided_distance_weight`` (0.3): candidates within r_search are ranked by similarity
+      - w·(d / r_search)², d their distance to the projection, so a precise homography's own
+      keypoint beats a slightly more similar neighbour (night descriptors are noisy). Chosen on
+      the synthetic cities and WxBS (w = 0 / 0.2 / 0.3 / 0.5, shipped detector before the last
+      one): large city by night at (0.25 m, 2°) 30.0 / 36.7 / 38.3 / 33.3, WxBS sift+ogul night
+      at 10 px 0.305 / 0.314 / 0.352 / 0.310, by day 0.163 / 0.152 / 0.143 / 0.194.
     - ``guided_ratio_threshold`` (None): ratio test among the in-radius candidates.
     - ``guided_mutual`` (False): the matched keypoint of image 1, projected back by H⁻¹, must
       find the same feature as its most similar within r_search.
@@ -87,7 +93,8 @@ class OGuL(BaseModel):
     - ``keep_confident_nn`` (True): beyond the paper, those confident NN matches are kept before
       guided matching (which then fills in the rest); False gives the paper's order.
     - ``keep_mutual_nn`` (False): keep every mutual NN match before guided matching, so guided
-      matches only fill in features without one (conf ``ogul-aliked``). For a learned
+      matches only fill in features without one (conf ``ogul-aliked``; acts whatever
+      ``keep_confident_nn`` says). Both keep options need ``additional_matches``. For a learned
       descriptor whose mutual NN matches are mostly right by night (ALIKED on WxBS), replacing
       them by guided matches of a wrong box homography cost more than the right ones gained
       (previous detector: aliked+ogul 0.606 vs 0.689 with this at 10 px, NN 0.685); for SIFT by
@@ -125,7 +132,9 @@ class OGuL(BaseModel):
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
 
     def _init(self, conf: dict) -> None:
-        pass
+        if not conf["additional_matches"] and (conf["keep_confident_nn"] or conf["keep_mutual_nn"]):
+            # kept NN matches are additional matches: without them only guided matches remain
+            logger.debug("OGuL: additional_matches off, so no NN match is kept before guided ones")
 
     def _objects(self, data: dict, i: int) -> dict[str, np.ndarray]:
         key = f"objects{i}"
@@ -167,7 +176,9 @@ class OGuL(BaseModel):
             hulls.append(convex_hull(obj0["boxes"][b0].reshape(-1, 2)))
         vetoed = np.zeros(len(boxes), bool)
         conf_nn = mut_nn = top = None
-        if len(boxes) and (self.conf["nn_check"] or self.conf["keep_confident_nn"]):
+        keep_nn = self.conf["keep_confident_nn"] or self.conf["keep_mutual_nn"]
+        keep_nn = keep_nn and self.conf["additional_matches"]
+        if len(boxes) and (self.conf["nn_check"] or keep_nn):
             # top-8: the NN pass on the remaining features reuses it for most rows / columns
             top = topk_rows_cols(sim, 8) if n0 and n1 else None
             conf_nn, mut_nn = self._full_nn(top, n0)
@@ -181,7 +192,7 @@ class OGuL(BaseModel):
                 g["refined"] = np.zeros(len(boxes), np.uint8)
         if len(boxes):
             pre0 = pre1 = None
-            if self.conf["keep_confident_nn"] and self.conf["additional_matches"]:
+            if keep_nn:
                 conf_nn = self._with_consistent_mutual(kp0, kp1, conf_nn, mut_nn, boxes, hulls)
                 keep = conf_nn >= 0
                 m0[torch.from_numpy(keep)] = torch.from_numpy(conf_nn[keep])

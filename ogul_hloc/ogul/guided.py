@@ -18,6 +18,7 @@ GUIDED_DEFAULTS = {
     "r_search": 10.0,
     "guided_ratio_threshold": None,
     "guided_mutual": False,
+    "guided_distance_weight": 0.3,
     "max_candidates": 32,
     "support_margin": 0.25,
     "support_margin_px": 10.0,
@@ -78,24 +79,31 @@ def _best_in_radius(
     allowed: np.ndarray,
     r_search: float,
     max_candidates: int,
+    distance_weight: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each projected point, the most similar allowed tree point within r (dense, padded).
 
-    Returns (index (P,), best similarity (P,) or -inf, second best (P,) or -inf).
+    With ``distance_weight`` w the candidates are ranked by similarity - w·(d / r)², d the
+    distance to the projection. Returns (index (P,), similarity of the best (P,) or -inf,
+    similarity of the second best (P,) or -inf).
     """
     k = int(min(max_candidates, n))
-    _, cand = tree.query(proj, k=k, distance_upper_bound=r_search)
-    cand = cand.reshape(len(proj), k)
+    dist, cand = tree.query(proj, k=k, distance_upper_bound=r_search)
+    cand, dist = cand.reshape(len(proj), k), dist.reshape(len(proj), k)
     valid = cand < n
     cand = np.where(valid, cand, 0)
     valid &= allowed[cand]
     s = np.where(valid, sim_of(cand), -np.inf)
+    rank = s
+    if distance_weight:
+        rank = s - distance_weight * (np.where(valid, dist, 0.0) / r_search) ** 2
     if k >= 2:
-        top2 = np.argpartition(-s, 1, axis=1)[:, :2]
-        s2 = np.take_along_axis(s, top2, 1)
-        swap = s2[:, 1] > s2[:, 0]
+        top2 = np.argpartition(-rank, 1, axis=1)[:, :2]
+        r2 = np.take_along_axis(rank, top2, 1)
+        swap = r2[:, 1] > r2[:, 0]
         first = np.where(swap, top2[:, 1], top2[:, 0])
-        second = np.where(swap, s2[:, 0], s2[:, 1])
+        other = np.where(swap, top2[:, 0], top2[:, 1])
+        second = np.take_along_axis(s, other[:, None], 1)[:, 0]
     else:
         first = np.zeros(len(proj), np.int64)
         second = np.full(len(proj), -np.inf)
@@ -117,6 +125,7 @@ def guided_pass(
     max_candidates: int,
     mutual: bool = False,
     kp1: np.ndarray | None = None,
+    distance_weight: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Match features idx0 of image 0 to the most similar unused keypoint near their projection.
 
@@ -134,7 +143,7 @@ def guided_pass(
         return empty
     rows = idx0[:, None]
     j, best, second = _best_in_radius(
-        proj, tree1, n1, lambda c: sim[rows, c], ~used1, r_search, max_candidates
+        proj, tree1, n1, lambda c: sim[rows, c], ~used1, r_search, max_candidates, distance_weight
     )
     ok = np.isfinite(best)
     if ratio is not None:
@@ -153,6 +162,7 @@ def guided_pass(
             np.ones(len(idx0), bool),
             r_search,
             max_candidates,
+            distance_weight,
         )
         keep = (wb > 0) & np.isfinite(b0) & (idx0[k0] == i0)
         i0, j, best = i0[keep], j[keep], best[keep]
@@ -232,6 +242,7 @@ def guided_matching(
     used0 = np.zeros(n0, bool) if used0 is None else np.asarray(used0, bool)
     used1 = np.zeros(n1, bool) if used1 is None else np.asarray(used1, bool).copy()
     args = (conf["guided_ratio_threshold"], conf["max_candidates"], conf["guided_mutual"], kp1)
+    args = args + (conf["guided_distance_weight"],)
     for h, (H, hull) in enumerate(zip(final_H, hulls)):
         sel = np.nonzero(
             (m0 < 0)
