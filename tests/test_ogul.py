@@ -165,7 +165,7 @@ def test_refinement_on_guided_matches_pays_with_noisy_boxes():
     data = _data(s)
     res = {}
     for refine in (False, True):
-        # similarity-only ranking: the distance prior alone already recovers part of the gap
+        # similarity-only ranking (a distance prior would recover part of the gap by itself)
         conf = {"refine_guided": refine, "r_search": 20, "r_search_refined": 4}
         conf["guided_distance_weight"] = 0.0
         out = OGuL({**conf, "additional_matches": False})(data)

@@ -353,11 +353,11 @@ def calibrate(
     data: Path,
     names: list[str],
     out_json: Path | None = None,
-    beta: float = 3.0,
+    beta: float = 4.0,
     flip_scales: tuple[float, ...] = (),
 ) -> dict:
     """Evaluate on validation names, choose the recall-favouring operating threshold (max
-    F_beta at IoU 0.5, ×1+×2; beta 3 as labels are incomplete) and store it in the checkpoint.
+    F_beta at IoU 0.5, ×1+×2; beta 4 as labels are incomplete) and store it in the checkpoint.
 
     The checkpoint's inference mode mirrors the image at ``flip_scales`` (default none: the
     plain mode, as shipped); with flip scales the plain mode is calibrated too, so a conf that
@@ -424,7 +424,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--split", type=Path, default=None, help="split JSON (default: committed)")
     ap.add_argument("--no-calibrate", action="store_true")
     ap.add_argument("--calibrate-only", action="store_true")
-    ap.add_argument("--beta", type=float, default=3.0, help="F_beta for the operating threshold")
+    ap.add_argument("--beta", type=float, default=4.0, help="F_beta for the operating threshold")
     ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint")
     ap.add_argument(
         "--flip-scales",

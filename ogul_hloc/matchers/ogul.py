@@ -56,22 +56,25 @@ class OGuL(BaseModel):
     - ``vp_constraint`` (False): refit each homography on its boxes with the plane's vertical /
       horizontal VP pairs as homogeneous correspondences (the paper's refit); ``vp_weight``
       (4.0) weight of one VP relative to one corner; ``vp_max_angle`` (10°) a VP pair is used
-      only if the box-only fit predicts it within that angle. Off by default: with the previous
+      only if the box-only fit predicts it within that angle. Off by default: with the AP50-0.466
       detector the box-only refit measured better on the WxBS night pairs (SIFT 0.325 vs 0.273
       at 10 px) and on the synthetic city by night (25 / 40 / 60 vs 20 / 30 / 60); with the
-      shipped one the two are within noise (WxBS 0.305 vs 0.336, city night 30 / 50 / 70 vs
-      30 / 50 / 75 with the database model unchanged). It helps on synthetic pairs with exact
-      VPs and noisy corners.
+      AP50-0.489 and the shipped checkpoints the two are within noise (WxBS 0.305 vs 0.336
+      and 0.296 vs 0.307; default city by night 30 / 50 / 70 vs 30 / 50 / 75 and
+      30 / 40 / 65 vs 30 / 50 / 75). It helps on synthetic pairs with exact VPs and noisy
+      corners.
     - ``max_scale`` (8), ``max_condition`` (50): degenerate-homography limits (linear scale
       anywhere on the support, condition number in normalised frames); flips and the line at
       infinity crossing the support are always rejected.
     - ``r_search`` (10 px): guided search radius around the projection.
-    - ``guided_distance_weight`` (0.3): candidates within r_search are ranked by similarity
-      - w·(d / r_search)², d their distance to the projection, so a precise homography's own
-      keypoint beats a slightly more similar neighbour (night descriptors are noisy). Chosen on
-      the synthetic cities and WxBS (w = 0 / 0.2 / 0.3 / 0.5, shipped detector before the last
-      one): large city by night at (0.25 m, 2°) 30.0 / 36.7 / 38.3 / 33.3, WxBS sift+ogul night
-      at 10 px 0.305 / 0.314 / 0.352 / 0.310, by day 0.163 / 0.152 / 0.143 / 0.194.
+    - ``guided_distance_weight`` (0): beyond the paper, rank the candidates within r_search by
+      similarity - w·(d / r_search)², d their distance to the projection, so a precise
+      homography's own keypoint can beat a slightly more similar neighbour. Measured at
+      w = 0 / 0.1 / 0.2 / 0.3 (recall at 0.25 m, 2°, day / night), shipped detector: default
+      city 75 / 30, 75 / 20, 70 / 20, 70 / 15; large city 76.7 / 30.0, 76.7 / 35.0,
+      73.3 / 38.3, 73.3 / 38.3; WxBS sift+ogul night at 10 px 0.296 / - / 0.290 / 0.299. With
+      the AP50-0.489 detector w = 0.3 gained on both cities (large night 30.0 → 38.3, default
+      30 → 35): the effect follows the detector, so the paper's rule (w = 0) stays the default.
     - ``guided_ratio_threshold`` (None): ratio test among the in-radius candidates.
     - ``guided_mutual`` (False): the matched keypoint of image 1, projected back by H⁻¹, must
       find the same feature as its most similar within r_search.
@@ -97,7 +100,7 @@ class OGuL(BaseModel):
       ``keep_confident_nn`` says). Both keep options need ``additional_matches``. For a learned
       descriptor whose mutual NN matches are mostly right by night (ALIKED on WxBS), replacing
       them by guided matches of a wrong box homography cost more than the right ones gained
-      (previous detector: aliked+ogul 0.606 vs 0.689 with this at 10 px, NN 0.685); for SIFT by
+      (AP50-0.466 detector: aliked+ogul 0.606 vs 0.689 with this at 10 px, NN 0.685); for SIFT by
       night, whose mutual NN matches are mostly wrong, replacing them is the gain (0.325 vs
       0.273).
     - ``fallback_nn`` (True): with no homography (e.g. < 2 boxes in an image) return plain NN.

@@ -18,7 +18,7 @@ GUIDED_DEFAULTS = {
     "r_search": 10.0,
     "guided_ratio_threshold": None,
     "guided_mutual": False,
-    "guided_distance_weight": 0.3,
+    "guided_distance_weight": 0.0,
     "max_candidates": 32,
     "support_margin": 0.25,
     "support_margin_px": 10.0,
