@@ -59,10 +59,11 @@ class OGuL(BaseModel):
       only if the box-only fit predicts it within that angle. Off by default: with the AP50-0.466
       detector the box-only refit measured better on the WxBS night pairs (SIFT 0.325 vs 0.273
       at 10 px) and on the synthetic city by night (25 / 40 / 60 vs 20 / 30 / 60); with the
-      AP50-0.489 and the shipped checkpoints the two are within noise (WxBS 0.305 vs 0.336
-      and 0.296 vs 0.307; default city by night 30 / 50 / 70 vs 30 / 50 / 75 and
-      30 / 40 / 65 vs 30 / 50 / 75). It helps on synthetic pairs with exact VPs and noisy
-      corners.
+      AP50-0.489 checkpoint the two were within noise (WxBS 0.305 vs 0.336, city night
+      30 / 50 / 70 vs 30 / 50 / 75); with the shipped one the refit is ahead on WxBS (0.370 vs
+      0.296, from two pairs) and on the large city by night (38.3 vs 30.0 at 0.25 m, 2°) and
+      behind on the default city by night (20 vs 30). It helps on synthetic pairs with exact
+      VPs and noisy corners.
     - ``max_scale`` (8), ``max_condition`` (50): degenerate-homography limits (linear scale
       anywhere on the support, condition number in normalised frames); flips and the line at
       infinity crossing the support are always rejected.
