@@ -18,13 +18,8 @@ STAGES = {
     "pairs-exhaustive": "ogul_hloc.pairs_from_exhaustive",
     "pairs-poses": "ogul_hloc.pairs_from_poses",
 }
-BENCHMARKS = {
-    "detection": "ogul_hloc.benchmarks.detection",
-    "wxbs": "ogul_hloc.benchmarks.wxbs",
-    "speed": "ogul_hloc.benchmarks.speed",
-    "matching-speed": "ogul_hloc.benchmarks.nn_speed",
-    "geometry": "ogul_hloc.benchmarks.geometry",
-}
+# `ogul benchmark NAME` runs ogul_hloc/benchmarks/NAME.py ('-' in NAME for '_')
+BENCHMARKS = ("wxbs", "speed", "matching-speed", "detection", "object-speed", "geometry", "guided")
 
 
 def _demo(argv: list[str]) -> int:
@@ -86,8 +81,8 @@ def main(argv: list[str] | None = None) -> int:
         if not rest or rest[0] not in BENCHMARKS:
             print("usage: ogul benchmark {" + ",".join(BENCHMARKS) + "} [options]")
             return 2
-        module = importlib.import_module(BENCHMARKS[rest[0]])
-        module.cli(rest[1:]) if hasattr(module, "cli") else module.main(rest[1:])
+        module = importlib.import_module(f"ogul_hloc.benchmarks.{rest[0].replace('-', '_')}")
+        module.cli(rest[1:])
         return 0
     importlib.import_module(STAGES[cmd]).cli(rest)
     return 0

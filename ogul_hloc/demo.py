@@ -9,50 +9,10 @@ import time
 from pathlib import Path
 
 from . import evaluate, logger, pipeline
+from .methods import method_conf
 
-_OGUL = {"features": "sift", "matcher": "ogul", "objects": "windownet-raw"}
-
-
-def _ablation(matcher: dict | None = None, objects: dict | None = None, tag: str = "") -> dict:
-    conf = dict(_OGUL)
-    if matcher:
-        conf["matcher"] = {"preset": "ogul", "output": f"matches-ogul-{tag}", "model": matcher}
-    if objects:
-        conf["objects"] = {
-            "preset": "windownet-raw",
-            "output": f"objects-windownet-raw-{tag}",
-            **objects,
-        }
-    return conf
-
-
-DEMO_METHODS = {
-    "sift+nn-mutual": {"features": "sift", "matcher": "NN-mutual"},
-    "sift+nn-ratio": {"features": "sift", "matcher": "NN-ratio"},
-    "sift+adalam": {"features": "sift", "matcher": "adalam"},
-    "sift+ogul": dict(_OGUL),
-    # ablations (paper tables 2-4 and the additions beyond the paper)
-    "sift+ogul-O": _ablation(objects={"geometry": {"sources": ["O"]}}, tag="O"),
-    "sift+ogul-OA": _ablation(objects={"geometry": {"sources": ["OA"]}}, tag="OA"),
-    "sift+ogul-R": _ablation(objects={"geometry": {"sources": ["R"]}}, tag="R"),
-    "sift+ogul-RA": _ablation(objects={"geometry": {"sources": ["RA"]}}, tag="RA"),
-    "sift+ogul-VP": _ablation(matcher={"vp_constraint": True}, tag="VP"),
-    "sift+ogul-noadd": _ablation(matcher={"additional_matches": False}, tag="noadd"),
-    "sift+ogul-nocheck": _ablation(matcher={"nn_check": False}, tag="nocheck"),
-    "sift+ogul-refine": _ablation(matcher={"refine_guided": True}, tag="refine"),
-    "sift+ogul-paper": _ablation(
-        matcher={"nn_check": False, "keep_confident_nn": False}, tag="paper"
-    ),
-    "sift+ogul-mser": dict(_OGUL, objects="mser-raw"),
-    "sift+ogul-aliked-desc": dict(_OGUL, objects="windownet-aliked"),
-}
+OBJECTS = "windownet-raw"  # object preset of the OGuL methods: weight-free box descriptors
 DEFAULT_METHODS = ("sift+nn-mutual", "sift+nn-ratio", "sift+ogul")
-
-
-def find_shared_weights() -> Path | None:
-    """../shared/weights beside the checkout, when present."""
-    cand = Path(__file__).resolve().parents[2] / "shared" / "weights"
-    return cand if cand.is_dir() else None
 
 
 def main(
@@ -71,12 +31,9 @@ def main(
     if not (city_dir / "scene.json").exists():
         generate_city(city_dir, city_conf)
     logger.info("City ready in %.1f s: %s", time.time() - t, city_dir)
-    weights_dir = weights_dir or find_shared_weights()
     summaries = {}
     for method in methods:
-        if method not in DEMO_METHODS:
-            raise KeyError(f"Unknown demo method '{method}'; choose from {sorted(DEMO_METHODS)}")
-        conf = dict(DEMO_METHODS[method], name=method, weights_dir=weights_dir)
+        conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
         logger.info("=== %s ===", method)
         summaries[method] = pipeline.run(conf, city_dir, out / "outputs")
     results = {

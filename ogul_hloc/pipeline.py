@@ -5,12 +5,14 @@ from __future__ import annotations
 
 import json
 import time
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import pycolmap
 
 from . import (
+    detect_objects,
     evaluate,
     extract_features,
     localize_sfm,
@@ -36,26 +38,21 @@ default_pipeline_conf: dict[str, Any] = {
 }
 
 
-def apply_weights_dir(features: dict, objects: dict | None, weights_dir) -> list[str]:
+def apply_weights_dir(features: dict, objects: dict | None, weights_dir) -> None:
     """Point ALIKED features / box descriptors without weights at weights_dir/aliked.
 
-    Returns what still has no weights path (empty when everything is set).
+    Without weights_dir they are left alone: ``utils.weights`` then looks at $OGUL_WEIGHTS_DIR
+    or lets kornia download them.
     """
-    missing = []
+    if not weights_dir:
+        return
     model = features.get("model", {})
     if model.get("name") == "aliked" and model.get("weights") is None:
-        if weights_dir:
-            model["weights"] = str(Path(weights_dir) / "aliked")
-        else:
-            missing.append("ALIKED local features")
+        model["weights"] = str(Path(weights_dir) / "aliked")
     desc = (objects or {}).get("descriptor", {})
     if desc.get("backbone") == "aliked" and desc.get("weights") is None:
-        if weights_dir:
-            name = desc.get("model_name", "aliked-n16")
-            desc["weights"] = str(Path(weights_dir) / "aliked" / f"{name}.pth")
-        else:
-            missing.append("ALIKED box descriptors")
-    return missing
+        name = desc.get("model_name", "aliked-n16")
+        desc["weights"] = str(Path(weights_dir) / "aliked" / f"{name}.pth")
 
 
 def resolve(conf: dict | str) -> dict:
@@ -68,14 +65,52 @@ def resolve(conf: dict | str) -> dict:
     if conf["matcher"]["model"]["name"] == "ogul" and conf["objects"] is None:
         conf["objects"] = "windownet-aliked"
     if conf["objects"] is not None:
-        from . import detect_objects
-
         conf["objects"] = resolve_stage_conf(conf["objects"], detect_objects.confs, "objects")
-    # without weights_dir, ALIKED looks for its weights itself (and says where it looked)
     apply_weights_dir(conf["features"], conf["objects"], conf["weights_dir"])
     if conf["name"] is None:
         conf["name"] = f"{conf['features']['output']}+{conf['matcher']['output']}"
     return conf
+
+
+class _Timer:
+    """Wall time of each named stage: ``with timer("extract"): ...``."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str):
+        t = time.time()
+        yield
+        self.timings[stage] = time.time() - t
+
+
+def _pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, Path]:
+    """Database pairs from the reference poses; query pairs from the dataset's retrieval file
+    (``pairs_query.txt``) or else from the ground-truth poses."""
+    pc = conf["pairs"]
+    sfm_pairs = pairs_from_poses.main(
+        reference,
+        outputs / f"pairs-db-poses{pc['db_num_matched']}.txt",
+        pc["db_num_matched"],
+        rotation_threshold=pc["rotation_threshold"],
+    )
+    if (dataset / "pairs_query.txt").exists():
+        return sfm_pairs, dataset / "pairs_query.txt"
+    gt_file = dataset / "gt_poses.txt"
+    if not gt_file.exists():
+        raise FileNotFoundError(
+            f"{dataset} has neither pairs_query.txt (retrieval) nor gt_poses.txt to pair queries"
+        )
+    loc_pairs = outputs / f"pairs-query-poses{pc['query_num_matched']}.txt"
+    pairs_from_poses.main(
+        reference,
+        loc_pairs,
+        pc["query_num_matched"],
+        query_poses=gt_file,
+        rotation_threshold=pc["rotation_threshold"],
+    )
+    return sfm_pairs, loc_pairs
 
 
 def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
@@ -91,95 +126,55 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
     reference = pycolmap.Reconstruction(str(dataset / "sfm_reference"))
     queries_file = dataset / "queries_with_intrinsics.txt"
     queries = [n for n, _ in parse_image_list(queries_file, with_intrinsics=True)]
-    db_names = sorted(im.name for im in reference.images.values())
-    timings: dict[str, float] = {}
-
-    t = time.time()
-    features = extract_features.main(
-        conf["features"],
-        images,
-        image_list=db_names + queries,
-        feature_path=outputs / f"{conf['features']['output']}.h5",
-    )
-    timings["extract"] = time.time() - t
-
-    objects_path = None
-    if conf["objects"] is not None:
-        from . import detect_objects
-
-        t = time.time()
-        objects_path = detect_objects.main(
-            conf["objects"],
-            images,
-            image_list=db_names + queries,
-            objects_path=outputs / f"{conf['objects'].get('output', 'objects')}.h5",
+    names = sorted(im.name for im in reference.images.values()) + queries
+    timer = _Timer()
+    fconf, mconf, oconf = conf["features"], conf["matcher"], conf["objects"]
+    with timer("extract"):
+        features = extract_features.main(
+            fconf, images, image_list=names, feature_path=outputs / f"{fconf['output']}.h5"
         )
-        timings["objects"] = time.time() - t
-        conf["matcher"]["model"]["objects"] = str(objects_path)
-
-    pc = conf["pairs"]
-    sfm_pairs = pairs_from_poses.main(
-        reference,
-        outputs / f"pairs-db-poses{pc['db_num_matched']}.txt",
-        pc["db_num_matched"],
-        rotation_threshold=pc["rotation_threshold"],
-    )
-    gt_file = dataset / "gt_poses.txt"
-    loc_pairs = outputs / f"pairs-query-poses{pc['query_num_matched']}.txt"
-    if (dataset / "pairs_query.txt").exists():
-        loc_pairs = dataset / "pairs_query.txt"
-    elif gt_file.exists():
-        pairs_from_poses.main(
+    tag = f"{fconf['output']}_{mconf['output']}"
+    if oconf is not None:
+        out = outputs / f"{oconf.get('output', 'objects')}.h5"
+        with timer("objects"):
+            objects = detect_objects.main(oconf, images, image_list=names, objects_path=out)
+        mconf["model"]["objects"] = str(objects)
+        tag += f"_{oconf.get('output', 'objects')}"  # matches depend on the boxes too
+    sfm_pairs, loc_pairs = _pairs(conf, reference, dataset, outputs)
+    with timer("match_db"):
+        sfm_matches = match_features.main(
+            mconf, sfm_pairs, features, matches=outputs / f"{tag}_db.h5"
+        )
+    with timer("triangulate"):
+        sfm = triangulation.main(
+            outputs / f"sfm_{tag}",
             reference,
+            images,
+            sfm_pairs,
+            features,
+            sfm_matches,
+            max_error=conf["triangulation"]["max_error"],
+        )
+    with timer("match_query"):
+        loc_matches = match_features.main(
+            mconf, loc_pairs, features, matches=outputs / f"{tag}_query.h5"
+        )
+    with timer("localize"):
+        results = localize_sfm.main(
+            sfm,
+            queries_file,
             loc_pairs,
-            pc["query_num_matched"],
-            query_poses=gt_file,
-            rotation_threshold=pc["rotation_threshold"],
+            features,
+            loc_matches,
+            outputs / f"results_{tag}.txt",
+            ransac_thresh=conf["localization"]["ransac_thresh"],
         )
-    else:
-        raise FileNotFoundError(
-            f"{dataset} has neither pairs_query.txt (retrieval) nor gt_poses.txt to pair queries"
-        )
-
-    tag = f"{conf['features']['output']}_{conf['matcher']['output']}"
-    if conf["objects"] is not None:  # matches depend on the boxes too
-        tag += f"_{conf['objects'].get('output', 'objects')}"
-    t = time.time()
-    sfm_matches = match_features.main(
-        conf["matcher"], sfm_pairs, features, matches=outputs / f"{tag}_db.h5"
-    )
-    timings["match_db"] = time.time() - t
-    t = time.time()
-    sfm = triangulation.main(
-        outputs / f"sfm_{tag}",
-        reference,
-        images,
-        sfm_pairs,
-        features,
-        sfm_matches,
-        max_error=conf["triangulation"]["max_error"],
-    )
-    timings["triangulate"] = time.time() - t
-    t = time.time()
-    loc_matches = match_features.main(
-        conf["matcher"], loc_pairs, features, matches=outputs / f"{tag}_query.h5"
-    )
-    timings["match_query"] = time.time() - t
-    t = time.time()
-    results = localize_sfm.main(
-        sfm,
-        queries_file,
-        loc_pairs,
-        features,
-        loc_matches,
-        outputs / f"results_{tag}.txt",
-        ransac_thresh=conf["localization"]["ransac_thresh"],
-    )
-    timings["localize"] = time.time() - t
-    summary: dict[str, Any] = {"name": conf["name"], "results": str(results), "timings": timings}
+    summary: dict[str, Any] = {"name": conf["name"], "results": str(results)}
+    summary["timings"] = timer.timings
+    gt_file = dataset / "gt_poses.txt"
     if gt_file.exists():
         summary.update(evaluate.main(results, gt_file, conf["night_key"]))
     summary["num_points3D"] = sfm.num_points3D()
     (outputs / f"summary_{tag}.json").write_text(json.dumps(summary, indent=2, default=str))
-    logger.info("Stage times: %s", {k: round(v, 2) for k, v in timings.items()})
+    logger.info("Stage times: %s", {k: round(v, 2) for k, v in timer.timings.items()})
     return summary

@@ -14,8 +14,8 @@ from . import logger
 from .utils.geometry import (
     calibration_matrix,
     fundamental_from_poses,
+    max_epipolar_distance,
     relative_pose,
-    symmetric_epipolar_distance,
 )
 from .utils.io import get_keypoints, get_matches
 from .utils.parsers import parse_pairs
@@ -82,9 +82,7 @@ def import_matches_with_known_poses(
         R, t = relative_pose(im0.cam_from_world(), im1.cam_from_world())
         F = fundamental_from_poses(calibration_matrix(cam0), calibration_matrix(cam1), R, t)
         if len(matches):
-            err = symmetric_epipolar_distance(
-                F, kps(name0)[matches[:, 0]], kps(name1)[matches[:, 1]]
-            )
+            err = max_epipolar_distance(F, kps(name0)[matches[:, 0]], kps(name1)[matches[:, 1]])
             inliers = matches[err <= max_error]
         else:
             inliers = matches

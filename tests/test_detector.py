@@ -21,10 +21,8 @@ from ogul_hloc.detection.detector import (
 from ogul_hloc.detection.evaluate import (
     average_precision,
     box_iou,
-    boxes_to_quads,
     evaluate_detections,
     evaluate_quads,
-    quad_iou,
 )
 from ogul_hloc.detection.labelme import (
     SPLIT_PATH,
@@ -35,6 +33,8 @@ from ogul_hloc.detection.labelme import (
     load_split,
     read_rgb,
 )
+from ogul_hloc.geometry.quads import boxes_to_quads, quad_iou
+from ogul_hloc.synth import generate_city, tiny_conf
 
 torch.set_num_threads(1)
 cv2.setNumThreads(1)
@@ -134,9 +134,11 @@ def test_ap_recall_and_quad_iou():
     assert average_precision(np.zeros(0, bool), np.zeros(0), 3) == 0.0
     sq = boxes_to_quads(np.array([[0, 0, 2, 2]], np.float32))
     half = boxes_to_quads(np.array([[1, 0, 3, 2]], np.float32))
-    assert quad_iou(sq, half)[0, 0] == pytest.approx(1 / 3, abs=1e-5)
+    assert quad_iou(sq, half, any_order=True)[0, 0] == pytest.approx(1 / 3, abs=1e-5)
     rot = np.array([[[1, 0], [2, 1], [1, 2], [0, 1]]], np.float32)  # diamond in the square
-    assert quad_iou(sq, rot)[0, 0] == pytest.approx(0.5, abs=1e-5)
+    assert quad_iou(sq, rot, any_order=True)[0, 0] == pytest.approx(0.5, abs=1e-5)
+    shuffled = sq[:, [2, 0, 3, 1]]  # corners in no particular order
+    assert quad_iou(sq, shuffled, any_order=True)[0, 0] == pytest.approx(1.0)
     rq = evaluate_quads({"a": (boxes_to_quads(gt["a"]), np.array([0.9, 0.8]))},
                         {"a": boxes_to_quads(gt["a"])})  # fmt: skip
     assert rq["ap50"] == pytest.approx(1.0)
@@ -187,12 +189,8 @@ def test_committed_weights_load_small_and_licensed():
 
 
 def _synthetic_city(tmp_path: Path):
-    """Generated synthetic city day images with GT quads; None if ogul_hloc.synth is absent."""
-    try:
-        from ogul_hloc.synth import generate_city, tiny_conf
-    except ImportError:
-        return None
-    conf = dict(tiny_conf() if callable(tiny_conf) else tiny_conf)
+    """Generated synthetic city day images with their GT quads."""
+    conf = dict(tiny_conf)
     conf.update(num_queries_day=0, num_queries_night=0)  # db views are unchanged by this
     root = generate_city(tmp_path / "city", conf)
     quads = json.loads((root / "gt" / "windows.json").read_text())
@@ -228,11 +226,9 @@ def test_mirrored_inference_is_mirror_equivariant():
 
 
 def test_committed_weights_detect_synthetic_city(tmp_path):
-    """Issue 4: the trained detector finds the GT window quads of synthetic renders (>= 0.8)."""
+    """The trained detector finds the GT window quads of synthetic renders (recall >= 0.8)."""
     det = load_window_detector()
     items = _synthetic_city(tmp_path)
-    if items is None:
-        pytest.skip("ogul_hloc.synth is not available")
     preds, gts = {}, {}
     for i, (img, quads) in enumerate(items):
         b, s = detect(img, det, scales=(1.0, 2.0))

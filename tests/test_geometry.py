@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import logging
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -22,9 +21,8 @@ from ogul_hloc.geometry import (
     rectify_planes,
     segment_planes,
 )
-from ogul_hloc.geometry.synthetic import render_corner
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+from ogul_hloc.synth import generate_city, tiny_conf
+from ogul_hloc.synth.corner import render_corner
 
 VIEWS = [  # (yaw, pitch, roll, focal) of the corner renders; both faces visible
     (45.0, -8.0, 0.0, 500.0),
@@ -243,10 +241,8 @@ def test_degenerate_inputs(logs):
 
 
 @pytest.mark.shared
-def test_real_facade_rectification(tmp_path):
-    path = SHARED / "data" / "evd" / "1" / "grand.png"
-    if not path.exists():
-        pytest.skip(f"needs ../shared data ({path} is absent)")
+def test_real_facade_rectification(tmp_path, shared):
+    path = shared("data", "evd", "1", "grand.png")
     img = cv2.imread(str(path))
     g = analyze_image(img)
     assert g.ok
@@ -285,13 +281,10 @@ def test_rolled_camera_uses_intrinsics():
 
 @pytest.fixture(scope="module")
 def tiny_city(tmp_path_factory):
-    try:
-        from ogul_hloc.synth import generate_city, tiny_conf
-    except ImportError as err:
-        pytest.skip(f"ogul_hloc.synth not importable ({err})")
+    from ogul_hloc.benchmarks.geometry import city_items
+
     out = tmp_path_factory.mktemp("city")
     generate_city(out, tiny_conf)
-    from ogul_hloc.geometry.benchmark import city_items
 
     return [it for it in city_items(out) if it["kind"] != "query_night"]
 

@@ -234,7 +234,7 @@ def test_corrupt_image_named(tmp_path):
 
 
 def test_nn_ratio_and_mutual_semantics():
-    from ogul_hloc.matchers.nearest_neighbor import nn_match
+    from ogul_hloc.utils.nn import nn_match
 
     torch.manual_seed(0)
     d0 = torch.nn.functional.normalize(torch.randn(32, 20), dim=0)

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 import types
 from pathlib import Path
 
@@ -16,10 +15,11 @@ import torch
 from ogul_hloc import detect_objects as dobj
 from ogul_hloc.detection import descriptors as dd
 from ogul_hloc.detection import external
+from ogul_hloc.detection.viz import plot_objects
+from ogul_hloc.geometry.quads import boxes_to_quads, quad_iou, quads_to_boxes
+from ogul_hloc.synth import generate_city, tiny_conf
+from ogul_hloc.synth.corner import render_corner
 from ogul_hloc.utils import io
-
-SHARED = Path(__file__).resolve().parents[1].parent / "shared"
-ALIKED_WEIGHTS = SHARED / "weights" / "aliked" / "aliked-n16.pth"
 
 torch.set_num_threads(1)
 cv2.setNumThreads(1)
@@ -67,12 +67,8 @@ def textured_windows(seed: int = 0, w: int = 480, h: int = 360):
     return img, np.array(quads, np.float32)
 
 
-def fake_detector_module() -> types.ModuleType:
-    """A stand-in for ogul_hloc.detection.detector: bright connected components are windows."""
-    mod = types.ModuleType("ogul_hloc.detection.detector")
-
-    def get_detector(name: str):
-        return {"name": name}
+def fake_detector_module() -> types.SimpleNamespace:
+    """A stand-in detector: bright connected components are windows."""
 
     def detect(image, detector, scales=(1.0, 2.0)):
         gray = cv2.cvtColor(np.ascontiguousarray(image), cv2.COLOR_RGB2GRAY)
@@ -83,19 +79,15 @@ def fake_detector_module() -> types.ModuleType:
         boxes = np.stack([x0, y0, x0 + st[:, 2] - 1, y0 + st[:, 3] - 1], 1)
         return boxes.reshape(-1, 4), np.full(len(boxes), 0.9, np.float32)
 
-    mod.get_detector = get_detector
-    mod.detect = detect
-    return mod
+    return types.SimpleNamespace(get_detector=lambda name: {"name": name}, detect=detect)
 
 
 @pytest.fixture
 def fake_detector(monkeypatch):
-    """Install the stand-in detector (whether or not the real one exists)."""
+    """Install the stand-in detector in the object stage (its ``detect`` can be replaced)."""
     mod = fake_detector_module()
-    monkeypatch.setitem(sys.modules, "ogul_hloc.detection.detector", mod)
-    import ogul_hloc.detection as det_pkg
-
-    monkeypatch.setattr(det_pkg, "detector", mod, raising=False)
+    monkeypatch.setattr(dobj, "get_detector", lambda name, **kw: mod.get_detector(name))
+    monkeypatch.setattr(dobj, "detect", lambda *a, **kw: mod.detect(*a, **kw))
     return mod
 
 
@@ -126,11 +118,11 @@ def write_images(root: Path, n: int) -> list[str]:
 def test_write_objects_roundtrip(tmp_path):
     rng = np.random.default_rng(0)
     m, d = 5, 19
-    quads = dobj.boxes_to_quads(rng.uniform(0, 100, (m, 4)))
+    quads = boxes_to_quads(rng.uniform(0, 100, (m, 4)))
     desc = rng.normal(size=(d, m)).astype(np.float32)
     vps = rng.normal(size=(3, 3))
     path = tmp_path / "objects.h5"
-    dobj.write_objects(
+    io.write_objects(
         path,
         "db/0001.png",
         quads,
@@ -164,7 +156,7 @@ def test_write_objects_roundtrip(tmp_path):
     assert out["attrs"]["note"] == "hi"
     assert io.names_in_store(path) == {"db/0001.png"}
     with pytest.raises(ValueError, match="descriptors"):
-        dobj.write_objects(path, "bad", quads, np.ones(m), np.zeros(m), desc[:, :3])
+        io.write_objects(path, "bad", quads, np.ones(m), np.zeros(m), desc[:, :3])
 
 
 def test_pipeline_resumes_and_skips(tmp_path, fake_detector, monkeypatch):
@@ -206,7 +198,7 @@ def test_pipeline_resumes_and_skips(tmp_path, fake_detector, monkeypatch):
     for i, n in enumerate(names):
         out = io.read_objects(objects, n)
         _, gt = facade_image(i)
-        iou = dobj.quad_iou_matrix(dobj.boxes_to_quads(gt), out["boxes"])
+        iou = quad_iou(boxes_to_quads(gt), out["boxes"])
         assert (iou.max(1) > 0.8).all(), n
         assert out["box_descriptors"].shape == (19, 6)
         np.testing.assert_allclose(np.linalg.norm(out["box_descriptors"], axis=0), 1, atol=1e-5)
@@ -246,11 +238,8 @@ def _dark_window_detect(image, detector, scales=(1.0,)):
 
 
 def test_perspective_sources_fit_gt_quads_better(fake_detector, monkeypatch):
-    synthetic = pytest.importorskip(
-        "ogul_hloc.geometry.synthetic", reason="geometry renders absent"
-    )
     monkeypatch.setattr(fake_detector, "detect", _dark_window_detect)
-    r = synthetic.render_corner()
+    r = render_corner()
     img = np.repeat(r.image[..., None], 3, -1)
     res = {}
     for sources in (["O"], ["OA"], ["R"], ["OA", "RA"]):
@@ -258,7 +247,7 @@ def test_perspective_sources_fit_gt_quads_better(fake_detector, monkeypatch):
         out = dobj.ObjectPipeline(conf).process(img, name="corner")
         res[tuple(sources)] = out
         assert out["box_descriptors"].shape == (19, len(out["boxes"]))
-    iou = {k: dobj.quad_iou_matrix(r.windows, v["boxes"]).max(1).mean() for k, v in res.items()}
+    iou = {k: quad_iou(r.windows, v["boxes"]).max(1).mean() for k, v in res.items()}
     assert iou[("OA",)] > iou[("O",)] + 0.04, iou
     assert iou[("R",)] > iou[("O",)] + 0.04, iou
     assert iou[("OA", "RA")] > iou[("O",)] + 0.04, iou
@@ -274,16 +263,7 @@ def test_perspective_sources_fit_gt_quads_better(fake_detector, monkeypatch):
 
 
 def test_main_with_real_mser_detector(tmp_path):
-    try:
-        from ogul_hloc.detection.detector import get_detector
-
-        get_detector("mser")
-    except Exception as e:  # the detector module is written by another issue
-        pytest.skip(f"ogul_hloc.detection.detector unavailable: {e}")
-    synthetic = pytest.importorskip(
-        "ogul_hloc.geometry.synthetic", reason="geometry renders absent"
-    )
-    r = synthetic.render_corner()
+    r = render_corner()
     (tmp_path / "im").mkdir()
     cv2.imwrite(str(tmp_path / "im" / "corner.png"), r.image)
     conf = dobj.confs["mser-raw"]
@@ -291,7 +271,7 @@ def test_main_with_real_mser_detector(tmp_path):
     objects = dobj.main(conf, tmp_path / "im", export_dir=tmp_path)
     assert objects.name == "objects-mser-raw.h5"
     out = io.read_objects(objects, "corner.png")
-    iou = dobj.quad_iou_matrix(r.windows, out["boxes"])
+    iou = quad_iou(r.windows, out["boxes"])
     assert (iou.max(1) > 0.5).mean() > 0.7, iou.max(1)
     assert (
         set(out["box_source"].tolist()) <= {0, 1, 2, 3} and len(out["boxes"]) >= len(r.windows) // 2
@@ -302,14 +282,14 @@ def test_main_with_real_mser_detector(tmp_path):
 
 def test_list_images_and_missing(tmp_path):
     names = write_images(tmp_path, 2)
-    assert dobj.list_images(tmp_path) == names
-    assert dobj.list_images(tmp_path, [names[1]]) == [names[1]]
+    assert io.list_images(tmp_path) == names
+    assert io.list_images(tmp_path, [names[1]]) == [names[1]]
     with pytest.raises(FileNotFoundError, match="nope.png"):
-        dobj.list_images(tmp_path, ["nope.png"])
+        io.list_images(tmp_path, ["nope.png"])
 
 
 def test_fuse_boxes_removes_duplicates():
-    q = dobj.boxes_to_quads(np.array([[0, 0, 10, 10], [1, 0, 11, 10], [20, 20, 30, 30]], float))
+    q = boxes_to_quads(np.array([[0, 0, 10, 10], [1, 0, 11, 10], [20, 20, 30, 30]], float))
     keep = dobj.fuse_boxes(q, np.array([0.5, 0.9, 0.3]), 0.5)
     np.testing.assert_array_equal(keep, [1, 2])
     # equal scores: the lower priority value (e.g. an adjusted box) wins
@@ -318,19 +298,19 @@ def test_fuse_boxes_removes_duplicates():
     keep = dobj.fuse_boxes(q, np.array([0.5, 0.5, 0.3]), 0.5, priority=np.array([0, 3, 0]))
     np.testing.assert_array_equal(keep, [0, 2])
     assert len(dobj.fuse_boxes(q, np.ones(3), 0.5, max_boxes=1)) == 1
-    iou = dobj.quad_iou_matrix(q, q)
+    iou = quad_iou(q, q)
     np.testing.assert_allclose(iou[0, 1], 90 / 110, atol=1e-6)
     # corner order and orientation do not matter; disjoint quads give 0
-    np.testing.assert_allclose(dobj.quad_iou_matrix(q[:1, ::-1], np.roll(q[1:2], 1, 1)), 90 / 110)
+    np.testing.assert_allclose(quad_iou(q[:1, ::-1], np.roll(q[1:2], 1, 1)), 90 / 110)
     assert iou[0, 2] == 0 and iou.shape == (3, 3)
 
 
 def test_plot_objects(tmp_path):
     img, boxes = facade_image(0)
-    q = dobj.boxes_to_quads(boxes)
+    q = boxes_to_quads(boxes)
     objs = {"boxes": q, "box_source": np.array([0, 1, 2, 3, 1, 0], np.uint8)}
     out = tmp_path / "fig.png"
-    dobj.plot_objects(img, objs, path=out)
+    plot_objects(img, objs, path=out)
     drawn = cv2.imread(str(out))
     assert drawn is not None and drawn.shape[0] > 100
 
@@ -357,7 +337,7 @@ def test_gem_quad_equals_rectified_content():
         b = dd.pool_quads(dense_r, full, (160, 120), pooling, p=3, grid=16, normalize=False)
         np.testing.assert_allclose(a, b, rtol=0.02)
     # the bounding rectangle of the quad would not give the same descriptor
-    bbox = dobj.boxes_to_quads(dobj.quads_to_boxes(quad[None]))
+    bbox = boxes_to_quads(quads_to_boxes(quad[None]))
     c = dd.pool_quads(dense_w, bbox, (480, 360), "avg", grid=16, normalize=False)
     b = dd.pool_quads(dense_r, full, (160, 120), "avg", grid=16, normalize=False)
     assert np.abs(c - b).max() > 0.05
@@ -366,7 +346,7 @@ def test_gem_quad_equals_rectified_content():
 def test_gem_p1_is_average_and_large_p_tends_to_max():
     rng = np.random.default_rng(2)
     dense = torch.from_numpy(rng.uniform(0.1, 1, (1, 5, 40, 50)).astype(np.float32))
-    quads = dobj.boxes_to_quads(np.array([[3, 4, 30, 25], [10, 10, 45, 35]], float))
+    quads = boxes_to_quads(np.array([[3, 4, 30, 25], [10, 10, 45, 35]], float))
     g1 = dd.pool_quads(dense, quads, (50, 40), "gem", p=1)
     avg = dd.pool_quads(dense, quads, (50, 40), "avg")
     np.testing.assert_allclose(g1, avg, atol=1e-5)
@@ -425,10 +405,9 @@ def test_raw_descriptors_identify_windows_under_homography():
 
 
 @pytest.mark.shared
-def test_aliked_backbone_loads_real_weights():
-    if not ALIKED_WEIGHTS.exists():
-        pytest.skip(f"ALIKED weights absent: {ALIKED_WEIGHTS} (../shared not available)")
-    bb = dd.get_backbone("aliked", ALIKED_WEIGHTS, resize_max=320)
+def test_aliked_backbone_loads_real_weights(shared):
+    weights = shared("weights", "aliked", "aliked-n16.pth")
+    bb = dd.get_backbone("aliked", weights, resize_max=320)
     assert bb.dim == 128
     img0, q0, img1, q1 = _homography_pair()
     d0 = dd.describe_boxes(img0, q0, bb)
@@ -439,8 +418,11 @@ def test_aliked_backbone_loads_real_weights():
 
 
 def test_backbone_without_weights_names_location(tmp_path, monkeypatch):
-    monkeypatch.setenv("OGUL_D2NET_WEIGHTS", str(tmp_path / "missing" / "d2_tf.pth"))
-    with pytest.raises(FileNotFoundError, match="missing/d2_tf.pth"):
+    monkeypatch.setenv("OGUL_WEIGHTS_DIR", str(tmp_path / "missing"))
+    with pytest.raises(FileNotFoundError, match="missing/d2net/d2_tf.pth"):
+        dd.get_backbone("d2net")
+    monkeypatch.delenv("OGUL_WEIGHTS_DIR")
+    with pytest.raises(FileNotFoundError, match="not downloaded"):
         dd.get_backbone("d2net")
     with pytest.raises(FileNotFoundError, match="nothere.pth"):
         dd.get_backbone("aliked", tmp_path / "nothere.pth")
@@ -496,11 +478,9 @@ def test_import_coco_and_txt(tmp_path):
     cpath = tmp_path / "dets.json"
     cpath.write_text(json.dumps(coco))
     conf = {**RAW_CONF, "geometry": {"sources": ["OA", "RA"]}}
-    obj = external.import_detections(cpath, images, tmp_path / "coco.h5", conf)
+    obj = dobj.import_detections(cpath, images, tmp_path / "coco.h5", conf)
     out0 = io.read_objects(obj, names[0])
-    np.testing.assert_allclose(
-        np.sort(dobj.quads_to_boxes(out0["boxes"]), 0), np.sort(gt0, 0), atol=1.5
-    )
+    np.testing.assert_allclose(np.sort(quads_to_boxes(out0["boxes"]), 0), np.sort(gt0, 0), atol=1.5)
     np.testing.assert_allclose(out0["box_scores"], 0.8)
     assert set(out0["box_source"].tolist()) <= {0, 1}
     assert json.loads(out0["attrs"]["detector"])["name"] == "external"
@@ -509,7 +489,7 @@ def test_import_coco_and_txt(tmp_path):
     lines = [f"{names[1]} {b[0]} {b[1]} {b[2]} {b[3]} 0.7" for b in gt1[:4]]
     tpath = tmp_path / "dets.txt"
     tpath.write_text("# name x0 y0 x1 y1 score\n" + "\n".join(lines) + "\n")
-    obj = external.import_detections(tpath, images, tmp_path / "txt.h5", conf)
+    obj = dobj.import_detections(tpath, images, tmp_path / "txt.h5", conf)
     assert io.names_in_store(obj) == {names[1]}
     out1 = io.read_objects(obj, names[1])
     assert len(out1["boxes"]) == 4 and out1["box_descriptors"].shape == (19, 4)
@@ -523,33 +503,32 @@ def test_import_coco_and_txt(tmp_path):
 
 
 def test_import_city_gt_boxes_recovers_perspective_quads(tmp_path):
-    synth = pytest.importorskip("ogul_hloc.synth", reason="synthetic city absent")
-    conf = {**synth.tiny_conf, "num_db": 3, "num_queries_day": 0, "num_queries_night": 1}
-    city = synth.generate_city(tmp_path / "city", conf)
+    conf = {**tiny_conf, "num_db": 3, "num_queries_day": 0, "num_queries_night": 1}
+    city = generate_city(tmp_path / "city", conf)
     gt = json.loads((city / "gt" / "windows.json").read_text())
     names = sorted(n for n, q in gt.items() if len(q) >= 3)
     assert names, "the tiny city shows no windows"
     lines = []
     for n in names:
-        for x0, y0, x1, y1 in dobj.quads_to_boxes(np.array(gt[n], np.float32)):
+        for x0, y0, x1, y1 in quads_to_boxes(np.array(gt[n], np.float32)):
             lines.append(f"{n} {x0} {y0} {x1} {y1} 1.0")
     dets = tmp_path / "gt_boxes.txt"
     dets.write_text("\n".join(lines))
-    obj = external.import_detections(dets, city / "images", tmp_path / "o.h5", RAW_CONF)
+    obj = dobj.import_detections(dets, city / "images", tmp_path / "o.h5", RAW_CONF)
     iou_o, iou_oa = [], []
     for n in names:
         out = io.read_objects(obj, n)
         g = np.array(gt[n], np.float32)
         assert len(out["boxes"]) == len(g)
-        axis = dobj.boxes_to_quads(dobj.quads_to_boxes(g))
-        iou_o.append(np.diag(dobj.quad_iou_matrix(g, axis)))
-        iou_oa.append(dobj.quad_iou_matrix(g, out["boxes"]).max(1))
+        axis = boxes_to_quads(quads_to_boxes(g))
+        iou_o.append(np.diag(quad_iou(g, axis)))
+        iou_oa.append(quad_iou(g, out["boxes"]).max(1))
         src = out["box_source"]
         assert set(src.tolist()) <= {0, 1}
         # boxes that could not be adjusted are stored axis-aligned, without VPs
         not_adj = src == 0
         np.testing.assert_allclose(
-            out["boxes"][not_adj], dobj.boxes_to_quads(dobj.quads_to_boxes(out["boxes"][not_adj]))
+            out["boxes"][not_adj], boxes_to_quads(quads_to_boxes(out["boxes"][not_adj]))
         )
         assert (out["box_vps"][~not_adj] >= 0).all()
     iou_o, iou_oa = np.concatenate(iou_o), np.concatenate(iou_oa)
@@ -563,7 +542,7 @@ def test_import_unknown_image_errors(tmp_path):
     tpath = tmp_path / "dets.txt"
     tpath.write_text("sub/00.png 1 2 30 40 0.5\nghost/img.jpg 1 2 3 4 0.9\n")
     with pytest.raises(ValueError, match="ghost/img.jpg"):
-        external.import_detections(tpath, images, tmp_path / "o.h5", RAW_CONF)
+        dobj.import_detections(tpath, images, tmp_path / "o.h5", RAW_CONF)
     assert not (tmp_path / "o.h5").exists()
     bad = tmp_path / "bad.txt"
     bad.write_text("sub/00.png 1 2 three 4\n")

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import torch
 
+from ogul_hloc.geometry.quads import is_valid_quad, quad_iou
 from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
 from ogul_hloc.matchers.ogul import OGuL
 from ogul_hloc.ogul.homography import (
@@ -16,8 +17,8 @@ from ogul_hloc.ogul.homography import (
     project,
 )
 from ogul_hloc.ogul.object_matching import match_boxes
-from ogul_hloc.ogul.polygon import is_valid_quad, quad_iou
-from ogul_hloc.ogul.synthetic import make_facade_pair, matcher_data, recall_precision
+from ogul_hloc.synth import City, generate_city, tiny_conf
+from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data, recall_precision
 from ogul_hloc.utils.io import empty_objects, write_group
 
 torch.set_num_threads(1)
@@ -46,7 +47,8 @@ def test_quad_iou_known_values():
     assert quad_iou(a, diamond)[0, 0] == pytest.approx(4 / 8)
     flipped = a[:, ::-1]
     assert not is_valid_quad(flipped)[0] and is_valid_quad(a)[0]
-    assert quad_iou(flipped, a)[0, 0] == 0.0
+    assert quad_iou(flipped, a, valid_only=True)[0, 0] == 0.0
+    assert quad_iou(flipped, a)[0, 0] == pytest.approx(1.0)  # orientation-free by default
     assert quad_iou(np.zeros((0, 4, 2)), a).shape == (0, 1)
 
 
@@ -306,10 +308,9 @@ def test_viz_figures(tmp_path, night_pair):
 
 @pytest.fixture(scope="module")
 def city(tmp_path_factory):
-    synth = pytest.importorskip("ogul_hloc.synth", reason="synthetic city generator not available")
     out = tmp_path_factory.mktemp("city")
-    synth.generate_city(out, synth.tiny_conf)
-    return synth.City.load(out)
+    generate_city(out, tiny_conf)
+    return City.load(out)
 
 
 def _city_objects(city, name: str, ids: list[int]) -> dict:
@@ -406,8 +407,8 @@ def test_guided_mutual_check_raises_precision(night_pair):
     assert res[True][0] > 0.7
 
 
-def test_own_iou_agrees_with_geometry_quads():
-    quads = pytest.importorskip("ogul_hloc.geometry.quads", reason="geometry.quads not available")
+def test_quad_iou_modes():
+    """valid_only zeroes invalid quads only; min_iou skips pairs that cannot reach it."""
     rng = np.random.default_rng(3)
     c = rng.uniform(0, 100, (40, 1, 2))
     base = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64) * rng.uniform(
@@ -415,15 +416,21 @@ def test_own_iou_agrees_with_geometry_quads():
     )
     q = c + base + rng.normal(0, 2, (40, 4, 2))
     q = q[is_valid_quad(q)]
-    ours = quad_iou(q[:20], q[20:])
-    theirs = np.asarray(quads.quad_iou(q[:20], q[20:]))
-    assert ours.shape == theirs.shape and (ours > 0).any()
-    np.testing.assert_allclose(ours, theirs, atol=1e-5)
+    full = quad_iou(q[:20], q[20:])
+    assert (full > 0).any()
+    np.testing.assert_array_equal(quad_iou(q[:20], q[20:], valid_only=True), full)
+    cut = quad_iou(q[:20], q[20:], min_iou=0.3)
+    assert (cut[full > 0.3] == full[full > 0.3]).all() and (cut[full <= 0.3] <= 0.3).all()
+    bad = q[:3].copy()
+    bad[1] = bad[1][::-1]  # flipped
+    bad[2, 0] = np.nan
+    iou = quad_iou(bad, q[:3], valid_only=True)
+    assert iou[0, 0] == pytest.approx(1.0) and (iou[1:] == 0).all()
 
 
 def _nn_on_submatrix(sim, used0, used1, ratio, dist, mutual):
     """Reference: NN on the explicit sub-matrix of unused rows and columns."""
-    from ogul_hloc.matchers.nearest_neighbor import find_nn, mutual_check
+    from ogul_hloc.utils.nn import find_nn, mutual_check
 
     rem0 = torch.from_numpy(np.nonzero(~used0)[0])
     rem1 = torch.from_numpy(np.nonzero(~used1)[0])
@@ -439,8 +446,8 @@ def _nn_on_submatrix(sim, used0, used1, ratio, dist, mutual):
 
 @pytest.mark.parametrize("k", [None, 2, 3, 8])
 def test_nn_on_remaining_reusing_full_topk_equals_submatrix_nn(k):
-    from ogul_hloc.matchers.nearest_neighbor import topk_rows_cols
     from ogul_hloc.ogul.guided import nn_on_remaining
+    from ogul_hloc.utils.nn import topk_rows_cols
 
     rng = np.random.default_rng(k or 0)
     for t in range(60):

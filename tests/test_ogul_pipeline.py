@@ -15,6 +15,7 @@ from ogul_hloc import detect_objects, extract_features, match_features
 from ogul_hloc.benchmarks import speed, wxbs
 from ogul_hloc.cli import main as cli_main
 from ogul_hloc.detection.detector import load_window_detector
+from ogul_hloc.methods import method_conf
 from ogul_hloc.synth import City, generate_city, tiny_conf
 from ogul_hloc.utils.io import read_objects
 from ogul_hloc.utils.parsers import write_pairs
@@ -130,7 +131,9 @@ def test_wxbs_benchmark_contract(city, tmp_path):
 
 def test_unknown_wxbs_method_is_rejected(tmp_path):
     with pytest.raises(KeyError, match="sift\\+magic"):
-        wxbs._method_confs("sift+magic", None)
+        method_conf("sift+magic")
+    with pytest.raises(SystemExit):
+        wxbs.cli(["--root", str(tmp_path), "--out", str(tmp_path / "o.json"), "--methods", "x"])
 
 
 def test_speed_benchmark_rows():

@@ -1,6 +1,6 @@
 """Window-detection benchmark on any folder in LabelMeFacade layout.
 
-python -m ogul_hloc.benchmarks.detection --images DIR/images --labels DIR/labels --out r.json
+ogul benchmark detection --images DIR/images --labels DIR/labels --out r.json
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from tqdm import tqdm
 
 from .. import logger
 from ..detection.detector import detect, get_detector
-from ..detection.evaluate import evaluate_detections, split_day_night
+from ..detection.evaluate import evaluate_detections, split_labelme_day_night
 from ..detection.labelme import read_label_boxes, read_rgb
 
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
@@ -50,7 +50,7 @@ def run_detection_benchmark(
     pairs = _pairs(images_dir, labels_dir, max_images)
     gts = {name: read_label_boxes(lab) for name, lab in pairs}
     names = [n for n, _ in pairs]
-    parts = split_day_night(names)
+    parts = split_labelme_day_night(names)
     result: dict = {"images_dir": str(images_dir), "n_images": len(names), "detectors": {}}
     for dname in detectors:
         det = get_detector(dname)
@@ -107,9 +107,13 @@ def _print_table(result: dict) -> None:
                   f"{e['score_threshold']:>7.3f}{e['time_per_image_s']:>8.3f}")  # fmt: skip
 
 
-def main(argv: list[str] | None = None) -> None:
+def cli(argv: list[str] | None = None) -> None:
     """CLI: evaluate window detectors on a LabelMeFacade-layout folder."""
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap = argparse.ArgumentParser(
+        prog="ogul benchmark detection",
+        description=__doc__,
+        formatter_class=argparse.RawTextHelpFormatter,
+    )
     ap.add_argument("--images", type=Path, required=True, help="folder of NAME.jpg")
     ap.add_argument("--labels", type=Path, required=True, help="folder of NAME.png label maps")
     ap.add_argument("--out", type=Path, default=None, help="result JSON")
@@ -141,7 +145,3 @@ def main(argv: list[str] | None = None) -> None:
             run_detection_benchmark(ti, tl, args.out, dets, args.max_images)
     else:
         run_detection_benchmark(args.images, args.labels, args.out, dets, args.max_images)
-
-
-if __name__ == "__main__":
-    main()

@@ -9,11 +9,11 @@ import numpy as np
 import torch
 
 from ..match_features import build_matcher, confs
-from ..ogul.synthetic import make_facade_pair, matcher_data
+from ..synth.facade_pair import make_facade_pair, matcher_data
 
 
 def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
-    """A facade pair (ogul.synthetic) with num_kp keypoints (3/4 on the facade) and num_boxes
+    """A facade pair (synth.facade_pair) with num_kp keypoints (3/4 on the facade) and num_boxes
     boxes per image (a window grid plus distractors), as a matcher data dict."""
     cols = max(1, int(np.sqrt(num_boxes * 4 / 3)))
     rows = max(1, num_boxes // cols)
@@ -79,6 +79,3 @@ def cli(argv: list[str] | None = None) -> list[dict]:
             f"{r['ratio']:8.2f}"
         )
     return rows
-
-
-main = cli

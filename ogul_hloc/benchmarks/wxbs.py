@@ -10,71 +10,20 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from copy import deepcopy
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from .. import extract_features, logger, match_features
-from ..pipeline import apply_weights_dir
-from ..utils.base_model import merge_confs
-from ..utils.parsers import write_pairs
+from .. import detect_objects, extract_features, logger, match_features, pipeline
+from ..methods import METHODS, method_conf
+from ..utils.parsers import parse_image_list, write_pairs
 
 THRESHOLDS = list(range(20))
-NIGHT_PAIRS = {
-    "WGLBS/berlin",
-    "WGLBS/charlottenburg",
-    "WGLBS/church",
-    "WGLBS/him",
-    "WGLBS/maidan",
-    "WGLBS/ministry",
-    "WGLBS/silasveta2",
-    "WGLBS/warsaw",
-}
-
-_SIFT_OGUL = {"features": "sift", "matcher": "ogul", "objects": "windownet-aliked"}
-
-
-def _boxes(*sources: str) -> dict[str, Any]:
-    """sift+ogul with only the given box sources (its own object store, tagged)."""
-    tag = "".join(sources)
-    return {**_SIFT_OGUL, "objects_conf": {"geometry": {"sources": list(sources)}}, "tag": tag}
-
-
-def _matcher(**conf: Any) -> dict[str, Any]:
-    """sift+ogul with matcher-conf overrides (same object store)."""
-    return {**_SIFT_OGUL, "matcher_conf": conf}
-
-
-# method name -> feature/matcher/objects presets and their overrides
-METHODS: dict[str, dict[str, Any]] = {
-    "sift+nn-mutual": {"features": "sift", "matcher": "NN-mutual"},
-    "sift+nn-ratio": {"features": "sift", "matcher": "NN-ratio"},
-    "sift+adalam": {"features": "sift", "matcher": "adalam"},
-    "sift+ogul": dict(_SIFT_OGUL),
-    "aliked+nn-mutual": {"features": "aliked-n16", "matcher": "NN-mutual"},
-    "aliked+ogul": {
-        "features": "aliked-n16",
-        "matcher": "ogul-aliked",
-        "objects": "windownet-aliked",
-    },
-    # ablations (paper tables 2-4, and the additions beyond the paper)
-    "sift+ogul-O": _boxes("O"),
-    "sift+ogul-OA": _boxes("OA"),
-    "sift+ogul-R": _boxes("R"),
-    "sift+ogul-RA": _boxes("RA"),
-    "sift+ogul-VP": _matcher(vp_constraint=True),
-    "sift+ogul-noadd": _matcher(additional_matches=False),
-    "sift+ogul-refine": _matcher(refine_guided=True),
-    "sift+ogul-nocheck": _matcher(nn_check=False),
-    # the paper's order: no appearance check, guided matches first, NN only on the rest
-    "sift+ogul-paper": _matcher(nn_check=False, keep_confident_nn=False),
-    "sift+ogul-avgpool": {**_SIFT_OGUL, "objects": "windownet-aliked-avg"},
-    "sift+ogul-rawdesc": {**_SIFT_OGUL, "objects": "windownet-raw"},
-    "sift+ogul-mser": {**_SIFT_OGUL, "objects": "mser-raw"},
-}
+# the night-vs-day pairs of ../shared/data/wxbs (one CATEGORY/SCENE per line)
+DEFAULT_NIGHT_PAIRS = Path(__file__).with_name("wxbs_night_pairs.txt")
+OBJECTS = "windownet-aliked"  # object preset of the OGuL methods
 DEFAULT_METHODS = (
     "sift+nn-mutual",
     "sift+nn-ratio",
@@ -83,6 +32,12 @@ DEFAULT_METHODS = (
     "aliked+nn-mutual",
     "aliked+ogul",
 )
+
+
+def night_pairs(path: str | Path | None = None) -> set[str]:
+    """The CATEGORY/SCENE ids of the night-vs-day pairs listed in a file (default: the list
+    for ../shared/data/wxbs shipped beside this module)."""
+    return set(parse_image_list(DEFAULT_NIGHT_PAIRS if path is None else path))
 
 
 def find_pairs(root: Path) -> list[tuple[str, str, str, Path]]:
@@ -129,13 +84,18 @@ def symmetric_epipolar_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -
 
 
 def estimate_f(p0: np.ndarray, p1: np.ndarray, seed: int = 0) -> np.ndarray | None:
-    """F with OpenCV USAC_MAGSAC (0.25 px, 0.999, 100000 iterations); None when < 8 matches."""
+    """F with OpenCV USAC_MAGSAC (0.25 px, 0.999, 100000 iterations); None when < 8 matches
+    or when OpenCV fails on the matches (an F failure: recall 0)."""
     if len(p0) < 8:
         return None
     cv2.setRNGSeed(seed)
-    F, mask = cv2.findFundamentalMat(
-        p0.astype(np.float64), p1.astype(np.float64), cv2.USAC_MAGSAC, 0.25, 0.999, 100000
-    )
+    try:
+        F, mask = cv2.findFundamentalMat(
+            p0.astype(np.float64), p1.astype(np.float64), cv2.USAC_MAGSAC, 0.25, 0.999, 100000
+        )
+    except cv2.error as e:
+        logger.warning("F estimation failed on %d matches (%s): recall 0", len(p0), e)
+        return None
     if F is None or F.shape != (3, 3):
         return None
     return F
@@ -149,28 +109,51 @@ def pair_recall(F: np.ndarray | None, corrs: np.ndarray, thresholds=THRESHOLDS) 
     return [float(np.mean(d <= t)) for t in thresholds]
 
 
-def _method_confs(method: str, weights_dir: Path | None):
-    if method not in METHODS:
-        raise KeyError(f"Unknown WxBS method '{method}'; choose from {sorted(METHODS)}")
-    spec = METHODS[method]
-    fconf = deepcopy(extract_features.confs[spec["features"]])
-    mconf = merge_confs(
-        match_features.confs[spec["matcher"]], {"model": spec.get("matcher_conf", {})}
-    )
-    oconf = None
-    if spec.get("objects"):
-        from .. import detect_objects
+def method_stage_confs(method: str, weights_dir: Path | None) -> dict:
+    """Features, matcher and objects stage confs of a method (``methods.METHODS``)."""
+    conf = pipeline.resolve({**method_conf(method, OBJECTS), "weights_dir": weights_dir})
+    return {k: conf[k] for k in ("features", "matcher", "objects")}
 
-        oconf = merge_confs(detect_objects.confs[spec["objects"]], spec.get("objects_conf", {}))
-        if spec.get("tag"):
-            oconf["output"] = f"{oconf['output']}-{spec['tag']}"
-    missing = apply_weights_dir(fconf, oconf, weights_dir)
-    if missing:
-        raise ValueError(
-            f"Method {method} needs --weights-dir (a folder holding aliked/) for "
-            + " and ".join(missing)
+
+def match_pair(model, cache, feats: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray, float]:
+    """Matched keypoints (M,2) of both images of a pair and the matcher's time (s)."""
+    f0, f1 = cache.get(feats, a), cache.get(feats, b)
+    data = match_features.make_data(f0, f1, a, b)
+    t = time.perf_counter()
+    pred = model(data)
+    dt = time.perf_counter() - t
+    m0 = pred["matches0"][0].numpy()
+    idx = np.where(m0 > -1)[0]
+    return f0["keypoints"][idx], f1["keypoints"][m0[idx]], dt
+
+
+def run_method(method: str, root: Path, work: Path, pairs: list, weights_dir: Path | None):
+    """Per-pair recall, match count and time of one method ({pair id: {...}})."""
+    confs = method_stage_confs(method, weights_dir)
+    fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
+    images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
+    feats = extract_features.main(
+        fconf, root, image_list=images, feature_path=work / f"{fconf['output']}.h5"
+    )
+    if oconf is not None:
+        objects = detect_objects.main(
+            oconf, root, image_list=images, objects_path=work / f"{oconf['output']}.h5"
         )
-    return fconf, mconf, oconf
+        mconf["model"]["objects"] = str(objects)
+    model = match_features.build_matcher(mconf)
+    cache = match_features.FeatureCache()
+    per_pair = {}
+    for pid, a, b, corrs_path in pairs:
+        p0, p1, dt = match_pair(model, cache, feats, a, b)
+        F = estimate_f(p0, p1)
+        if F is None and len(p0) >= 8:
+            logger.warning("%s, %s: no fundamental matrix from %d matches", method, pid, len(p0))
+        per_pair[pid] = {
+            "recall": pair_recall(F, load_corrs(corrs_path)),
+            "num_matches": int(len(p0)),
+            "match_time_s": float(dt),
+        }
+    return per_pair
 
 
 def run(
@@ -180,6 +163,7 @@ def run(
     weights_dir: str | Path | None = None,
     work_dir: str | Path | None = None,
     pairs_filter: list[str] | None = None,
+    night_pairs_file: str | Path | None = None,
 ) -> dict:
     """Run the benchmark; writes the JSON contract to out and prints night/day averages."""
     root, out = Path(root), Path(out)
@@ -189,40 +173,19 @@ def run(
     pairs = find_pairs(root)
     if pairs_filter:
         pairs = [p for p in pairs if p[0] in pairs_filter]
-    images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
     write_pairs(work / "pairs.txt", [(a, b) for _, a, b, _ in pairs])
+    night = night_pairs(night_pairs_file)
     result: dict[str, Any] = {"thresholds": THRESHOLDS, "methods": {}}
-    for method in methods:
-        fconf, mconf, oconf = _method_confs(method, weights_dir)
-        feats = extract_features.main(
-            fconf, root, image_list=images, feature_path=work / f"{fconf['output']}.h5"
+    result["night_pairs"] = sorted(night & {p[0] for p in pairs})
+    if not result["night_pairs"]:
+        logger.warning(
+            "No pair of %s is listed as night-vs-day in %s: every pair counts as day "
+            "(give --night-pairs FILE)",
+            root,
+            night_pairs_file or DEFAULT_NIGHT_PAIRS,
         )
-        if oconf is not None:
-            from .. import detect_objects
-
-            objects = detect_objects.main(
-                oconf, root, image_list=images, objects_path=work / f"{oconf['output']}.h5"
-            )
-            mconf["model"]["objects"] = str(objects)
-        model = match_features.build_matcher(mconf)
-        cache = match_features.FeatureCache()
-        per_pair = {}
-        for pid, a, b, corrs_path in pairs:
-            f0, f1 = cache.get(feats, a), cache.get(feats, b)
-            data = match_features.make_data(f0, f1, a, b)
-            t = time.perf_counter()
-            pred = model(data)
-            dt = time.perf_counter() - t
-            m0 = pred["matches0"][0].numpy()
-            idx = np.where(m0 > -1)[0]
-            p0, p1 = f0["keypoints"][idx], f1["keypoints"][m0[idx]]
-            F = estimate_f(p0, p1)
-            per_pair[pid] = {
-                "recall": pair_recall(F, load_corrs(corrs_path)),
-                "num_matches": int(len(idx)),
-                "match_time_s": float(dt),
-            }
-        result["methods"][method] = {"pairs": per_pair}
+    for method in methods:
+        result["methods"][method] = {"pairs": run_method(method, root, work, pairs, weights_dir)}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(format_summary(result))
@@ -232,10 +195,11 @@ def run(
 def averages(result: dict, at: int = 10) -> dict[str, dict[str, float]]:
     """Mean recall at one threshold over night-vs-day and day-vs-day pairs, per method."""
     ti = result["thresholds"].index(at)
+    nights = set(result.get("night_pairs", ()))
     out = {}
     for method, r in result["methods"].items():
-        night = [p["recall"][ti] for k, p in r["pairs"].items() if k in NIGHT_PAIRS]
-        day = [p["recall"][ti] for k, p in r["pairs"].items() if k not in NIGHT_PAIRS]
+        night = [p["recall"][ti] for k, p in r["pairs"].items() if k in nights]
+        day = [p["recall"][ti] for k, p in r["pairs"].items() if k not in nights]
         times = [p["match_time_s"] for p in r["pairs"].values()]
         out[method] = {
             "night": float(np.mean(night)) if night else float("nan"),
@@ -274,17 +238,16 @@ def cli(argv: list[str] | None = None) -> dict:
     p.add_argument("--weights-dir", type=Path, default=None)
     p.add_argument("--work-dir", type=Path, default=None, help="feature/object cache folder")
     p.add_argument("--pairs", default=None, help="comma-separated CATEGORY/SCENE subset")
+    p.add_argument(
+        "--night-pairs",
+        type=Path,
+        default=None,
+        help="file of night-vs-day CATEGORY/SCENE ids, one per line (default: ../shared's list)",
+    )
     a = p.parse_args(argv)
     methods = [m for m in a.methods.split(",") if m]
-    if a.weights_dir is None and any("aliked" in m or "ogul" in m for m in methods):
-        from ..demo import find_shared_weights
-
-        a.weights_dir = find_shared_weights()
-        if a.weights_dir is not None:
-            logger.info("Using weights from %s", a.weights_dir)
-    return run(
-        a.root, a.out, methods, a.weights_dir, a.work_dir, a.pairs.split(",") if a.pairs else None
-    )
-
-
-main = cli
+    unknown = [m for m in methods if m not in METHODS]
+    if unknown:
+        p.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
+    pairs = a.pairs.split(",") if a.pairs else None
+    return run(a.root, a.out, methods, a.weights_dir, a.work_dir, pairs, a.night_pairs)

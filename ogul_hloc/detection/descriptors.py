@@ -9,14 +9,14 @@ resolution does not need to match the image.
 GeM is signed for maps with negative values (GeM of the positive part minus GeM of the negative
 part): the usual GeM on non-negative maps, and exactly average pooling at p = 1 on any map.
 
-Backbones: ``aliked`` (kornia ALIKED's dense map, local weights), ``d2net`` (VGG16 up to
-conv4_3 as in D2-Net, local checkpoint), ``raw`` (weight-free oriented-gradient + colour maps).
+Backbones: ``aliked`` (kornia ALIKED's dense map; weights as in ``utils.weights``), ``d2net``
+(VGG16 up to conv4_3 as in D2-Net, local checkpoint), ``raw`` (weight-free oriented-gradient
++ colour maps).
 """
 
 from __future__ import annotations
 
 import functools
-import os
 from pathlib import Path
 
 import cv2
@@ -26,7 +26,9 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .. import logger
-from ..geometry.quads import polygon_area
+from ..geometry.quads import quad_areas
+from ..utils.image import as_rgb, resize_max
+from ..utils.weights import WEIGHTS_DIR_ENV, load_aliked, weights_file
 
 BACKBONES = ("aliked", "d2net", "raw")
 POOLINGS = ("gem", "avg")
@@ -62,11 +64,6 @@ def square_to_quad_homographies(quads: np.ndarray) -> tuple[np.ndarray, np.ndarr
     ok &= (w > 1e-9).all(1)
     H[~ok] = np.eye(3)
     return H, ok
-
-
-def quad_areas(quads: np.ndarray) -> np.ndarray:
-    """Absolute shoelace areas (M,) of quads (M,4,2)."""
-    return np.abs(polygon_area(np.asarray(quads, np.float64).reshape(-1, 4, 2)))
 
 
 def quad_sample_points(quads: np.ndarray, grid: int = 16) -> tuple[np.ndarray, np.ndarray]:
@@ -157,27 +154,6 @@ def pool_quads(
 # --------------------------------------------------------------------------------------------
 
 
-def _resize_max(image: np.ndarray, resize_max: int | None) -> np.ndarray:
-    h, w = image.shape[:2]
-    if resize_max is None or max(h, w) <= resize_max:
-        return image
-    s = resize_max / max(h, w)
-    size = (max(1, round(w * s)), max(1, round(h * s)))
-    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
-
-
-def _as_rgb(image: np.ndarray) -> np.ndarray:
-    image = np.asarray(image)
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, -1)
-    if image.ndim != 3 or image.shape[2] not in (3, 4):
-        raise ValueError(f"Expected an H×W×3 RGB image, got shape {image.shape}")
-    image = image[..., :3]
-    if image.dtype != np.uint8:
-        image = np.clip(image * (255.0 if image.max() <= 1.0 else 1.0), 0, 255).astype(np.uint8)
-    return image
-
-
 class DenseBackbone:
     """A dense descriptor map producer: ``backbone(image_rgb_uint8) -> torch (1, D, h, w)``."""
 
@@ -192,7 +168,7 @@ class DenseBackbone:
         return {"backbone": self.name, "dim": self.dim, "resize_max": self.resize_max}
 
     def __call__(self, image: np.ndarray) -> torch.Tensor:
-        image = _resize_max(_as_rgb(image), self.resize_max)
+        image = resize_max(as_rgb(image, convert=True), self.resize_max)
         with torch.inference_mode():
             return self._dense(image)
 
@@ -200,34 +176,13 @@ class DenseBackbone:
         raise NotImplementedError
 
 
-def default_weights_path(backbone: str) -> Path:
-    """Where a backbone's weights are looked for when no path is given (may not exist)."""
-    root = Path(__file__).resolve().parents[2]
-    if backbone == "aliked":
-        env = os.environ.get("OGUL_ALIKED_WEIGHTS")
-        return (
-            Path(env) if env else root.parent / "shared" / "weights" / "aliked" / "aliked-n16.pth"
-        )
-    if backbone == "d2net":
-        env = os.environ.get("OGUL_D2NET_WEIGHTS")
-        return Path(env) if env else root / "ogul_hloc" / "weights" / "d2_tf.pth"
-    raise ValueError(f"Backbone '{backbone}' needs no weights")
-
-
-def _resolve_weights(backbone: str, weights: str | Path | None, filename: str) -> Path:
-    path = Path(weights) if weights is not None else default_weights_path(backbone)
-    if path.is_dir():
-        path = path / filename
-    if not path.exists():
-        how = (
-            "set the descriptor conf 'weights' to the file"
-            if weights is not None
-            else f"no 'weights' path was given and the default location {path} is empty; "
-            "set the descriptor conf 'weights' (or the env var "
-            f"OGUL_{backbone.upper()}_WEIGHTS) to the file"
-        )
+def _weights_or_error(backbone: str, weights: str | Path | None, filename: str) -> Path:
+    """A backbone's local weights file; one that is never downloaded must be given or set."""
+    path = weights_file(backbone, filename, weights)
+    if path is None:
         raise FileNotFoundError(
-            f"Weights of box-descriptor backbone '{backbone}' not found at {path}: {how}"
+            f"Weights of box-descriptor backbone '{backbone}' ({filename}) are not downloaded: "
+            f"set the descriptor conf 'weights' or ${WEIGHTS_DIR_ENV} (holding {backbone}/)"
         )
     return path
 
@@ -244,22 +199,15 @@ class AlikedBackbone(DenseBackbone):
         resize_max: int | None = 640,
     ):
         super().__init__(resize_max)
-        from kornia.feature import ALIKED
-
         self.model_name = model_name
-        self.weights = _resolve_weights("aliked", weights, f"{model_name}.pth")
-        net = ALIKED(model_name=model_name)
-        try:
-            state = torch.load(str(self.weights), map_location="cpu", weights_only=True)
-            net.load_state_dict(state)
-        except Exception as e:
-            raise RuntimeError(f"Cannot load ALIKED weights from {self.weights}: {e}") from e
-        self.net = net.eval()
+        self.weights = weights_file("aliked", f"{model_name}.pth", weights)
+        self.net = load_aliked(model_name, self.weights)
         self.dim = int(self.net.conv1.out_channels * 4)
 
     def settings(self) -> dict:
         """JSON-serialisable settings stored in the object store attrs."""
-        return {**super().settings(), "model_name": self.model_name, "weights": str(self.weights)}
+        source = str(self.weights) if self.weights is not None else "kornia pretrained"
+        return {**super().settings(), "model_name": self.model_name, "weights": source}
 
     def _dense(self, image: np.ndarray) -> torch.Tensor:
         x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
@@ -321,7 +269,7 @@ class D2NetBackbone(DenseBackbone):
 
     def __init__(self, weights: str | Path | None = None, resize_max: int | None = 640):
         super().__init__(resize_max)
-        self.weights = _resolve_weights("d2net", weights, "d2_tf.pth")
+        self.weights = _weights_or_error("d2net", weights, "d2_tf.pth")
         self.net = D2NetModel()
         try:
             self.net.load_state_dict(load_d2net_state(self.weights), strict=True)

@@ -11,12 +11,13 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 
 from .. import logger
+from ..utils.image import as_rgb, resize_to, unscale_boxes
 from .model import build_model, decode, fuse_batchnorm
+from .mser import MserDetector
 
 WEIGHTS_PATH = Path(__file__).resolve().parents[1] / "weights" / "windownet.pt"
 DEFAULT_WINDOWNET_THRESHOLD = 0.2  # used only if a checkpoint carries no calibrated threshold
@@ -42,43 +43,6 @@ def nms(boxes: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5) -> np.ndarr
         if not removed[i]:
             removed |= over[i]
     return order[~removed]
-
-
-def _as_rgb(image: np.ndarray) -> np.ndarray:
-    """Validate / convert an image to (H,W,3) uint8 RGB."""
-    image = np.asarray(image)
-    if image.dtype != np.uint8:
-        raise TypeError(f"expected a uint8 image, got dtype {image.dtype}")
-    if image.ndim == 2:
-        image = np.repeat(image[..., None], 3, axis=2)
-    elif image.ndim == 3 and image.shape[2] == 4:
-        image = image[..., :3]
-    elif image.ndim == 3 and image.shape[2] == 1:
-        image = np.repeat(image, 3, axis=2)
-    if image.ndim != 3 or image.shape[2] != 3:
-        raise ValueError(f"expected an (H, W, 3) RGB image, got shape {image.shape}")
-    return image
-
-
-def resize_to(image: np.ndarray, long_side: float | None) -> tuple[np.ndarray, float]:
-    """Resize so the longer side is `long_side` (None: unchanged); returns image and factor."""
-    h, w = image.shape[:2]
-    if long_side is None:
-        return image, 1.0
-    f = float(long_side) / max(h, w)
-    if abs(f - 1.0) < 1e-6:
-        return image, 1.0
-    nw, nh = max(1, round(w * f)), max(1, round(h * f))
-    interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
-    return cv2.resize(image, (nw, nh), interpolation=interp), f
-
-
-def unscale_boxes(boxes: np.ndarray, fx: float, fy: float) -> np.ndarray:
-    """Map xyxy boxes from a resized image back (pixel-centre convention)."""
-    b = np.asarray(boxes, np.float32).reshape(-1, 4).copy()
-    b[:, [0, 2]] = (b[:, [0, 2]] + 0.5) / fx - 0.5
-    b[:, [1, 3]] = (b[:, [1, 3]] + 0.5) / fy - 0.5
-    return b
 
 
 def inference_mode(flip_scales: tuple[float, ...] | list[float]) -> str:
@@ -183,7 +147,7 @@ def detect(
     """
     if isinstance(detector, str):
         detector = get_detector(detector)
-    image = _as_rgb(image_rgb_uint8)
+    image = as_rgb(image_rgb_uint8)
     thr = detector.score_threshold if score_threshold is None else float(score_threshold)
     empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
     if min(image.shape[:2]) < 2 or image.max() == image.min():
@@ -223,13 +187,7 @@ def load_window_detector(
     return det
 
 
-def _mser(**kw):
-    from .mser import MserDetector
-
-    return MserDetector(**kw)
-
-
-DETECTORS = {"windownet": load_window_detector, "mser": _mser}
+DETECTORS = {"windownet": load_window_detector, "mser": MserDetector}
 
 
 def get_detector(name: str, **kwargs):

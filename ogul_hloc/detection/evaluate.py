@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import partial
 
 import numpy as np
 
-from ..geometry.quads import quad_iou as geometry_quad_iou
+from ..geometry.quads import quad_iou
 from .labelme import is_night
 
 Detections = tuple[np.ndarray, np.ndarray]  # (boxes or quads, scores)
@@ -23,18 +24,6 @@ def box_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     area_b = np.clip(b[:, 2:] - b[:, :2], 0, None).prod(-1)
     union = area_a[:, None] + area_b[None, :] - inter
     return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
-
-
-def quad_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Pairwise IoU (N,M) of convex quads a (N,4,2) and b (M,4,2), in any corner order."""
-
-    def by_angle(q: np.ndarray) -> np.ndarray:  # corners in angular order around the centre
-        q = np.asarray(q, np.float64).reshape(-1, 4, 2)
-        d = q - q.mean(1, keepdims=True)
-        order = np.argsort(np.arctan2(d[..., 1], d[..., 0]), axis=1)
-        return np.take_along_axis(q, order[..., None], axis=1)
-
-    return geometry_quad_iou(by_angle(a), by_angle(b))
 
 
 def match_image(
@@ -131,15 +120,9 @@ def evaluate_quads(
     iou_thr: float = 0.5,
 ) -> dict:
     """`evaluate_detections` on quads (M,4,2) with polygon IoU (e.g. the synthetic city's GT)."""
-    return evaluate_detections(preds, gts, score_threshold, iou_thr, iou_fn=quad_iou)
-
-
-def boxes_to_quads(boxes: np.ndarray) -> np.ndarray:
-    """xyxy boxes (M,4) -> quads (M,4,2) TL, TR, BR, BL."""
-    b = np.asarray(boxes, np.float32).reshape(-1, 4)
-    x0, y0, x1, y1 = b.T
-    return np.stack([np.stack([x0, y0], 1), np.stack([x1, y0], 1),
-                     np.stack([x1, y1], 1), np.stack([x0, y1], 1)], 1)  # fmt: skip
+    return evaluate_detections(
+        preds, gts, score_threshold, iou_thr, iou_fn=partial(quad_iou, any_order=True)
+    )
 
 
 def choose_threshold(
@@ -174,7 +157,7 @@ def choose_threshold(
     return float(max(sc[i], min_threshold))
 
 
-def split_day_night(names: list[str]) -> dict[str, list[str]]:
+def split_labelme_day_night(names: list[str]) -> dict[str, list[str]]:
     """Split names into LabelMeFacade night (`barcelona_spain_night`) and day lists."""
     return {
         "day": [n for n in names if not is_night(n)],

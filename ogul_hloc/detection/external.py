@@ -1,4 +1,4 @@
-"""Import external (axis-aligned) window detections into an object store.
+"""Parsers of external (axis-aligned) window detections, to import into an object store.
 
 Formats:
 
@@ -8,8 +8,7 @@ Formats:
 - ``dir``: a folder of per-image text files with lines ``x0 y0 x1 y1 [score]``; the file for
   ``db/0001.png`` is ``db/0001.txt`` or ``db/0001.png.txt``.
 
-The boxes then go through the same perspective adjustment (``align_boxes``, source OA) and box
-descriptors as detector output (the rectified-image sources R/RA need a detector and are skipped).
+``detect_objects.import_detections`` adjusts, describes and stores them.
 """
 
 from __future__ import annotations
@@ -18,11 +17,8 @@ import json
 from collections import defaultdict
 from collections.abc import Iterable, Mapping
 from pathlib import Path
-from typing import Any
 
 import numpy as np
-
-from .. import logger
 
 Detections = dict[str, tuple[np.ndarray, np.ndarray]]
 
@@ -138,40 +134,3 @@ def read_detections(
             raise ValueError("The 'dir' detections format needs the image names")
         return read_txt_dir(path, image_names)
     raise ValueError(f"Unknown detections format '{fmt}'; expected auto, coco, txt or dir")
-
-
-def import_detections(
-    detections_path: str | Path,
-    image_dir: str | Path,
-    objects_path: str | Path,
-    conf: Mapping[str, Any] | None = None,
-    fmt: str = "auto",
-    overwrite: bool = False,
-) -> Path:
-    """Adjust, describe and store external detections; unknown image names raise an error."""
-    from ..detect_objects import ObjectPipeline, confs, list_images, run_pipeline
-
-    image_dir = Path(image_dir)
-    conf = dict(conf if conf is not None else confs["windownet-aliked"])
-    names_on_disk = list_images(image_dir) if image_dir.is_dir() else []
-    dets = read_detections(detections_path, fmt, names_on_disk)
-    on_disk = set(names_on_disk)
-    unknown = sorted(n for n in dets if n not in on_disk and not (image_dir / n).is_file())
-    if unknown:
-        raise ValueError(
-            f"{len(unknown)} image names in {detections_path} are not images under {image_dir}: "
-            f"{unknown[:10]}" + (f" (+{len(unknown) - 10} more)" if len(unknown) > 10 else "")
-        )
-    geo = dict(conf.get("geometry", {}))
-    sources = [s for s in geo.get("sources", ["OA"]) if s in ("O", "OA")]
-    if len(sources) < len(geo.get("sources", [])):
-        logger.info("External detections: rectified-image sources (R, RA) need a detector; skipped")
-    geo["sources"] = sources or ["OA"]
-    conf["geometry"] = geo
-    conf["detector"] = {"name": "external", "path": str(detections_path), "format": fmt}
-    pipeline = ObjectPipeline(conf, need_detector=False)
-    n_boxes = sum(len(b) for b, _ in dets.values())
-    logger.info("Importing %d boxes on %d images from %s", n_boxes, len(dets), detections_path)
-    return run_pipeline(
-        pipeline, image_dir, sorted(dets), Path(objects_path), overwrite, detections=dets
-    )

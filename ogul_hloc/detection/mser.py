@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .detector import resize_to, unscale_boxes
+from ..utils.image import resize_to, unscale_boxes
 
 # operating threshold chosen on the LabelMeFacade validation split (max F2, ×1+×2)
 MSER_THRESHOLD = 0.77

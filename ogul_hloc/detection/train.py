@@ -243,6 +243,39 @@ class EMA:
 
 
 # ----------------------------------------------------------------------------- training
+def initial_model(
+    init: Path | None, config: dict | None, meta_extra: dict | None
+) -> tuple[torch.nn.Module, dict]:
+    """A fresh WindowNet, or the weights of an earlier checkpoint (recorded in the meta)."""
+    if init is None:
+        return build_model(config or DEFAULT_CONFIG), dict(meta_extra or {})
+    ckpt = torch.load(init, map_location="cpu", weights_only=False)
+    model = build_model(ckpt.get("config"))
+    model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
+    prev = ckpt.get("meta", {})
+    logger.info("Continuing from %s (%s steps)", init, prev.get("steps"))
+    extra = {"init": str(init), "init_steps": prev.get("steps")}
+    return model, {**(meta_extra or {}), **extra, "init_elapsed_s": prev.get("elapsed_s")}
+
+
+def learning_rate(lr: float, step: int, frac: float, warmup: int = 100) -> float:
+    """Linear warm-up over ``warmup`` steps, then cosine decay to 2% at ``frac`` = 1."""
+    return lr * min(1.0, (step + 1) / warmup) * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
+
+
+def train_step(
+    model: torch.nn.Module, opt: torch.optim.Optimizer, ema: EMA, batch: dict
+) -> dict[str, float]:
+    """One optimiser step on a batch (gradient clipped at 10); the EMA follows. Losses."""
+    losses = loss_fn(model(batch["image"]), batch)
+    opt.zero_grad(set_to_none=True)
+    losses["total"].backward()
+    torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+    opt.step()
+    ema.update(model)
+    return {k: float(v.detach()) for k, v in losses.items()}
+
+
 def train(
     samples: list[Sample],
     out: Path,
@@ -264,34 +297,18 @@ def train(
     """
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    if init is not None:
-        ckpt = torch.load(init, map_location="cpu", weights_only=False)
-        model = build_model(ckpt.get("config"))
-        model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
-        prev = ckpt.get("meta", {})
-        meta_extra = {
-            **(meta_extra or {}),
-            "init": str(init),
-            "init_steps": prev.get("steps"),
-            "init_elapsed_s": prev.get("elapsed_s"),
-        }
-        logger.info("Continuing from %s (%s steps)", init, prev.get("steps"))
-    else:
-        model = build_model(config or DEFAULT_CONFIG)
+    model, meta_extra = initial_model(init, config, meta_extra)
     nparam = sum(p.numel() for p in model.parameters())
     logger.info("WindowNet %s, %.2f M params", model.config, nparam / 1e6)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     ema = EMA(model)
     budget = minutes * 60.0
-    t0 = time.time()
-    last_ckpt = t0
-    history = []
-    step = 0
-    run_loss = None
-    warmup = 100
+    t0 = last_ckpt = time.time()
+    history: list[list[float]] = []
+    step, run_loss = 0, None
 
     def meta(done: bool) -> dict:
-        m = {
+        return {
             "steps": step,
             "elapsed_s": round(time.time() - t0, 1),
             "batch": batch,
@@ -302,42 +319,26 @@ def train(
             "final": done,
             "loss_history": history[-200:],
             "licence": "Trained on LabelMeFacade: non-commercial research use only.",
+            **meta_extra,
         }
-        m.update(meta_extra or {})
-        return m
 
     model.train()
-    while True:
+    while (step < max_steps) if max_steps is not None else (time.time() - t0 < budget):
         elapsed = time.time() - t0
-        if max_steps is not None and step >= max_steps:
-            break
-        if max_steps is None and elapsed >= budget:
-            break
         frac = min(step / max_steps, 1.0) if max_steps else min(elapsed / budget, 1.0)
-        cur_lr = (
-            lr
-            * min(1.0, (step + 1) / warmup)
-            * (0.02 + 0.98 * 0.5 * (1 + math.cos(math.pi * frac)))
-        )
+        cur_lr = learning_rate(lr, step, frac)
         for gparam in opt.param_groups:
             gparam["lr"] = cur_lr
-        b = make_batch(samples, batch, crop, rng)
-        o = model(b["image"])
-        losses = loss_fn(o, b)
-        opt.zero_grad(set_to_none=True)
-        losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
-        ema.update(model)
+        losses = train_step(model, opt, ema, make_batch(samples, batch, crop, rng))
         step += 1
-        lv = float(losses["total"].detach())
+        lv = losses["total"]
         run_loss = lv if run_loss is None else 0.95 * run_loss + 0.05 * lv
         if step % log_every == 0:
             history.append([step, round(time.time() - t0, 1), round(run_loss, 4)])
             logger.info(
                 "step %d  %.1f min  lr %.2e  loss %.3f (heat %.3f size %.3f off %.3f)  avg %.3f",
-                step, (time.time() - t0) / 60, cur_lr, lv, float(losses["heat"].detach()),
-                float(losses["size"].detach()), float(losses["offset"].detach()), run_loss,
+                step, (time.time() - t0) / 60, cur_lr, lv, losses["heat"], losses["size"],
+                losses["offset"], run_loss,
             )  # fmt: skip
         if time.time() - last_ckpt >= ckpt_minutes * 60:
             save_checkpoint(out, ema.model, meta(False))
@@ -364,7 +365,7 @@ def calibrate(
     turns mirroring off gets its own threshold.
     """
     from .detector import WindowDetector, detect, inference_mode
-    from .evaluate import choose_threshold, evaluate_detections, split_day_night
+    from .evaluate import choose_threshold, evaluate_detections, split_labelme_day_night
     from .labelme import label_path, read_label_boxes, read_rgb
 
     gts = {n: read_label_boxes(label_path(data, n)) for n in names}
@@ -383,7 +384,7 @@ def calibrate(
         res = {"score_threshold": thr, "beta": beta}
         res["time_per_image_s"] = t_total / max(len(names), 1)
         res["flip_scales"] = list(det.flip_scales)
-        for part, sub in split_day_night(list(names)).items():
+        for part, sub in split_labelme_day_night(list(names)).items():
             if not sub:
                 continue
             r = evaluate_detections({k: preds[k] for k in sub}, {k: gts[k] for k in sub}, thr)

@@ -14,7 +14,8 @@ from .planes import (
 )
 from .plot import plot_geometry
 from .quads import boxes_to_quads, polygon_area, quad_iou, quads_to_boxes
-from .scene import SceneGeometry, analyze_image, default_geometry_conf
+from .scene import analyze_image, default_geometry_conf
+from .types import SceneGeometry
 from .vanishing import (
     VanishingPoints,
     default_vp_conf,

@@ -7,7 +7,7 @@ import numpy as np
 from .. import logger
 from .lines import segment_lengths
 from .quads import boxes_to_quads, polygon_area
-from .scene import SceneGeometry
+from .types import SceneGeometry
 from .vanishing import HORIZONTAL, VERTICAL
 
 __all__ = ["align_boxes", "default_align_conf", "box_vp_votes"]

@@ -10,7 +10,7 @@ import numpy as np
 from .. import logger
 from .lines import segment_midpoints
 from .quads import boxes_to_quads
-from .scene import SceneGeometry
+from .types import SceneGeometry
 from .vanishing import segment_vp_residuals
 
 __all__ = [

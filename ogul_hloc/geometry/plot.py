@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 
 from .planes import RectifiedPlane, rectify_planes
-from .scene import SceneGeometry
+from .types import SceneGeometry
 
 __all__ = ["plot_geometry"]
 
@@ -24,10 +24,6 @@ def plot_geometry(
     Colour images are taken as BGR (cv2.imread) unless ``rgb``; planes default to
     ``rectify_planes(image, geom, max_size=1024)``; saved to ``path`` when given.
     """
-    import matplotlib
-
-    if path is not None:
-        matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     img = np.asarray(image)

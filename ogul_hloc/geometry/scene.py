@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import numpy as np
 
 from .. import logger
 from .lines import detect_line_segments, to_gray_uint8
-from .vanishing import VanishingPoints, estimate_vanishing_points
+from .planes import segment_planes
+from .types import SceneGeometry
+from .vanishing import estimate_vanishing_points
 
-__all__ = ["SceneGeometry", "analyze_image", "default_geometry_conf"]
+__all__ = ["analyze_image", "default_geometry_conf"]
 
 
 def default_geometry_conf() -> dict:
@@ -18,35 +18,10 @@ def default_geometry_conf() -> dict:
     return {"min_length": 20.0, "vp": {}, "planes": {}}
 
 
-@dataclass
-class SceneGeometry:
-    """Line segments, vanishing points and plane column labels of one image."""
-
-    segments: np.ndarray  # (N, 5) x1, y1, x2, y2, confidence
-    vps: VanishingPoints
-    image_size: tuple[int, int]  # (W, H)
-    columns: np.ndarray | None = None  # (W,) horizontal-VP index per column or -1
-    K: np.ndarray | None = None
-    conf: dict = field(default_factory=dict)
-
-    @property
-    def vertical_vp(self) -> int:
-        """Index of the strongest vertical VP, or -1."""
-        v = self.vps.vertical
-        return int(v[np.argmax(self.vps.num_inliers[v])]) if len(v) else -1
-
-    @property
-    def ok(self) -> bool:
-        """True when a vertical and at least one horizontal VP were found."""
-        return self.vertical_vp >= 0 and len(self.vps.horizontal) > 0
-
-
 def analyze_image(
     image: np.ndarray, K: np.ndarray | None = None, conf: dict | None = None
 ) -> SceneGeometry:
     """Detect segments, estimate/classify VPs and label plane columns of an image."""
-    from .planes import segment_planes
-
     cfg = {**default_geometry_conf(), **(conf or {})}
     img = np.asarray(image)
     if img.ndim not in (2, 3) or img.shape[0] == 0 or img.shape[1] == 0:

@@ -144,6 +144,56 @@ def _tilt_from_vertical(seg: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(np.abs(d[:, 0]), np.abs(d[:, 1])))
 
 
+def _normalized_segments(seg: np.ndarray, image_size: tuple[int, int], cfg: dict) -> dict:
+    """Segments in the similarity-normalised frame: T, lines, midpoints, unit directions, RANSAC
+    weights (length x confidence) and refinement weights (also x length**refine_length_power,
+    since the angle noise of a segment falls as 1 / length)."""
+    n = len(seg)
+    T = _similarity(image_size)
+    p1 = np.c_[seg[:, 0:2], np.ones(n)] @ T.T
+    p2 = np.c_[seg[:, 2:4], np.ones(n)] @ T.T
+    lines = np.cross(p1, p2)
+    lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=1, keepdims=True), 1e-12)
+    d = p2[:, :2] - p1[:, :2]
+    length = segment_lengths(seg)
+    weight = length * (np.clip(seg[:, 4], 0.05, None) if seg.shape[1] > 4 else 1.0)
+    return {
+        "T": T,
+        "lines": lines,
+        "mid": 0.5 * (p1[:, :2] + p2[:, :2]),
+        "u": d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12),
+        "weight": weight,
+        "rweight": weight * length ** cfg["refine_length_power"],
+    }
+
+
+def _ransac_vp(
+    s: dict, idx: np.ndarray, rng: np.random.Generator, sin_thr: float, cfg: dict
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """One round of sequential RANSAC on the free segments idx: (VP, its inliers) or None."""
+    lines, mid, weight, rweight = s["lines"], s["mid"], s["weight"], s["rweight"]
+    p = weight[idx] / weight[idx].sum()
+    pairs = rng.choice(idx, size=(cfg["num_hypotheses"], 2), p=p)
+    pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+    hyp = np.cross(lines[pairs[:, 0]], lines[pairs[:, 1]])
+    hn = np.linalg.norm(hyp, axis=1)
+    hyp = hyp[hn > 1e-9] / hn[hn > 1e-9, None]
+    if len(hyp) == 0:
+        return None
+    inl_mask = _inlier_mask(hyp, lines[idx], mid[idx], sin_thr)  # (H, |idx|)
+    scores = inl_mask.astype(np.float32) @ weight[idx].astype(np.float32)
+    best = int(np.argmax(scores))
+    v = hyp[best]
+    inl = idx[inl_mask[best]]
+    for _ in range(cfg["refine_iters"]):
+        if len(inl) < 2:
+            break
+        v = _refine(lines[inl], rweight[inl], mid[inl])
+        r = _sin_residuals(mid[idx], s["u"][idx], v[None])[0]
+        inl = idx[r < sin_thr]
+    return v, inl
+
+
 def estimate_vanishing_points(
     segments: np.ndarray,
     image_size: tuple[int, int],
@@ -161,21 +211,9 @@ def estimate_vanishing_points(
         logger.info("estimate_vanishing_points: %d segments, no vanishing point", n)
         return VanishingPoints(segment_labels=labels)
     rng = np.random.default_rng(cfg["seed"])
-    T = _similarity(image_size)
-    p1 = np.c_[seg[:, 0:2], np.ones(n)] @ T.T
-    p2 = np.c_[seg[:, 2:4], np.ones(n)] @ T.T
-    lines = np.cross(p1, p2)
-    lines /= np.maximum(np.linalg.norm(lines[:, :2], axis=1, keepdims=True), 1e-12)
-    mid = 0.5 * (p1[:, :2] + p2[:, :2])
-    d = p2[:, :2] - p1[:, :2]
-    u = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
-    length = segment_lengths(seg)
-    weight = length * (np.clip(seg[:, 4], 0.05, None) if seg.shape[1] > 4 else 1.0)
-    # refinement weights: the angle noise of a segment falls as 1 / length
-    rweight = weight * length ** cfg["refine_length_power"]
+    s = _normalized_segments(seg, image_size, cfg)
     sin_thr = np.sin(np.radians(cfg["inlier_angle"]))
     min_inl = max(cfg["min_inliers"], int(np.ceil(cfg["min_inlier_ratio"] * n)))
-
     found: list[np.ndarray] = []
     counts: list[int] = []
     free = np.ones(n, bool)
@@ -183,38 +221,19 @@ def estimate_vanishing_points(
         idx = np.flatnonzero(free)
         if len(idx) < max(2, min_inl):
             break
-        p = weight[idx] / weight[idx].sum()
-        pairs = rng.choice(idx, size=(cfg["num_hypotheses"], 2), p=p)
-        pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-        hyp = np.cross(lines[pairs[:, 0]], lines[pairs[:, 1]])
-        hn = np.linalg.norm(hyp, axis=1)
-        hyp = hyp[hn > 1e-9] / hn[hn > 1e-9, None]
-        if len(hyp) == 0:
+        res = _ransac_vp(s, idx, rng, sin_thr, cfg)
+        if res is None or len(res[1]) < min_inl:
             break
-        inl_mask = _inlier_mask(hyp, lines[idx], mid[idx], sin_thr)  # (H, |idx|)
-        scores = inl_mask.astype(np.float32) @ weight[idx].astype(np.float32)
-        best = int(np.argmax(scores))
-        v = hyp[best]
-        inl = idx[inl_mask[best]]
-        for _ in range(cfg["refine_iters"]):
-            if len(inl) < 2:
-                break
-            v = _refine(lines[inl], rweight[inl], mid[inl])
-            r = _sin_residuals(mid[idx], u[idx], v[None])[0]
-            inl = idx[r < sin_thr]
-        if len(inl) < min_inl:
-            break
+        v, inl = res
         # merge with an already-found VP in (almost) the same direction
-        merged = False
-        for k, fv in enumerate(found):
-            if np.degrees(np.arccos(min(1.0, abs(float(fv @ v))))) < cfg["merge_angle"]:
-                members = np.r_[np.flatnonzero(labels == k), inl]
-                found[k] = _refine(lines[members], rweight[members], mid[members])
-                labels[inl] = k
-                counts[k] += len(inl)
-                merged = True
-                break
-        if not merged:
+        near = [k for k, fv in enumerate(found) if _angle_deg(fv, v) < cfg["merge_angle"]]
+        if near:
+            k = near[0]
+            members = np.r_[np.flatnonzero(labels == k), inl]
+            found[k] = _refine(s["lines"][members], s["rweight"][members], s["mid"][members])
+            labels[inl] = k
+            counts[k] += len(inl)
+        else:
             labels[inl] = len(found)
             found.append(v)
             counts.append(len(inl))
@@ -222,27 +241,26 @@ def estimate_vanishing_points(
     if not found:
         logger.info("estimate_vanishing_points: no vanishing point with >= %d inliers", min_inl)
         return VanishingPoints(segment_labels=labels)
-
-    vps_n = np.array(found)
-    vps_px = normalize_homogeneous(vps_n @ np.linalg.inv(T).T)
+    vps_px = normalize_homogeneous(np.array(found) @ np.linalg.inv(s["T"]).T)
     kinds = _classify(vps_px, seg, labels, image_size, K, cfg)
     keep = kinds >= 0
     remap = np.full(len(found) + 1, -1, np.int64)
     remap[np.flatnonzero(keep)] = np.arange(keep.sum())
-    labels = remap[labels]  # label -1 maps to remap[-1] == -1
     out = VanishingPoints(
         vps=vps_px[keep],
         kinds=kinds[keep].astype(np.int8),
-        segment_labels=labels,
+        segment_labels=remap[labels],  # label -1 maps to remap[-1] == -1
         num_inliers=np.asarray(counts, np.int64)[keep],
     )
     logger.debug(
-        "estimate_vanishing_points: %d VPs (kinds %s) from %d segments",
-        len(out),
-        out.kinds.tolist(),
-        n,
+        "estimate_vanishing_points: %d VPs (kinds %s) from %d segments", len(out), out.kinds, n
     )
     return out
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Angle (deg, modulo 180) between two unit homogeneous directions."""
+    return float(np.degrees(np.arccos(min(1.0, abs(float(a @ b))))))
 
 
 def _classify(

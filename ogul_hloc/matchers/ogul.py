@@ -16,7 +16,7 @@ from ..ogul.guided import (
 )
 from ..ogul.object_matching import BOX_MATCH_DEFAULTS, match_boxes
 from ..utils.base_model import BaseModel
-from .nearest_neighbor import mutual_check, select_matches, topk_rows_cols
+from ..utils.nn import mutual_check, select_matches, topk_rows_cols
 
 SOURCE_NONE, SOURCE_GUIDED, SOURCE_ADDITIONAL = 0, 1, 2
 
@@ -39,98 +39,46 @@ def _numpy_objects(obj: dict) -> dict[str, np.ndarray]:
 
 
 class OGuL(BaseModel):
-    """Object-Guided Local feature matching (paper Sec. 3.2-3.4).
+    """Object-Guided Local feature matching (paper Sec. 3.2-3.4), a drop-in for NN matching.
 
-    Conf keys (defaults in ``default_conf``):
-
-    - ``objects``: path of the object store (``objects.h5``); ``objects0``/``objects1`` dicts in
-      the data dict take precedence.
-    - ``K`` (5): candidate boxes of image 1 per box of image 0, by box-descriptor cosine.
-    - ``iou_threshold`` (0.5): IoU of a projected and a detected box to correspond.
-    - ``min_support`` (2): box pairs (generating pair included) a homography needs to be kept.
-    - ``max_homographies`` (20): stop after that many homographies.
-    - ``lo_iterations`` (3): beyond the paper, the best hypothesis is refitted on its support
-      and re-scored on the free boxes while its support grows (local optimisation), so a
-      facade is not split into several homographies by noisy single-box hypotheses; the
-      ``lo_candidates`` (10) best hypotheses are optimised and the largest support is kept.
-    - ``vp_constraint`` (False): refit each homography on its boxes with the plane's vertical /
-      horizontal VP pairs as homogeneous correspondences (the paper's refit); ``vp_weight``
-      (4.0) weight of one VP relative to one corner; ``vp_max_angle`` (10°) a VP pair is used
-      only if the box-only fit predicts it within that angle. Off by default: with the AP50-0.466
-      detector the box-only refit measured better on the WxBS night pairs (SIFT 0.325 vs 0.273
-      at 10 px) and on the synthetic city by night (25 / 40 / 60 vs 20 / 30 / 60); with the
-      AP50-0.489 checkpoint the two were within noise (WxBS 0.305 vs 0.336, city night
-      30 / 50 / 70 vs 30 / 50 / 75); with the shipped one the refit is ahead on WxBS (0.370 vs
-      0.296, from two pairs) and on the large city by night (38.3 vs 30.0 at 0.25 m, 2°) and
-      behind on the default city by night (20 vs 30). It helps on synthetic pairs with exact
-      VPs and noisy corners.
-    - ``max_scale`` (8), ``max_condition`` (50): degenerate-homography limits (linear scale
-      anywhere on the support, condition number in normalised frames); flips and the line at
-      infinity crossing the support are always rejected.
-    - ``r_search`` (10 px): guided search radius around the projection.
-    - ``guided_distance_weight`` (0): beyond the paper, rank the candidates within r_search by
-      similarity - w·(d / r_search)², d their distance to the projection, so a precise
-      homography's own keypoint can beat a slightly more similar neighbour. Measured at
-      w = 0 / 0.1 / 0.2 / 0.3 (recall at 0.25 m, 2°, day / night), shipped detector: default
-      city 75 / 30, 75 / 20, 70 / 20, 70 / 15; large city 76.7 / 30.0, 76.7 / 35.0,
-      73.3 / 38.3, 73.3 / 38.3; WxBS sift+ogul night at 10 px 0.296 / - / 0.290 / 0.299. With
-      the AP50-0.489 detector w = 0.3 gained on both cities (large night 30.0 → 38.3, default
-      30 → 35): the effect follows the detector, so the paper's rule (w = 0) stays the default.
-    - ``guided_ratio_threshold`` (None): ratio test among the in-radius candidates.
-    - ``guided_mutual`` (False): the matched keypoint of image 1, projected back by H⁻¹, must
-      find the same feature as its most similar within r_search.
-    - ``max_candidates`` (32): most candidates per feature (nearest first).
-    - ``support_margin`` (0.25), ``support_margin_px`` (10): the support of a homography is the
-      convex hull of its image-0 boxes dilated by margin·sqrt(hull area) + margin_px.
-    - ``refine_guided`` (False): refit each homography on its own guided matches (USAC MAGSAC,
-      ``refine_threshold`` px), accepted if it has ``refine_min_inliers`` inliers, passes the
-      sanity checks, moves the support corners by < ``refine_max_shift``·r_search and has
-      ``refine_significance`` (3) times the inliers that matches spread uniformly over the
-      search disc would give by chance; then
-      match again within ``r_search_refined`` (5 px).
-    - ``additional_matches`` (True): NN matching (``nn`` sub-conf: ratio_threshold,
-      distance_threshold, do_mutual_check) among the features not guided-matched.
-    - ``nn_check`` (True): beyond the paper, drop a homography when at least
-      ``nn_check_min_matches`` confident NN matches (mutual, ratio ``nn_check_ratio``) lie in its
-      support and fewer than ``nn_check_min_fraction`` of them agree with it within
-      ``nn_check_radius`` px (a facade grid shifted by one window, say).
-    - ``keep_confident_nn`` (True): beyond the paper, those confident NN matches are kept before
-      guided matching (which then fills in the rest); False gives the paper's order.
-    - ``keep_mutual_nn`` (False): keep every mutual NN match before guided matching, so guided
-      matches only fill in features without one (conf ``ogul-aliked``; acts whatever
-      ``keep_confident_nn`` says). Both keep options need ``additional_matches``. For a learned
-      descriptor whose mutual NN matches are mostly right by night (ALIKED on WxBS), replacing
-      them by guided matches of a wrong box homography cost more than the right ones gained
-      (AP50-0.466 detector: aliked+ogul 0.606 vs 0.689 with this at 10 px, NN 0.685); for SIFT by
-      night, whose mutual NN matches are mostly wrong, replacing them is the gain (0.325 vs
-      0.273).
-    - ``fallback_nn`` (True): with no homography (e.g. < 2 boxes in an image) return plain NN.
-    - ``return_diagnostics`` (True): add ``diagnostics`` (numpy arrays): homographies (H,3,3),
-      box_homographies (H,3,3) (before refinement on features), box_pairs (P,3)
-      [box0, box1, homography], homography_support (H,), homography_vp (H,),
-      homography_refined (H,), match_source (N0,) 0 none / 1 guided / 2 additional,
-      match_homography (N0,) homography id or -1.
+    Box matching gives homographies between facade planes; a homography that the confident
+    NN matches inside its support contradict is dropped; features inside each support are
+    matched to the most similar keypoint near their projection, and NN matching fills in the
+    rest. The conf keys of box matching and guided matching are documented where they are
+    defined (``ogul.object_matching.BOX_MATCH_DEFAULTS``, ``ogul.guided.GUIDED_DEFAULTS``).
+    Diagnostics (``return_diagnostics``), stored as ``ogul_*`` datasets next to ``matches0``:
+    homographies (H,3,3), box_homographies (H,3,3) (before refinement on features), box_pairs
+    (P,3) [box0, box1, homography], homography_support (H,), homography_vp (H,),
+    homography_refined (H,), match_source (N0,) 0 none / 1 guided / 2 additional,
+    match_homography (N0,) homography id or -1, num_vetoed ().
     """
 
     default_conf = {
+        # object store (objects.h5); objects0 / objects1 dicts in the data dict take precedence
         "objects": None,
         **BOX_MATCH_DEFAULTS,
         **{k: v for k, v in GUIDED_DEFAULTS.items() if k not in BOX_MATCH_DEFAULTS},
+        # NN matching (the ``nn`` sub-conf) among the features that are not guided-matched
         "additional_matches": True,
+        # with no homography (e.g. < 2 boxes in an image) return plain NN matches
         "fallback_nn": True,
         "nn": {"ratio_threshold": None, "distance_threshold": None, "do_mutual_check": True},
+        # add the ``diagnostics`` arrays to the output
         "return_diagnostics": True,
-        # appearance check (beyond the paper): drop a homography that confident NN matches
-        # (mutual, ratio) inside its support contradict, e.g. a facade grid shifted by a window
+        # appearance check (beyond the paper): drop a homography when at least nn_check_min_matches
+        # confident NN matches (mutual, ratio nn_check_ratio) lie in its support and fewer than
+        # nn_check_min_fraction of them agree with it within nn_check_radius px (a facade grid
+        # shifted by one window)
         "nn_check": True,
         "nn_check_ratio": 0.8,
         "nn_check_min_matches": 12,
         "nn_check_min_fraction": 0.3,
         "nn_check_radius": 20.0,
-        # keep confident NN matches (mutual + ratio nn_check_ratio) before guided matching, so
-        # OGuL only adds where appearance alone is ambiguous (paper order: False)
+        # keep the confident NN matches before guided matching, so guided matching only fills in
+        # where appearance alone is ambiguous (False: the paper's order); needs additional_matches
         "keep_confident_nn": True,
-        # keep all mutual NN matches, guided matches fill in the rest (for learned descriptors)
+        # keep every mutual NN match before guided matching (learned descriptors, conf
+        # ``ogul-aliked``; acts whatever keep_confident_nn says); needs additional_matches
         "keep_mutual_nn": False,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]

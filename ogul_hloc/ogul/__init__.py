@@ -3,7 +3,6 @@
 from .guided import guided_matching, nn_on_remaining, similarity_matrix
 from .homography import fit_homography, homography_from_quads, homography_ok, project
 from .object_matching import BoxMatches, match_boxes
-from .polygon import quad_iou
 
 __all__ = [
     "BoxMatches",
@@ -14,6 +13,5 @@ __all__ = [
     "match_boxes",
     "nn_on_remaining",
     "project",
-    "quad_iou",
     "similarity_matrix",
 ]

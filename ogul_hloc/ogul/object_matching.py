@@ -8,6 +8,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .. import logger
+from ..geometry.quads import (
+    is_valid_quad,
+    may_exceed_iou,
+    polygon_area,
+    quad_iou_pairs,
+    quads_to_boxes,
+)
 from .homography import (
     fit_homographies,
     fit_homography,
@@ -15,18 +22,30 @@ from .homography import (
     homography_ok,
     project,
 )
-from .polygon import aabb, is_valid_quad, may_exceed_iou, polygon_area, quad_iou_pairs
 
 BOX_MATCH_DEFAULTS = {
+    # candidate boxes of image 1 per box of image 0, by box-descriptor cosine similarity
     "K": 5,
+    # IoU of a projected and a detected box for the pair to support a homography
     "iou_threshold": 0.5,
+    # box pairs (the generating pair included) a homography needs to be kept
     "min_support": 2,
+    # refit each homography on its boxes with the plane's vertical / horizontal VP pairs as
+    # homogeneous correspondences (the paper's refit); vp_weight: one VP relative to one corner;
+    # a VP pair is used only if the box-only fit predicts it within vp_max_angle degrees
     "vp_constraint": False,
     "vp_weight": 4.0,
     "vp_max_angle": 10.0,
+    # degenerate-homography limits: linear scale anywhere on the support within
+    # [1/max_scale, max_scale], condition number in normalised frames (flips and the line at
+    # infinity crossing the support are always rejected)
     "max_scale": 8.0,
     "max_condition": 50.0,
+    # stop after that many homographies
     "max_homographies": 20,
+    # beyond the paper: the lo_candidates best hypotheses are refitted on their support and
+    # re-scored on the free boxes while the support grows (up to lo_iterations times); the
+    # largest refined support wins, so noisy single-box hypotheses do not split a facade
     "lo_iterations": 3,
     "lo_candidates": 10,
 }
@@ -139,9 +158,9 @@ def score_hypotheses(
     ok = (w.reshape(nh * m0, 4) > 0).all(1) & np.tile(valid0, nh)
     flat = np.nonzero(ok)[0]
     # projected boxes that miss the bounds of every detected box cannot overlap one
-    box1 = aabb(quads1)
+    box1 = quads_to_boxes(quads1)
     reach = np.concatenate([box1[idx1, :2].min(0), box1[idx1, 2:].max(0)])
-    b0 = aabb(proj[flat])
+    b0 = quads_to_boxes(proj[flat])
     hit = (b0[:, 2] > reach[0]) & (b0[:, 3] > reach[1]) & (b0[:, 0] < reach[2])
     hit &= b0[:, 1] < reach[3]
     flat, b0 = flat[hit], b0[hit]

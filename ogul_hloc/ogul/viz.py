@@ -4,30 +4,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.collections import LineCollection, PolyCollection
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.collections import LineCollection, PolyCollection  # noqa: E402
-from matplotlib.figure import Figure  # noqa: E402
+from ..utils.image import as_rgb
 
 SOURCE_COLORS = {1: ("tab:green", "guided"), 2: ("tab:blue", "additional NN"), 0: ("0.5", "other")}
 
 
-def _to_rgb(img: np.ndarray) -> np.ndarray:
-    img = np.asarray(img)
-    if img.ndim == 2:
-        img = np.repeat(img[..., None], 3, -1)
-    img = img[..., :3]
-    if img.dtype != np.uint8:
-        img = np.clip(img * (255 if img.max() <= 1.0 else 1), 0, 255).astype(np.uint8)
-    return img
-
-
 def _pair_figure(img0: np.ndarray, img1: np.ndarray, dpi: int = 100, gap: int = 10):
     """One axes with both images side by side; returns (fig, ax, x offset of image 1)."""
-    a, b = _to_rgb(img0), _to_rgb(img1)
+    a, b = as_rgb(img0, convert=True), as_rgb(img1, convert=True)
     h = max(a.shape[0], b.shape[0])
     canvas = np.full((h, a.shape[1] + gap + b.shape[1], 3), 255, np.uint8)
     canvas[: a.shape[0], : a.shape[1]] = a

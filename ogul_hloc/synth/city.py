@@ -1,8 +1,10 @@
-"""Deterministic day/night synthetic city with exact ground truth: generator and loader."""
+"""Deterministic day/night synthetic city with exact ground truth: the generator.
+
+``synth.loader.City`` reads what it writes.
+"""
 
 from __future__ import annotations
 
-import copy
 import json
 import time
 import zipfile
@@ -11,11 +13,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pycolmap
-from scipy.spatial import cKDTree
 from tqdm import tqdm
 
 from .. import logger
 from . import textures as tx
+from .loader import intrinsics_matrix
 from .render import Lighting, PlaneTex, build_id_mips, build_mips, render_view, sensor, shade_map
 from .scene import (
     Plane,
@@ -109,12 +111,6 @@ def _unit_h(v: np.ndarray) -> np.ndarray:
     v = v / np.linalg.norm(v)
     ref = v[2] if abs(v[2]) > 1e-12 else v[np.argmax(np.abs(v))]
     return v if ref >= 0 else -v
-
-
-def _intrinsics_K(params, convention: str = "hloc") -> np.ndarray:
-    fx, fy, cx, cy = params
-    off = 0.5 if convention == "hloc" else 0.0
-    return np.array([[fx, 0, cx - off], [0, fy, cy - off], [0, 0, 1.0]])
 
 
 def _save_npz(path: Path, **arrays: np.ndarray) -> None:
@@ -319,19 +315,10 @@ def render_image(
     return img, depth, sid, lit, expo
 
 
-def generate_city(out_dir: str | Path, conf: dict | None = None) -> Path:
-    """Generate the synthetic city (images, reference model, ground truth) into out_dir."""
-    conf = {**default_conf, **(conf or {})}
-    out = Path(out_dir)
-    t_start = time.time()
-    scene = build_scene(conf)
+def _views(conf: dict, cams: list[dict], db_params: list[float]) -> list[tuple]:
+    """(name, kind, camera, PINHOLE params, reference db image) of every image to render."""
     seed, W, H = conf["seed"], conf["width"], conf["height"]
-    f_db = conf["focal_factor"] * W
-    db_params = [f_db, f_db, W / 2, H / 2]  # COLMAP convention principal point
-    cams = db_cameras(conf, _rng(seed, 10))
-    views = []
-    for i, c in enumerate(cams):
-        views.append((f"db/{i:04d}.png", "db", c, db_params, None))
+    views = [(f"db/{i:04d}.png", "db", c, db_params, None) for i, c in enumerate(cams)]
     for kind, n, key in (
         ("query_day", conf["num_queries_day"], 11),
         ("query_night", conf["num_queries_night"], 12),
@@ -340,57 +327,66 @@ def generate_city(out_dir: str | Path, conf: dict | None = None) -> Path:
         for i in range(n):
             ref = int(r.integers(len(cams)))
             c = perturb_camera(cams[ref], conf, r)
-            f = f_db * r.uniform(*conf["query_focal_range"])
+            f = db_params[0] * r.uniform(*conf["query_focal_range"])
             sub = "day" if kind == "query_day" else "night"
             views.append(
                 (f"query/{sub}/{i:04d}.png", kind, c, [f, f, W / 2, H / 2], f"db/{ref:04d}.png")
             )
-    (out / "gt").mkdir(parents=True, exist_ok=True)
-    images_meta, windows_json, windows_meta, vps_json = {}, {}, {}, {}
-    for vi, (name, kind, cam, params, ref) in enumerate(tqdm(views, desc="rendering city")):
-        # the view index keys the per-image randomness
-        R, t = camera_pose(cam)
-        K = _intrinsics_K(params)
-        img, depth, sid, lit, expo = render_image(scene, conf, K, R, t, kind, vi)
-        path = out / "images" / name
-        path.parent.mkdir(parents=True, exist_ok=True)
-        cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-        nf = scene["num_facades"]
-        plane_id = np.where((sid >= 0) & (sid < nf), sid, -1).astype(np.int16)
-        _save_npz(
-            out / "gt" / (name.replace("/", "-") + ".npz"),
-            depth=depth,
-            plane_id=plane_id,
-            surface_id=sid.astype(np.int16),
-        )
-        quads, wmeta, vps = _image_gt(scene, K, R, t, depth, sid, conf)
-        lit_set = set(lit.tolist())
-        for m in wmeta:
-            m["lit"] = m["id"] in lit_set
-        windows_json[name] = quads
-        windows_meta[name] = wmeta
-        vps_json[name] = vps
-        q = pycolmap.Rotation3d(R).quat  # xyzw
-        images_meta[name] = {
-            "kind": kind,
-            "camera": {
-                "model": "PINHOLE",
-                "width": W,
-                "height": H,
-                "params": [float(x) for x in params],
-            },
-            "qvec": [float(q[3]), float(q[0]), float(q[1]), float(q[2])],
-            "tvec": [float(x) for x in t],
-            "center": [float(x) for x in cam["center"]],
-            "mode": cam["mode"],
-            "ref_db": ref,
-            "lit_windows": lit.tolist(),
-            "index": vi,
-            "exposure": expo,
-        }
-    # reference model of the database images
+    return views
+
+
+def _render_to_disk(out: Path, scene: dict, conf: dict, view: tuple, vi: int) -> dict:
+    """Render one view, write its image and depth / id maps; its metadata and GT windows / VPs.
+
+    The view index keys the per-image randomness.
+    """
+    name, kind, cam, params, ref = view
+    R, t = camera_pose(cam)
+    K = intrinsics_matrix(params)
+    img, depth, sid, lit, expo = render_image(scene, conf, K, R, t, kind, vi)
+    path = out / "images" / name
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    nf = scene["num_facades"]
+    plane_id = np.where((sid >= 0) & (sid < nf), sid, -1).astype(np.int16)
+    _save_npz(
+        out / "gt" / (name.replace("/", "-") + ".npz"),
+        depth=depth,
+        plane_id=plane_id,
+        surface_id=sid.astype(np.int16),
+    )
+    quads, wmeta, vps = _image_gt(scene, K, R, t, depth, sid, conf)
+    lit_set = set(lit.tolist())
+    for m in wmeta:
+        m["lit"] = m["id"] in lit_set
+    q = pycolmap.Rotation3d(R).quat  # xyzw
+    W, H = conf["width"], conf["height"]
+    meta = {
+        "kind": kind,
+        "camera": {
+            "model": "PINHOLE",
+            "width": W,
+            "height": H,
+            "params": [float(x) for x in params],
+        },
+        "qvec": [float(q[3]), float(q[0]), float(q[1]), float(q[2])],
+        "tvec": [float(x) for x in t],
+        "center": [float(x) for x in cam["center"]],
+        "mode": cam["mode"],
+        "ref_db": ref,
+        "lit_windows": lit.tolist(),
+        "index": vi,
+        "exposure": expo,
+    }
+    return {"meta": meta, "windows": quads, "windows_meta": wmeta, "vps": vps}
+
+
+def _write_reference(out: Path, images_meta: dict, conf: dict, db_params: list[float]) -> None:
+    """The COLMAP model of the database images (known poses, one PINHOLE camera, no points)."""
     rec = pycolmap.Reconstruction()
-    cam_db = pycolmap.Camera(model="PINHOLE", width=W, height=H, params=db_params, camera_id=1)
+    cam_db = pycolmap.Camera(
+        model="PINHOLE", width=conf["width"], height=conf["height"], params=db_params, camera_id=1
+    )
     rec.add_camera_with_trivial_rig(cam_db)
     img_id = 1
     for name, m in images_meta.items():
@@ -406,6 +402,10 @@ def generate_city(out_dir: str | Path, conf: dict | None = None) -> Path:
         img_id += 1
     (out / "sfm_reference").mkdir(parents=True, exist_ok=True)
     rec.write(str(out / "sfm_reference"))
+
+
+def _write_queries(out: Path, images_meta: dict) -> None:
+    """queries_with_intrinsics.txt and gt_poses.txt (world-to-camera) of the query images."""
     queries = [(n, m) for n, m in images_meta.items() if m["kind"] != "db"]
     with open(out / "queries_with_intrinsics.txt", "w") as fd:
         for n, m in queries:
@@ -418,11 +418,11 @@ def generate_city(out_dir: str | Path, conf: dict | None = None) -> Path:
     with open(out / "gt_poses.txt", "w") as fd:
         for n, m in queries:
             fd.write(n + " " + " ".join(f"{x:.12g}" for x in m["qvec"] + m["tvec"]) + "\n")
-    (out / "gt" / "windows.json").write_text(json.dumps(windows_json))
-    (out / "gt" / "windows_meta.json").write_text(json.dumps(windows_meta))
-    (out / "gt" / "vps.json").write_text(json.dumps(vps_json))
-    light = scene["light"]
-    desc = {
+
+
+def _scene_description(scene: dict, conf: dict, images_meta: dict) -> dict:
+    """The content of scene.json: conf, planes, buildings, windows, lamps, light, images."""
+    return {
         "conf": conf,
         "num_facades": scene["num_facades"],
         "planes": [p.to_dict() for p in scene["planes"]],
@@ -449,11 +449,32 @@ def generate_city(out_dir: str | Path, conf: dict | None = None) -> Path:
             for w in scene["windows"]
         ],
         "lamps": scene["lamps"],
-        "sun_dir": light.sun_dir.tolist(),
+        "sun_dir": scene["light"].sun_dir.tolist(),
         "images": images_meta,
         "pixel_convention": "queries/model: COLMAP (+0.5); gt json/npz: hloc (pixel centre = 0)",
         "depth": "z-depth in the camera frame (metres)",
     }
+
+
+def generate_city(out_dir: str | Path, conf: dict | None = None) -> Path:
+    """Generate the synthetic city (images, reference model, ground truth) into out_dir."""
+    conf = {**default_conf, **(conf or {})}
+    out = Path(out_dir)
+    t_start = time.time()
+    scene = build_scene(conf)
+    f_db = conf["focal_factor"] * conf["width"]
+    db_params = [f_db, f_db, conf["width"] / 2, conf["height"] / 2]  # COLMAP principal point
+    views = _views(conf, db_cameras(conf, _rng(conf["seed"], 10)), db_params)
+    (out / "gt").mkdir(parents=True, exist_ok=True)
+    gt: dict[str, dict] = {"meta": {}, "windows": {}, "windows_meta": {}, "vps": {}}
+    for vi, view in enumerate(tqdm(views, desc="rendering city")):
+        for key, value in _render_to_disk(out, scene, conf, view, vi).items():
+            gt[key][view[0]] = value
+    _write_reference(out, gt["meta"], conf, db_params)
+    _write_queries(out, gt["meta"])
+    for key in ("windows", "windows_meta", "vps"):
+        (out / "gt" / f"{key}.json").write_text(json.dumps(gt[key]))
+    desc = _scene_description(scene, conf, gt["meta"])
     (out / "scene.json").write_text(json.dumps(desc))
     logger.info(
         "Generated synthetic city (%d images) in %s in %.1f s.",
@@ -462,201 +483,3 @@ def generate_city(out_dir: str | Path, conf: dict | None = None) -> Path:
         time.time() - t_start,
     )
     return out
-
-
-class City:
-    """Loader and ground-truth oracle for a generated synthetic city."""
-
-    def __init__(self, root: Path, desc: dict):
-        self.root = Path(root)
-        self.desc = desc
-        self.conf = desc["conf"]
-        self.images = desc["images"]
-        self.planes = [Plane.from_dict(p) for p in desc["planes"]]
-        self.windows_3d = desc["windows"]
-        self.names_db = sorted(n for n, m in self.images.items() if m["kind"] == "db")
-        self.names_query = sorted(n for n, m in self.images.items() if m["kind"] == "query_day")
-        self.names_query += sorted(n for n, m in self.images.items() if m["kind"] == "query_night")
-        self._gt_cache: dict[str, dict] = {}
-        self._json_cache: dict[str, dict] = {}
-        normals = np.stack([p.normal for p in self.planes])
-        self._plane_n = normals
-        self._plane_d = np.array([p.normal @ p.origin for p in self.planes])
-
-    @classmethod
-    def load(cls, out_dir: str | Path) -> City:
-        """Load a city written by generate_city."""
-        root = Path(out_dir)
-        path = root / "scene.json"
-        if not path.exists():
-            raise FileNotFoundError(f"No synthetic city at {root}: {path} is missing.")
-        return cls(root, json.loads(path.read_text()))
-
-    def _meta(self, name: str) -> dict:
-        if name not in self.images:
-            raise KeyError(f"Image {name!r} is not part of the synthetic city at {self.root}.")
-        return self.images[name]
-
-    @property
-    def names(self) -> list[str]:
-        """All image names (db then queries)."""
-        return self.names_db + self.names_query
-
-    def camera(self, name: str) -> pycolmap.Camera:
-        """PINHOLE pycolmap camera (COLMAP pixel convention) of an image."""
-        c = self._meta(name)["camera"]
-        return pycolmap.Camera(
-            model="PINHOLE", width=c["width"], height=c["height"], params=c["params"]
-        )
-
-    def K(self, name: str) -> np.ndarray:
-        """3x3 intrinsics in hloc pixel convention (principal point - 0.5)."""
-        return _intrinsics_K(self._meta(name)["camera"]["params"])
-
-    def Rt(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        """cam_from_world rotation matrix and translation."""
-        m = self._meta(name)
-        qw, qx, qy, qz = m["qvec"]
-        R = pycolmap.Rotation3d(np.array([qx, qy, qz, qw])).matrix()
-        return R, np.asarray(m["tvec"], float)
-
-    def pose(self, name: str) -> pycolmap.Rigid3d:
-        """cam_from_world pose."""
-        m = self._meta(name)
-        qw, qx, qy, qz = m["qvec"]
-        return pycolmap.Rigid3d(
-            pycolmap.Rotation3d(np.array([qx, qy, qz, qw])), np.asarray(m["tvec"], float)
-        )
-
-    def image_path(self, name: str) -> Path:
-        """Path of the rendered image."""
-        self._meta(name)
-        return self.root / "images" / name
-
-    def image(self, name: str) -> np.ndarray:
-        """RGB uint8 image."""
-        img = cv2.imread(str(self.image_path(name)), cv2.IMREAD_COLOR)
-        if img is None:
-            raise FileNotFoundError(f"Cannot read image {self.image_path(name)}.")
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-
-    def _gt(self, name: str) -> dict:
-        if name not in self._gt_cache:
-            self._meta(name)
-            path = self.root / "gt" / (name.replace("/", "-") + ".npz")
-            with np.load(path) as z:
-                self._gt_cache[name] = {k: z[k] for k in z.files}
-        return self._gt_cache[name]
-
-    def depth(self, name: str) -> np.ndarray:
-        """(H, W) float32 z-depth, inf where there is no surface."""
-        return self._gt(name)["depth"]
-
-    def plane_id(self, name: str) -> np.ndarray:
-        """(H, W) int16 facade plane id, -1 elsewhere."""
-        return self._gt(name)["plane_id"]
-
-    def surface_id(self, name: str) -> np.ndarray:
-        """(H, W) int16 id of any plane (facade, ground, pole, lamp), -1 for sky."""
-        return self._gt(name)["surface_id"]
-
-    def _json(self, key: str) -> dict:
-        if key not in self._json_cache:
-            self._json_cache[key] = json.loads((self.root / "gt" / f"{key}.json").read_text())
-        return self._json_cache[key]
-
-    def windows(self, name: str) -> np.ndarray:
-        """(M, 4, 2) float32 visible GT window quads (TL, TR, BR, BL), hloc convention."""
-        self._meta(name)
-        q = self._json("windows").get(name, [])
-        return np.asarray(q, np.float32).reshape(-1, 4, 2)
-
-    def window_meta(self, name: str) -> list[dict]:
-        """Per visible window: id, plane, kind, visible_fraction, lit (same order as windows())."""
-        return self._json("windows_meta").get(name, [])
-
-    def vps(self, name: str) -> dict:
-        """Ground-truth vanishing points of an image (see DESIGN.md)."""
-        self._meta(name)
-        return self._json("vps")[name]
-
-    def project(self, name: str, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Project world points (N, 3) -> hloc pixel coordinates (N, 2) and z-depth (N,)."""
-        X = np.asarray(X, float).reshape(-1, 3)
-        R, t = self.Rt(name)
-        Xc = X @ R.T + t
-        z = Xc[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xy = (Xc @ self.K(name).T)[:, :2] / z[:, None]
-        return xy, z
-
-    def backproject(self, name: str, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Lift hloc pixel coordinates (N, 2) to world points (N, 3) using the exact surfaces."""
-        xy = np.asarray(xy, float).reshape(-1, 2)
-        depth, sid = self.depth(name), self.surface_id(name).astype(np.int64)
-        h, w = depth.shape
-        ix, iy = np.round(xy[:, 0]).astype(np.int64), np.round(xy[:, 1]).astype(np.int64)
-        inb = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        ixc, iyc = np.clip(ix, 0, w - 1), np.clip(iy, 0, h - 1)
-        s = np.where(inb, sid[iyc, ixc], -1)
-        zmap = np.where(inb, depth[iyc, ixc], np.inf)
-        valid = inb & (s >= 0) & np.isfinite(zmap)
-        R, t = self.Rt(name)
-        rays = np.c_[xy, np.ones(len(xy))] @ np.linalg.inv(self.K(name)).T  # z = 1
-        sc = np.clip(s, 0, None)
-        n_c = self._plane_n[sc] @ R.T
-        d_c = self._plane_d[sc] + n_c @ t
-        with np.errstate(divide="ignore", invalid="ignore"):
-            zp = d_c / np.sum(n_c * rays, 1)
-        # exact plane depth unless the nearest pixel belongs to another surface at this subpixel
-        good = np.isfinite(zp) & (np.abs(zp - zmap) < 0.05 * zmap)
-        z = np.where(good, zp, zmap)
-        z = np.where(valid, z, np.nan)
-        Xc = rays * z[:, None]
-        X = (Xc - t) @ R
-        return X, valid
-
-    def gt_matches(
-        self,
-        name0: str,
-        name1: str,
-        kp0: np.ndarray,
-        kp1: np.ndarray,
-        thresh: float = 2.0,
-        depth_tol: float = 0.03,
-    ) -> np.ndarray:
-        """(M, 2) indices of mutual nearest reprojections within thresh px, occlusion-checked."""
-        kp0 = np.asarray(kp0, float).reshape(-1, 2)
-        kp1 = np.asarray(kp1, float).reshape(-1, 2)
-        if len(kp0) == 0 or len(kp1) == 0:
-            return np.zeros((0, 2), np.int64)
-        X, valid = self.backproject(name0, kp0)
-        xy1, z1 = self.project(name1, np.where(valid[:, None], X, 0.0))
-        d1 = self.depth(name1)
-        h, w = d1.shape
-        ix = np.round(np.nan_to_num(xy1[:, 0], nan=-1)).astype(np.int64)
-        iy = np.round(np.nan_to_num(xy1[:, 1], nan=-1)).astype(np.int64)
-        inb = valid & (z1 > 0) & (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-        zref = np.full(len(kp0), np.inf)
-        zref[inb] = d1[iy[inb], ix[inb]]
-        vis = inb & np.isfinite(zref) & (np.abs(z1 - zref) < depth_tol * zref + 0.02)
-        idx0 = np.nonzero(vis)[0]
-        if len(idx0) == 0:
-            return np.zeros((0, 2), np.int64)
-        proj = xy1[idx0]
-        dist, j = cKDTree(kp1).query(proj, distance_upper_bound=thresh)
-        _, back = cKDTree(proj).query(kp1)
-        ok = np.isfinite(dist)
-        ok[ok] = back[j[ok]] == np.nonzero(ok)[0]
-        return np.stack([idx0[ok], j[ok]], 1).astype(np.int64)
-
-    def relative_pose(self, name0: str, name1: str) -> tuple[np.ndarray, np.ndarray]:
-        """(R, t) mapping camera-0 coordinates to camera-1 coordinates."""
-        R0, t0 = self.Rt(name0)
-        R1, t1 = self.Rt(name1)
-        R = R1 @ R0.T
-        return R, t1 - R @ t0
-
-    def copy_conf(self) -> dict:
-        """A copy of the generation conf."""
-        return copy.deepcopy(self.conf)

@@ -35,7 +35,7 @@ def fundamental_from_poses(K0, K1, R, t) -> np.ndarray:
     return np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
 
 
-def symmetric_epipolar_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+def max_epipolar_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
     """Max of the two point-to-epipolar-line distances (px), vectorized over N matches."""
     if len(p0) == 0:
         return np.zeros(0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import uuid
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
@@ -310,3 +311,73 @@ def read_objects(path: str | Path, name: str) -> dict[str, np.ndarray]:
             f"{out['box_descriptors'].shape}"
         )
     return out
+
+
+def json_attr(value: Any) -> str:
+    """A conf value as the sorted JSON string stored in HDF5 attributes."""
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def write_objects(
+    path: str | Path,
+    name: str,
+    quads: np.ndarray,
+    scores: np.ndarray,
+    sources: np.ndarray,
+    descriptors: np.ndarray,
+    vps: np.ndarray | None = None,
+    vp_kinds: np.ndarray | None = None,
+    box_vps: np.ndarray | None = None,
+    box_plane: np.ndarray | None = None,
+    attrs: Mapping[str, Any] | None = None,
+    overwrite: bool = True,
+) -> None:
+    """Validate, cast to the DESIGN.md dtypes and write one image's objects atomically."""
+    quads = np.asarray(quads, np.float32).reshape(-1, 4, 2)
+    m = len(quads)
+    scores = np.asarray(scores, np.float32).reshape(-1)
+    sources = np.asarray(sources).reshape(-1)
+    if sources.dtype.kind in "US":
+        sources = np.array([BOX_SOURCES[str(s)] for s in sources], np.uint8)
+    sources = sources.astype(np.uint8)
+    descriptors = np.asarray(descriptors, np.float32)
+    if descriptors.ndim != 2:
+        descriptors = (
+            descriptors.reshape(-1, m) if descriptors.size else np.zeros((0, m), np.float32)
+        )
+    vps = np.zeros((0, 3)) if vps is None else np.asarray(vps, np.float64).reshape(-1, 3)
+    vp_kinds = np.zeros(len(vps), np.int8) if vp_kinds is None else np.asarray(vp_kinds)
+    box_vps = -np.ones((m, 2)) if box_vps is None else np.asarray(box_vps).reshape(-1, 2)
+    box_plane = -np.ones(m) if box_plane is None else np.asarray(box_plane).reshape(-1)
+    for key, arr in (
+        ("box_scores", scores),
+        ("box_source", sources),
+        ("box_vps", box_vps),
+        ("box_plane", box_plane),
+    ):
+        if len(arr) != m:
+            raise ValueError(f"Objects of '{name}': {m} boxes but {key} has {len(arr)} entries")
+    if descriptors.shape[1] != m:
+        raise ValueError(
+            f"Objects of '{name}': {m} boxes but descriptors have shape "
+            f"{descriptors.shape} (want D×M)"
+        )
+    if len(vp_kinds) != len(vps):
+        raise ValueError(f"Objects of '{name}': {len(vps)} VPs but {len(vp_kinds)} VP kinds")
+    if m and (sources > 3).any():
+        raise ValueError(f"Objects of '{name}': box_source must be in 0..3 (O, OA, R, RA)")
+    data = {
+        "boxes": quads,
+        "box_scores": scores,
+        "box_source": sources,
+        "box_descriptors": descriptors,
+        "vps": vps,
+        "vp_kinds": vp_kinds.astype(np.int8),
+        "box_vps": box_vps.astype(np.int16),
+        "box_plane": box_plane.astype(np.int16),
+    }
+    clean = {
+        k: (v if isinstance(v, (str, int, float)) else json_attr(v))
+        for k, v in (attrs or {}).items()
+    }
+    write_group(path, name, data, clean, overwrite=overwrite)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .homography import project
+from ..ogul.homography import project
 
 
 def _unit(x: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -22,6 +22,119 @@ def _facade_to_image(rng: np.random.Generator, size: tuple[int, int], jitter: fl
     return cv2.getPerspectiveTransform(src.astype(np.float32), dst.astype(np.float32)).astype(
         np.float64
     )
+
+
+def _window_boxes(
+    rng: np.random.Generator,
+    G0: np.ndarray,
+    G1: np.ndarray,
+    grid: tuple[int, int],
+    corner_noise: float,
+    box_desc_noise: float,
+    n_distractors: int,
+    image_size: tuple[int, int],
+) -> dict:
+    """Window quads of a facade grid in both images (corners noised) plus distractor boxes,
+    64-D box descriptors, image-1 boxes shuffled; box_gt (M,2) pairs the windows."""
+    rows, cols = grid
+    u0 = (np.arange(cols) + 0.25) / cols
+    v0 = (np.arange(rows) + 0.2) / rows
+    uu, vv = np.meshgrid(u0, v0)
+    du, dv = 0.5 / cols, 0.55 / rows
+    tl = np.stack([uu.ravel(), vv.ravel()], 1)
+    rect = np.stack([tl, tl + [du, 0], tl + [du, dv], tl + [0, dv]], 1)  # (M,4,2) facade
+    m = len(rect)
+    q0, _ = project(G0, rect.reshape(-1, 2))
+    q1, _ = project(G1, rect.reshape(-1, 2))
+    q0 = q0.reshape(m, 4, 2) + rng.normal(0, corner_noise, (m, 4, 2))
+    q1 = q1.reshape(m, 4, 2) + rng.normal(0, corner_noise, (m, 4, 2))
+    e = _unit(rng.normal(size=(64, m)))
+    bd0 = _unit(e + box_desc_noise * _unit(rng.normal(size=(64, m))))
+    bd1 = _unit(e + box_desc_noise * _unit(rng.normal(size=(64, m))))
+
+    def distractors(n: int) -> np.ndarray:
+        c = rng.uniform([50, 50], [image_size[0] - 50, image_size[1] - 50], (n, 1, 2))
+        s = rng.uniform(15, 40, (n, 1, 1))
+        return c + s * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)[None]
+
+    q0 = np.concatenate([q0, distractors(n_distractors)])
+    q1 = np.concatenate([q1, distractors(n_distractors)])
+    bd0 = np.concatenate([bd0, _unit(rng.normal(size=(64, n_distractors)))], 1)
+    bd1 = np.concatenate([bd1, _unit(rng.normal(size=(64, n_distractors)))], 1)
+    perm = rng.permutation(len(q1))  # shuffle image-1 boxes
+    return {
+        "q0": q0,
+        "q1": q1[perm],
+        "bd0": bd0,
+        "bd1": bd1[:, perm],
+        "box_gt": np.stack([np.arange(m), np.argsort(perm)[:m]], 1),
+        "win0": np.arange(len(q0)) < m,
+        "win1": perm < m,
+    }
+
+
+def _keypoints(
+    rng: np.random.Generator,
+    G0: np.ndarray,
+    G1: np.ndarray,
+    image_size: tuple[int, int],
+    n_points: int,
+    n_clutter: int,
+    kp_noise: float,
+    desc_dim: int,
+    desc_noise0: float,
+    desc_noise1: float,
+) -> dict:
+    """Facade points seen in both images plus clutter in each, shuffled; gt (n_points, 2)."""
+    fp = rng.uniform(0, 1, (n_points, 2))
+    k0, _ = project(G0, fp)
+    k1, _ = project(G1, fp)
+    k0 = k0 + rng.normal(0, kp_noise, k0.shape)
+    k1 = k1 + rng.normal(0, kp_noise, k1.shape)
+    c0 = rng.uniform([0, 0], image_size, (n_clutter, 2))
+    c1 = rng.uniform([0, 0], image_size, (n_clutter, 2))
+    d = _unit(rng.normal(size=(desc_dim, n_points)))
+    d0 = _unit(d + desc_noise0 * _unit(rng.normal(size=d.shape)))
+    d1 = _unit(d + desc_noise1 * _unit(rng.normal(size=d.shape)))
+    kp0 = np.concatenate([k0, c0])
+    kp1 = np.concatenate([k1, c1])
+    desc0 = np.concatenate([d0, _unit(rng.normal(size=(desc_dim, n_clutter)))], 1)
+    desc1 = np.concatenate([d1, _unit(rng.normal(size=(desc_dim, n_clutter)))], 1)
+    p0, p1 = rng.permutation(len(kp0)), rng.permutation(len(kp1))
+    inv0, inv1 = np.argsort(p0), np.argsort(p1)
+    return {
+        "kp0": kp0[p0].astype(np.float32),
+        "kp1": kp1[p1].astype(np.float32),
+        "desc0": desc0[:, p0].astype(np.float32),
+        "desc1": desc1[:, p1].astype(np.float32),
+        "gt": np.stack([inv0[:n_points], inv1[:n_points]], 1),
+    }
+
+
+def _objects(
+    rng: np.random.Generator,
+    q: np.ndarray,
+    bd: np.ndarray,
+    G: np.ndarray,
+    K: np.ndarray,
+    is_window: np.ndarray,
+    vp_noise_deg: float,
+) -> dict:
+    """Object-store dict of one image; VPs noised on the Gaussian sphere of camera K."""
+    v = np.stack([G @ [0.0, 1.0, 0.0], G @ [1.0, 0.0, 0.0]]) @ np.linalg.inv(K).T
+    v = _unit(v, axis=1)
+    v = _unit(v + np.radians(vp_noise_deg) * rng.normal(size=v.shape), axis=1)
+    n = len(q)
+    return {
+        "boxes": q.astype(np.float32),
+        "box_scores": np.ones(n, np.float32),
+        "box_source": np.zeros(n, np.uint8),
+        "box_descriptors": bd.astype(np.float32),
+        "vps": _unit(v @ K.T, axis=1),
+        "vp_kinds": np.array([0, 1], np.int8),
+        "box_vps": np.where(is_window[:, None], np.array([[0, 1]]), -1).astype(np.int16),
+        "box_plane": np.where(is_window, 0, -1).astype(np.int16),
+    }
 
 
 def make_facade_pair(
@@ -52,90 +165,20 @@ def make_facade_pair(
     G1 = _facade_to_image(rng, image_size, perspective)
     H = G1 @ np.linalg.inv(G0)
     H /= H[2, 2]
-    rows, cols = grid
-    u0 = (np.arange(cols) + 0.25) / cols
-    v0 = (np.arange(rows) + 0.2) / rows
-    uu, vv = np.meshgrid(u0, v0)
-    du, dv = 0.5 / cols, 0.55 / rows
-    tl = np.stack([uu.ravel(), vv.ravel()], 1)
-    rect = np.stack([tl, tl + [du, 0], tl + [du, dv], tl + [0, dv]], 1)  # (M,4,2) facade
-    m = len(rect)
-    q0, _ = project(G0, rect.reshape(-1, 2))
-    q1, _ = project(G1, rect.reshape(-1, 2))
-    q0 = q0.reshape(m, 4, 2) + rng.normal(0, corner_noise, (m, 4, 2))
-    q1 = q1.reshape(m, 4, 2) + rng.normal(0, corner_noise, (m, 4, 2))
-    e = _unit(rng.normal(size=(64, m)))
-    bd0 = _unit(e + box_desc_noise * _unit(rng.normal(size=(64, m))))
-    bd1 = _unit(e + box_desc_noise * _unit(rng.normal(size=(64, m))))
-
-    def distractors(n: int) -> np.ndarray:
-        c = rng.uniform([50, 50], [image_size[0] - 50, image_size[1] - 50], (n, 1, 2))
-        s = rng.uniform(15, 40, (n, 1, 1))
-        return c + s * np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)[None]
-
-    q0 = np.concatenate([q0, distractors(n_distractors)])
-    q1 = np.concatenate([q1, distractors(n_distractors)])
-    bd0 = np.concatenate([bd0, _unit(rng.normal(size=(64, n_distractors)))], 1)
-    bd1 = np.concatenate([bd1, _unit(rng.normal(size=(64, n_distractors)))], 1)
-    perm = rng.permutation(len(q1))  # shuffle image-1 boxes
-    q1, bd1 = q1[perm], bd1[:, perm]
-    box_gt = np.stack([np.arange(m), np.argsort(perm)[:m]], 1)
-
+    b = _window_boxes(rng, G0, G1, grid, corner_noise, box_desc_noise, n_distractors, image_size)
+    kp = _keypoints(
+        rng, G0, G1, image_size, n_points, n_clutter, kp_noise, desc_dim, desc_noise0, desc_noise1
+    )
     f = float(max(image_size))
     K = np.array([[f, 0, image_size[0] / 2], [0, f, image_size[1] / 2], [0, 0, 1]])
-
-    def vps(G: np.ndarray) -> np.ndarray:
-        # noise on the Gaussian sphere of a camera with focal = image size (angular error)
-        v = np.stack([G @ [0.0, 1.0, 0.0], G @ [1.0, 0.0, 0.0]]) @ np.linalg.inv(K).T
-        v = _unit(v, axis=1)
-        v = _unit(v + np.radians(vp_noise_deg) * rng.normal(size=v.shape), axis=1)
-        return _unit(v @ K.T, axis=1)
-
-    def objects(q: np.ndarray, bd: np.ndarray, G: np.ndarray, is_window: np.ndarray) -> dict:
-        n = len(q)
-        box_vps = np.where(is_window[:, None], np.array([[0, 1]]), -1).astype(np.int16)
-        return {
-            "boxes": q.astype(np.float32),
-            "box_scores": np.ones(n, np.float32),
-            "box_source": np.zeros(n, np.uint8),
-            "box_descriptors": bd.astype(np.float32),
-            "vps": vps(G),
-            "vp_kinds": np.array([0, 1], np.int8),
-            "box_vps": box_vps,
-            "box_plane": np.where(is_window, 0, -1).astype(np.int16),
-        }
-
-    win0 = np.arange(len(q0)) < m
-    win1 = perm < m
-    # keypoints: facade points seen in both, plus clutter in each image
-    fp = rng.uniform(0, 1, (n_points, 2))
-    k0, _ = project(G0, fp)
-    k1, _ = project(G1, fp)
-    k0 = k0 + rng.normal(0, kp_noise, k0.shape)
-    k1 = k1 + rng.normal(0, kp_noise, k1.shape)
-    c0 = rng.uniform([0, 0], image_size, (n_clutter, 2))
-    c1 = rng.uniform([0, 0], image_size, (n_clutter, 2))
-    d = _unit(rng.normal(size=(desc_dim, n_points)))
-    d0 = _unit(d + desc_noise0 * _unit(rng.normal(size=d.shape)))
-    d1 = _unit(d + desc_noise1 * _unit(rng.normal(size=d.shape)))
-    kp0 = np.concatenate([k0, c0])
-    kp1 = np.concatenate([k1, c1])
-    desc0 = np.concatenate([d0, _unit(rng.normal(size=(desc_dim, n_clutter)))], 1)
-    desc1 = np.concatenate([d1, _unit(rng.normal(size=(desc_dim, n_clutter)))], 1)
-    p0, p1 = rng.permutation(len(kp0)), rng.permutation(len(kp1))
-    kp0, desc0, kp1, desc1 = kp0[p0], desc0[:, p0], kp1[p1], desc1[:, p1]
-    inv0, inv1 = np.argsort(p0), np.argsort(p1)
-    gt = np.stack([inv0[:n_points], inv1[:n_points]], 1)
+    objects0 = _objects(rng, b["q0"], b["bd0"], G0, K, b["win0"], vp_noise_deg)
+    objects1 = _objects(rng, b["q1"], b["bd1"], G1, K, b["win1"], vp_noise_deg)
     return {
         "H": H,
-        "objects0": objects(q0, bd0, G0, win0),
-        "objects1": objects(q1, bd1, G1, win1),
-        "box_gt": box_gt,
-        "kp0": kp0.astype(np.float32),
-        "kp1": kp1.astype(np.float32),
-        "desc0": desc0.astype(np.float32),
-        "desc1": desc1.astype(np.float32),
-        "gt": gt,
+        "objects0": objects0,
+        "objects1": objects1,
+        "box_gt": b["box_gt"],
+        **kp,
         "facade_pts0": project(G0, rng.uniform(0, 1, (200, 2)))[0],
         "image_size": image_size,
     }

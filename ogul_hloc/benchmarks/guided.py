@@ -1,30 +1,28 @@
-"""Quick measurements of the OGuL matcher (not tests).
+"""`ogul benchmark guided`: quick measurements of homography-guided matching (not tests).
 
-python -m ogul_hloc.ogul.bench synth    # guided vs NN recall, refinement on/off (synthetic)
-python -m ogul_hloc.ogul.bench wglbs    # refinement on/off on the real WGLBS night pairs
+    ogul benchmark guided synth                     # guided vs NN, refinement on/off (synthetic)
+    ogul benchmark guided wglbs --root DIR/WGLBS    # the same on the real WGLBS night pairs
 
+``synth`` runs on synthetic facade pairs with known homography; ``wglbs`` simulates a two-box
+homography from the hand-marked correspondences of each night pair of a WxBS WGLBS folder.
 (OGuL versus NN run time: ``ogul benchmark speed``.)
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 from pathlib import Path
 
 import cv2
 import numpy as np
 import torch
 
-from ..benchmarks.wxbs import NIGHT_PAIRS as WXBS_NIGHT_PAIRS
-from ..benchmarks.wxbs import estimate_f, pair_recall
 from ..matchers.nearest_neighbor import NearestNeighbor
 from ..matchers.ogul import OGuL
-from .guided import convex_hull, guided_matching, similarity_matrix
-from .homography import corner_error, fit_homography, project
-from .synthetic import make_facade_pair, matcher_data, recall_precision
-
-SHARED = Path(__file__).resolve().parents[2].parent / "shared"
-NIGHT_PAIRS = sorted(p.split("/")[1] for p in WXBS_NIGHT_PAIRS if p.startswith("WGLBS/"))
+from ..ogul.guided import convex_hull, guided_matching, similarity_matrix
+from ..ogul.homography import corner_error, fit_homography, project
+from ..synth.facade_pair import make_facade_pair, matcher_data, recall_precision
+from .wxbs import estimate_f, night_pairs, pair_recall
 
 
 def _data(s: dict) -> dict:
@@ -82,67 +80,65 @@ def _epi_recall(m0: np.ndarray, kp0, kp1, gt: np.ndarray, thresh: int = 10) -> f
     return pair_recall(F, gt, [thresh])[0]
 
 
-def wglbs(seeds: int = 3, corner_noise: float = 3.0, whole_image: bool = False) -> None:
+_REF = {"refine_guided": True}
+_NO_RATIO = {"guided_ratio_threshold": None}
+# variant -> (homography: the oracle fitted on the GT or the simulated two-box one, guided conf)
+WGLBS_VARIANTS = {
+    "oracle r10": ("oracle", {"refine_guided": False, "r_search": 10}),
+    "box-H r10": ("box", {"refine_guided": False, "r_search": 10}),
+    "box-H r10 no ratio": ("box", {"refine_guided": False, "r_search": 10, **_NO_RATIO}),
+    "box-H r10 mutual": ("box", {"refine_guided": False, "r_search": 10, "guided_mutual": True}),
+    "box-H r10 mutual no ratio": (
+        "box",
+        {"refine_guided": False, "r_search": 10, "guided_mutual": True, **_NO_RATIO},
+    ),
+    "box-H r15": ("box", {"refine_guided": False, "r_search": 15}),
+    "box-H r20": ("box", {"refine_guided": False, "r_search": 20}),
+    "box-H r20+refine r6": ("box", {**_REF, "r_search": 20, "r_search_refined": 6}),
+}
+
+
+def _two_box_homography(
+    gt: np.ndarray, H_or: np.ndarray, size: float, corner_noise: float, seed: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Two window-sized quads around GT points mapped by the oracle, corners noised: (H, q0)."""
+    rng = np.random.default_rng(seed)
+    c = gt[rng.choice(len(gt), 2, replace=False), :2]
+    sq = np.array([[-1, -1.3], [1, -1.3], [1, 1.3], [-1, 1.3]]) * size
+    q0 = (c[:, None] + sq[None]).reshape(-1, 2)
+    q1, _ = project(H_or, q0)
+    q0n = q0 + rng.normal(0, corner_noise, q0.shape)
+    q1n = q1 + rng.normal(0, corner_noise, q1.shape)
+    return fit_homography(q0n, q1n), q0
+
+
+def wglbs(root: Path, seeds: int = 3, corner_noise: float = 3.0, whole_image: bool = False) -> None:
     """Refinement on/off on real night pairs with a simulated two-box homography."""
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
-    root = SHARED / "data" / "wxbs" / "WGLBS"
-    if not root.exists():
-        print(f"{root} not found")
-        return
-    ref = {"refine_guided": True}
-    no_ratio = {"guided_ratio_threshold": None}
-    variants = {
-        "oracle r10": ("oracle", {"refine_guided": False, "r_search": 10}),
-        "box-H r10": ("box", {"refine_guided": False, "r_search": 10}),
-        "box-H r10 no ratio": ("box", {"refine_guided": False, "r_search": 10, **no_ratio}),
-        "box-H r10 mutual": (
-            "box",
-            {"refine_guided": False, "r_search": 10, "guided_mutual": True},
-        ),
-        "box-H r10 mutual no ratio": (
-            "box",
-            {"refine_guided": False, "r_search": 10, "guided_mutual": True, **no_ratio},
-        ),
-        "box-H r15": ("box", {"refine_guided": False, "r_search": 15}),
-        "box-H r20": ("box", {"refine_guided": False, "r_search": 20}),
-        "box-H r20+refine r6": ("box", {**ref, "r_search": 20, "r_search_refined": 6}),
-    }
-    res: dict[str, list] = {k: [] for k in variants}
+    if not root.is_dir():
+        raise FileNotFoundError(f"WGLBS folder not found: {root}")
+    names = sorted(p.split("/")[1] for p in night_pairs() if p.startswith("WGLBS/"))
+    res: dict[str, list] = {k: [] for k in WGLBS_VARIANTS}
     res["NN mutual ratio .9"] = []
     box_err, refined = [], []
-    for name in NIGHT_PAIRS:
+    for name in names:
         d = root / name
         gt = np.loadtxt(d / "corrs.txt").reshape(-1, 4)
         kp0, desc0 = _sift(d / "01.png")
         kp1, desc1 = _sift(d / "02.png")
-        sim_t = similarity_matrix(torch.from_numpy(desc0), torch.from_numpy(desc1))
-        sim = sim_t.numpy()
-        img0 = cv2.imread(str(d / "01.png"))
-        h0, w0 = img0.shape[:2]
+        sim = similarity_matrix(torch.from_numpy(desc0), torch.from_numpy(desc1)).numpy()
+        h0, w0 = cv2.imread(str(d / "01.png")).shape[:2]
         whole = np.array([[0, 0], [w0, 0], [w0, h0], [0, h0]], np.float64)
         H_or, _ = cv2.findHomography(gt[:, :2], gt[:, 2:], cv2.RANSAC, 15.0)
-        nn = NearestNeighbor({"ratio_threshold": 0.9})
-        m_nn = nn(
-            {
-                "descriptors0": torch.from_numpy(desc0)[None],
-                "descriptors1": torch.from_numpy(desc1)[None],
-            }
-        )["matches0"][0].numpy()
+        data = {"descriptors0": torch.from_numpy(desc0)[None]}
+        data["descriptors1"] = torch.from_numpy(desc1)[None]
+        m_nn = NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].numpy()
         res["NN mutual ratio .9"].append(_epi_recall(m_nn, kp0, kp1, gt))
         for seed in range(seeds):
-            rng = np.random.default_rng(seed)
-            # two window-sized quads around GT points, mapped by the oracle, corners noised
-            c = gt[rng.choice(len(gt), 2, replace=False), :2]
-            sz = 0.04 * max(w0, h0)
-            sq = np.array([[-1, -1.3], [1, -1.3], [1, 1.3], [-1, 1.3]]) * sz
-            q0 = (c[:, None] + sq[None]).reshape(-1, 2)
-            q1, _ = project(H_or, q0)
-            q0n = q0 + rng.normal(0, corner_noise, q0.shape)
-            q1n = q1 + rng.normal(0, corner_noise, q1.shape)
-            H_box = fit_homography(q0n, q1n)
+            H_box, q0 = _two_box_homography(gt, H_or, 0.04 * max(w0, h0), corner_noise, seed)
             box_err.append(corner_error(H_box, H_or, gt[:, :2]))
-            for k, (which, conf) in variants.items():
+            for k, (which, conf) in WGLBS_VARIANTS.items():
                 if which == "oracle" and seed > 0:
                     continue
                 H = H_or if which == "oracle" else H_box
@@ -150,14 +146,8 @@ def wglbs(seeds: int = 3, corner_noise: float = 3.0, whole_image: bool = False) 
                     region, margins = whole, {"support_margin": 0.0, "support_margin_px": 0.0}
                 else:  # the paper's support: hull of the two boxes, dilated
                     region, margins = convex_hull(q0), {"support_margin": 1.0}
-                g = guided_matching(
-                    kp0,
-                    kp1,
-                    sim,
-                    H[None],
-                    [region],
-                    {"guided_ratio_threshold": 0.9, **conf, **margins},
-                )
+                conf = {"guided_ratio_threshold": 0.9, **conf, **margins}
+                g = guided_matching(kp0, kp1, sim, H[None], [region], conf)
                 if which == "box" and conf.get("refine_guided"):
                     refined.append(g["refined"][0])
                 res[k].append(_epi_recall(g["matches0"], kp0, kp1, gt))
@@ -170,5 +160,16 @@ def wglbs(seeds: int = 3, corner_noise: float = 3.0, whole_image: bool = False) 
         print(f"  {k:24s} mean recall@10px {np.mean(v):.3f}")
 
 
-if __name__ == "__main__":
-    {"synth": synth, "wglbs": wglbs}[sys.argv[1] if len(sys.argv) > 1 else "synth"]()
+def cli(argv: list[str] | None = None) -> None:
+    """ogul benchmark guided {synth,wglbs} [--root DIR]."""
+    p = argparse.ArgumentParser(prog="ogul benchmark guided", description=__doc__.split("\n")[0])
+    p.add_argument("what", choices=("synth", "wglbs"))
+    p.add_argument("--root", type=Path, help="a WxBS WGLBS folder (wglbs)")
+    p.add_argument("--seeds", type=int, default=3)
+    a = p.parse_args(argv)
+    if a.what == "synth":
+        synth()
+    elif a.root is None:
+        p.error("wglbs needs --root (e.g. ../shared/data/wxbs/WGLBS)")
+    else:
+        wglbs(a.root, a.seeds)

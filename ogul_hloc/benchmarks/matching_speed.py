@@ -7,7 +7,7 @@ import time
 
 import torch
 
-from ..matchers.nearest_neighbor import nn_match
+from ..utils.nn import nn_match
 
 
 def _time(fn, repeats: int) -> float:
@@ -62,6 +62,3 @@ def cli(argv: list[str] | None = None) -> list[dict]:
             f"{r['ratio']:6.2f} {r['ours_matches']:>7}/{r['kornia_matches']:<7}"
         )
     return rows
-
-
-main = cli

@@ -1,6 +1,6 @@
-"""Small synthetic facade renders with exact vanishing points, window quads and plane columns.
+"""A building corner rendered with exact vanishing points, window quads and plane columns.
 
-Used by the geometry tests and benchmark as a stand-in when ``ogul_hloc.synth`` is absent.
+One small image per call (the city is ``synth.city``), for the geometry tests and benchmark.
 World frame: X, Z horizontal, Y down (gravity). A box-shaped building with two visible faces
 (plane z=0 spanned by X, plane x=0 spanned by Z) is seen from a camera at its corner.
 """
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-__all__ = ["SyntheticRender", "render_corner", "look_rotation"]
+__all__ = ["SyntheticRender", "render_corner", "rotation_from_angles"]
 
 
 @dataclass
@@ -30,7 +30,7 @@ class SyntheticRender:
     column_gt: np.ndarray  # (W,) face index per column (majority of plane_id) or -1
 
 
-def look_rotation(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.ndarray:
+def rotation_from_angles(yaw_deg: float, pitch_deg: float, roll_deg: float = 0.0) -> np.ndarray:
     """World->camera rotation for a camera turned by yaw (about Y), pitch (about X), roll."""
     y, p, r = np.radians([yaw_deg, pitch_deg, roll_deg])
     ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
@@ -60,7 +60,7 @@ def render_corner(
     """Render a building corner with window grids on the visible faces; exact GT returned."""
     rng = np.random.default_rng(seed)
     K = np.array([[focal, 0, (width - 1) / 2], [0, focal, (height - 1) / 2], [0, 0, 1.0]])
-    R = look_rotation(yaw, pitch, roll)
+    R = rotation_from_angles(yaw, pitch, roll)
     # camera centre: look along the yaw direction toward the corner at the origin
     fwd = R.T @ np.array([0, 0, 1.0])
     centre = -distance * fwd
@@ -77,56 +77,11 @@ def render_corner(
     # sky gradient, ground
     img[:] = np.linspace(225, 185, height, dtype=np.float32)[:, None]
     plane_id = np.full((height, width), -1, np.int16)
-    sh = 4
-    scale = 1 << sh
     windows, wface = [], []
     for fi in faces:
-        a = axes[fi]
-        corners = np.array(
-            [np.zeros(3), a * length_m, a * length_m + [0, -height_m, 0], [0, -height_m, 0]]
-        )
-        poly = project(corners)
-        pts = np.round(poly * scale).astype(np.int32)
-        shade = 120 + 40 * fi
-        cv2.fillPoly(img, [pts], float(shade), lineType=cv2.LINE_AA, shift=sh)
-        cv2.fillPoly(plane_id, [pts], int(fi), shift=sh)
-        # window grid
-        for row in range(5):
-            y0, y1 = -2.5 - row * 3.2, -2.5 - row * 3.2 - 1.8
-            for col in range(6):
-                s0 = 1.4 + col * 2.4
-                s1 = s0 + 1.3
-                q = np.array(
-                    [
-                        a * s0 + [0, y1, 0],
-                        a * s1 + [0, y1, 0],
-                        a * s1 + [0, y0, 0],
-                        a * s0 + [0, y0, 0],
-                    ]
-                )
-                qi = project(q)  # TL, TR, BR, BL in world order; fix image order below
-                cv2.fillPoly(
-                    img,
-                    [np.round(qi * scale).astype(np.int32)],
-                    45.0 + 10 * fi,
-                    lineType=cv2.LINE_AA,
-                    shift=sh,
-                )
-                windows.append(qi)
-                wface.append(fi)
-        # floor bands
-        for row in range(6):
-            yb = -1.2 - row * 3.2
-            seg = project(np.array([[0, yb, 0], a * length_m + [0, yb, 0]]))
-            cv2.line(
-                img,
-                tuple(np.round(seg[0] * scale).astype(int)),
-                tuple(np.round(seg[1] * scale).astype(int)),
-                float(shade - 35),
-                2,
-                cv2.LINE_AA,
-                shift=sh,
-            )
+        quads = _draw_face(img, plane_id, project, axes[fi], fi, length_m, height_m)
+        windows += quads
+        wface += [fi] * len(quads)
     img += rng.normal(0, noise, img.shape).astype(np.float32)
     img = cv2.GaussianBlur(img, (3, 3), 0.7)
     image = np.clip(img, 0, 255).astype(np.uint8)
@@ -159,6 +114,59 @@ def render_corner(
         plane_id=pid,
         column_gt=col_gt,
     )
+
+
+def _draw_face(
+    img: np.ndarray,
+    plane_id: np.ndarray,
+    project,
+    a: np.ndarray,
+    fi: int,
+    length_m: float,
+    height_m: float,
+) -> list[np.ndarray]:
+    """Draw face fi (along axis a) with its 5 x 6 window grid and floor bands into img and
+    plane_id (anti-aliased, 1/16 px); returns the projected window corners (world order)."""
+    sh = 4
+    scale = 1 << sh
+    corners = np.array(
+        [np.zeros(3), a * length_m, a * length_m + [0, -height_m, 0], [0, -height_m, 0]]
+    )
+    pts = np.round(project(corners) * scale).astype(np.int32)
+    shade = 120 + 40 * fi
+    cv2.fillPoly(img, [pts], float(shade), lineType=cv2.LINE_AA, shift=sh)
+    cv2.fillPoly(plane_id, [pts], int(fi), shift=sh)
+    windows = []
+    for row in range(5):
+        y0, y1 = -2.5 - row * 3.2, -2.5 - row * 3.2 - 1.8
+        for col in range(6):
+            s0 = 1.4 + col * 2.4
+            s1 = s0 + 1.3
+            q = np.array(
+                [a * s0 + [0, y1, 0], a * s1 + [0, y1, 0], a * s1 + [0, y0, 0], a * s0 + [0, y0, 0]]
+            )
+            qi = project(q)  # TL, TR, BR, BL in world order; the caller fixes the image order
+            cv2.fillPoly(
+                img,
+                [np.round(qi * scale).astype(np.int32)],
+                45.0 + 10 * fi,
+                lineType=cv2.LINE_AA,
+                shift=sh,
+            )
+            windows.append(qi)
+    for row in range(6):  # floor bands
+        yb = -1.2 - row * 3.2
+        seg = project(np.array([[0, yb, 0], a * length_m + [0, yb, 0]]))
+        cv2.line(
+            img,
+            tuple(np.round(seg[0] * scale).astype(int)),
+            tuple(np.round(seg[1] * scale).astype(int)),
+            float(shade - 35),
+            2,
+            cv2.LINE_AA,
+            shift=sh,
+        )
+    return windows
 
 
 def _order_quads(q: np.ndarray) -> np.ndarray:

@@ -1,0 +1,119 @@
+"""The package's layers only point down, and nothing in the core imports the benchmarks.
+
+Every import of every module (top-level and function-level) is read with ``ast`` and mapped
+to the layer of the imported module; DESIGN.md states the same rules in words.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+PACKAGE = Path(__file__).resolve().parents[1] / "ogul_hloc"
+
+# layer of a module (first component below ogul_hloc, or the stage module's name)
+STAGES = {
+    "extract_features",
+    "match_features",
+    "detect_objects",
+    "triangulation",
+    "localize_sfm",
+    "evaluate",
+    "pairs_from_exhaustive",
+    "pairs_from_poses",
+    "config",
+    "methods",
+}
+ALGORITHMS = {"geometry", "detection", "ogul"}
+# what each layer may import (besides itself and the package's logger in __init__)
+ALLOWED = {
+    "utils": {"utils"},
+    "geometry": {"utils"},
+    "detection": {"utils", "geometry"},
+    "ogul": {"utils", "geometry"},
+    "extractors": {"utils", *ALGORITHMS},
+    "matchers": {"utils", *ALGORITHMS},
+    "stages": {"utils", *ALGORITHMS, "extractors", "matchers", "stages"},
+    "synth": {"utils", *ALGORITHMS},
+    "pipeline": {"utils", *ALGORITHMS, "extractors", "matchers", "stages", "synth"},
+    "demo": {"utils", *ALGORITHMS, "extractors", "matchers", "stages", "synth", "pipeline"},
+    "benchmarks": {
+        "utils",
+        *ALGORITHMS,
+        "extractors",
+        "matchers",
+        "stages",
+        "synth",
+        "pipeline",
+        "demo",
+    },
+}
+
+
+def layer(module: str) -> str | None:
+    """Layer of a dotted module name under ogul_hloc (None for the package root)."""
+    parts = module.split(".")
+    if parts[0] != "ogul_hloc" or len(parts) == 1:
+        return None
+    top = parts[1]
+    return "stages" if top in STAGES else top
+
+
+def _module_or_parent(parent: str, name: str) -> str:
+    """parent.name if that is a module or package of ogul_hloc, else parent (an attribute)."""
+    path = PACKAGE.parent.joinpath(*parent.split("."), name)
+    return f"{parent}.{name}" if path.with_suffix(".py").exists() or path.is_dir() else parent
+
+
+def imports(source: str, package: list[str]) -> list[tuple[str, int]]:
+    """Absolute ogul_hloc modules imported (at any depth) by the source of a module in package
+    (e.g. ["ogul_hloc", "geometry"]), with their line numbers."""
+    out = []
+    for node in ast.walk(ast.parse(source)):
+        if isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            mod = ".".join(base + ([node.module] if node.module else []))
+            if not node.module:  # from . import a, b: each name may be a module
+                out += [(_module_or_parent(mod, a.name), node.lineno) for a in node.names]
+            else:
+                out.append((mod, node.lineno))
+        elif isinstance(node, ast.Import):
+            out += [(a.name, node.lineno) for a in node.names]
+    return [(m, n) for m, n in out if m.startswith("ogul_hloc")]
+
+
+def violations(module: str, source: str) -> list[str]:
+    """Imports of a module (dotted name) that its layer may not make."""
+    own = layer(module)
+    if own in (None, "cli"):
+        return []
+    package = module.split(".")[:-1]
+    bad = []
+    for target, lineno in imports(source, package):
+        other = layer(target)
+        if other not in (None, own) and other not in ALLOWED[own]:
+            bad.append(f"{module}:{lineno} ({own}) imports {target} ({other})")
+    return bad
+
+
+def test_layers_only_point_down():
+    files = sorted(PACKAGE.rglob("*.py"))
+    assert len(files) > 40
+    bad = []
+    for path in files:
+        rel = path.relative_to(PACKAGE.parent).with_suffix("")
+        parts = list(rel.parts) if rel.name != "__init__" else list(rel.parts[:-1]) + ["__init__"]
+        bad += violations(".".join(parts), path.read_text())
+    assert not bad, "\n".join(bad)
+
+
+def test_upward_imports_are_caught():
+    """The reader resolves relative and function-level imports to modules and layers."""
+    src = (
+        "import numpy\n\ndef f():\n    from ..benchmarks import wxbs\n    from .. import pipeline\n"
+    )
+    bad = violations("ogul_hloc.geometry.lines", src)
+    assert len(bad) == 2 and "ogul_hloc.benchmarks" in bad[0] and "pipeline" in bad[1]
+    assert violations("ogul_hloc.geometry.lines", "from .quads import polygon_area\n") == []
+    assert violations("ogul_hloc.demo", "from .synth import City\nfrom . import pipeline\n") == []
+    assert violations("ogul_hloc.utils.io", "from ..ogul import guided\n")
