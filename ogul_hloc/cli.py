@@ -31,8 +31,12 @@ def _demo(argv: list[str]) -> int:
     p.add_argument("--methods", default=",".join(demo.DEFAULT_METHODS))
     p.add_argument("--city", default="default", choices=sorted(CITY_CONFS))
     p.add_argument("--weights-dir", type=Path, default=None)
+    p.add_argument(
+        "--seeds", default=None, help="comma-separated city seeds: one city each, mean and spread"
+    )
     a = p.parse_args(argv)
-    demo.main(a.out, [m for m in a.methods.split(",") if m], a.city, a.weights_dir)
+    seeds = [int(x) for x in a.seeds.split(",") if x] if a.seeds else None
+    demo.main(a.out, [m for m in a.methods.split(",") if m], a.city, a.weights_dir, seeds)
     return 0
 
 

@@ -8,6 +8,8 @@ import json
 import time
 from pathlib import Path
 
+import numpy as np
+
 from . import evaluate, logger, pipeline
 from .methods import method_conf
 
@@ -15,18 +17,16 @@ OBJECTS = "windownet-raw"  # object preset of the OGuL methods: weight-free box 
 DEFAULT_METHODS = ("sift+nn-mutual", "sift+nn-ratio", "sift+ogul")
 
 
-def main(
-    out: str | Path,
-    methods: list[str] | tuple[str, ...] = DEFAULT_METHODS,
-    city: str | dict = "default",
+def run_city(
+    out: Path,
+    methods: list[str] | tuple[str, ...],
+    city_conf: dict,
     weights_dir: str | Path | None = None,
-) -> dict:
-    """Generate (or reuse) the city under out/city and run each method; write results.json."""
-    from .synth import CITY_CONFS, generate_city
+) -> dict[str, dict]:
+    """Generate (or reuse) one city under out/city and run each method; method -> summary."""
+    from .synth import generate_city
 
-    out = Path(out)
     city_dir = out / "city"
-    city_conf = copy.deepcopy(CITY_CONFS[city]) if isinstance(city, str) else city
     t = time.time()
     if not (city_dir / "scene.json").exists():
         generate_city(city_dir, city_conf)
@@ -36,25 +36,82 @@ def main(
         conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
         logger.info("=== %s ===", method)
         summaries[method] = pipeline.run(conf, city_dir, out / "outputs")
-    results = {
-        "methods": {
-            m: {
-                cond: {
-                    "recall": s[cond]["recall"],
-                    "num": s[cond]["num"],
-                    "median_t": s[cond]["median_t"],
-                    "median_R": s[cond]["median_R"],
-                }
-                for cond in ("day", "night")
-                if cond in s
+    return summaries
+
+
+def _results(summaries: dict[str, dict]) -> dict:
+    """The results.json content of one city: recall and median errors per method."""
+    keys = ("recall", "num", "median_t", "median_R")
+    methods = {}
+    for m, s in summaries.items():
+        methods[m] = {c: {k: s[c][k] for k in keys} for c in ("day", "night") if c in s}
+        methods[m] |= {"timings": s["timings"], "num_points3D": s["num_points3D"]}
+    return {"methods": methods, "thresholds": [list(t) for t in evaluate.THRESHOLDS]}
+
+
+def seed_statistics(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict]:
+    """Mean, standard deviation, min and max over seeds of each method's recall (percent)."""
+    methods = next(iter(per_seed.values())).keys()
+    out: dict[str, dict] = {}
+    for m in methods:
+        out[m] = {}
+        for cond in ("day", "night"):
+            rec = [s[m][cond]["recall"] for s in per_seed.values() if cond in s[m]]
+            if not rec:
+                continue
+            r = 100 * np.asarray(rec, float)
+            out[m][cond] = {
+                "mean": r.mean(0).tolist(),
+                "std": r.std(0).tolist(),
+                "min": r.min(0).tolist(),
+                "max": r.max(0).tolist(),
+                "num_seeds": len(rec),
             }
-            | {"timings": s["timings"], "num_points3D": s["num_points3D"]}
-            for m, s in summaries.items()
-        },
-        "thresholds": [list(t) for t in evaluate.THRESHOLDS],
-    }
+    return out
+
+
+def format_seed_table(stats: dict[str, dict], seeds: list[int]) -> str:
+    """A text table of the mean ± std recall over seeds, per method and condition."""
+    head = " / ".join(f"{t}m,{r}°" for t, r in evaluate.THRESHOLDS)
+    lines = [f"mean ± std over seeds {seeds}: recall (%) at {head}"]
+    for m, conds in stats.items():
+        for cond, st in conds.items():
+            cells = " / ".join(f"{mu:5.1f} ± {sd:4.1f}" for mu, sd in zip(st["mean"], st["std"]))
+            lines.append(f"{m:<24} {cond:<6} {cells}")
+    return "\n".join(lines)
+
+
+def main(
+    out: str | Path,
+    methods: list[str] | tuple[str, ...] = DEFAULT_METHODS,
+    city: str | dict = "default",
+    weights_dir: str | Path | None = None,
+    seeds: list[int] | tuple[int, ...] | None = None,
+) -> dict:
+    """Generate (or reuse) the city under out/city and run each method; write results.json.
+
+    With ``seeds``, one city per seed (out/seed{N}/, the city conf's seed replaced) and the
+    mean / spread over seeds in out/results.json ("seeds") and out/results.txt.
+    """
+    from .synth import CITY_CONFS
+
+    out = Path(out)
+    city_conf = copy.deepcopy(CITY_CONFS[city]) if isinstance(city, str) else dict(city)
+    if not seeds:
+        results = _results(summaries := run_city(out, methods, city_conf, weights_dir))
+        table = evaluate.format_table(summaries)
+    else:
+        per_seed, tables = {}, []
+        for seed in seeds:
+            sub = out / f"seed{seed}"
+            per_seed[seed] = run_city(sub, methods, {**city_conf, "seed": seed}, weights_dir)
+            (sub / "results.json").write_text(json.dumps(_results(per_seed[seed]), indent=2))
+            tables.append(f"seed {seed}\n" + evaluate.format_table(per_seed[seed]))
+        stats = seed_statistics(per_seed)
+        results = {"seeds": list(seeds), "statistics": stats}
+        results["per_seed"] = {str(s): _results(v) for s, v in per_seed.items()}
+        table = "\n\n".join([*tables, format_seed_table(stats, list(seeds))])
     (out / "results.json").write_text(json.dumps(results, indent=2))
-    table = evaluate.format_table(summaries)
     print(table)
     (out / "results.txt").write_text(table + "\n")
     return results

@@ -190,3 +190,24 @@ def test_cli_tiny_demo_writes_results(tmp_path):
     # hloc's layout: the reference model and the query list are where hloc expects them
     assert (tmp_path / "city" / "sfm_reference" / "cameras.bin").exists()
     assert (tmp_path / "city" / "queries_with_intrinsics.txt").exists()
+
+
+def test_seed_statistics_mean_and_spread():
+    """The over-seeds table: mean, std, min and max of each threshold's recall, in percent."""
+    from ogul_hloc.demo import format_seed_table, seed_statistics
+
+    def summary(day, night):
+        return {"m": {"day": {"recall": day}, "night": {"recall": night}}}
+
+    per_seed = {
+        0: summary([0.5, 0.6, 1.0], [0.1, 0.2, 0.3]),
+        1: summary([0.7, 0.8, 1.0], [0.3, 0.2, 0.5]),
+    }
+    st = seed_statistics(per_seed)["m"]
+    np.testing.assert_allclose(st["day"]["mean"], [60, 70, 100])
+    np.testing.assert_allclose(st["day"]["std"], [10, 10, 0])
+    np.testing.assert_allclose(st["night"]["min"], [10, 20, 30])
+    np.testing.assert_allclose(st["night"]["max"], [30, 20, 50])
+    assert st["night"]["num_seeds"] == 2
+    table = format_seed_table(seed_statistics(per_seed), [0, 1])
+    assert "[0, 1]" in table and " 60.0 ± 10.0" in table
