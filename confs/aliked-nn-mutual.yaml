@@ -1,3 +1,2 @@
 features: aliked-n16
 matcher: NN-mutual
-weights_dir: ../shared/weights

@@ -1,4 +1,3 @@
 features: aliked-n16
 matcher: ogul-aliked
 objects: windownet-aliked
-weights_dir: ../shared/weights

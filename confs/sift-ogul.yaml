@@ -2,4 +2,3 @@
 features: sift
 matcher: ogul
 objects: windownet-aliked   # detect_objects preset (learned windows, ALIKED GeM box descriptors)
-weights_dir: ../shared/weights

@@ -42,13 +42,20 @@ def _demo(argv: list[str]) -> int:
 
 def _run(argv: list[str]) -> int:
     from . import pipeline
+    from .config import load_conf
 
     p = argparse.ArgumentParser(prog="ogul run", description=pipeline.run.__doc__)
     p.add_argument("--conf", required=True, help="preset name in confs/ or a YAML/JSON file")
     p.add_argument("--dataset", type=Path, required=True)
     p.add_argument("--outputs", type=Path, required=True)
+    p.add_argument(
+        "--weights-dir", type=Path, default=None, help="folder holding aliked/ (else downloaded)"
+    )
     a = p.parse_args(argv)
-    pipeline.run(a.conf, a.dataset, a.outputs)
+    conf = load_conf(a.conf)
+    if a.weights_dir is not None:
+        conf["weights_dir"] = str(a.weights_dir)
+    pipeline.run(conf, a.dataset, a.outputs)
     return 0
 
 

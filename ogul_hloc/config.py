@@ -11,7 +11,7 @@ import yaml
 
 from .utils.base_model import merge_confs
 
-CONF_DIR = Path(__file__).resolve().parents[1] / "confs"
+CONF_DIR = Path(__file__).parent / "confs"  # the top-level confs/ (a link), packaged in wheels
 
 
 def available_confs() -> list[str]:
