@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from . import logger
 from .utils.base_model import dynamic_load, merge_confs
+from .utils.colmap_output import colmap_output
 from .utils.io import list_images, names_in_store, read_image, write_group
 
 confs = {
@@ -73,8 +74,12 @@ def main(
     image_list: str | Path | list[str] | None = None,
     feature_path: str | Path | None = None,
     overwrite: bool = False,
+    verbose: bool = False,
 ) -> Path:
-    """Extract features of every image (or of image_list) into feature_path; resumable."""
+    """Extract features of every image (or of image_list) into feature_path; resumable.
+
+    COLMAP's own log lines (pycolmap SIFT) are shown only when ``verbose``.
+    """
     conf = merge_confs({"preprocessing": {"grayscale": False, "resize_max": None}}, conf)
     image_dir = Path(image_dir)
     if feature_path is None:
@@ -94,7 +99,8 @@ def main(
         len(todo),
         feature_path,
     )
-    model = build_extractor(conf)
+    with colmap_output(verbose):
+        model = build_extractor(conf)
     pre = conf["preprocessing"]
     for name in tqdm(todo, desc="extract", unit="img"):
         image, size, scale = load_image_tensor(

@@ -1,4 +1,8 @@
-"""Localize query images against a triangulated reference model (2D-3D matches + PnP)."""
+"""Localize query images against a triangulated reference model (2D-3D matches + PnP).
+
+The logs (``RESULTS_logs.pkl``) follow hloc's ``localize_sfm`` layout, so hloc's
+``visualization.visualize_loc`` and our ``viz_localization.plot_localized_query`` read them.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +15,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import logger
+from .utils.colmap_output import colmap_output
 from .utils.io import StoreError, get_keypoints, get_matches
 from .utils.parsers import parse_image_list, parse_retrieval, rigid_to_qt, write_poses
 
@@ -44,11 +49,17 @@ class QueryLocalizer:
             self._p3d[image_id] = (ids, xyz)
         return self._p3d[image_id]
 
-    def correspondences(self, qname, db_names, features, matches, features_ref=None):
-        """2D keypoint indices of the query, 3D point ids and positions matched to them."""
+    def correspondences(
+        self, qname, db_names, features, matches, features_ref=None, return_db: bool = False
+    ):
+        """2D keypoint indices of the query, 3D point ids and positions matched to them.
+
+        With ``return_db`` also, per correspondence, the index in db_names of the database
+        image it comes from and that image's keypoint index.
+        """
         kpq = get_keypoints(features, qname)
-        q_idx, p_ids, p_xyz = [], [], []
-        for db_name in db_names:
+        q_idx, p_ids, p_xyz, db_idx, db_kp = [], [], [], [], []
+        for i, db_name in enumerate(db_names):
             if db_name not in self.name_to_id:
                 raise KeyError(f"Retrieved image '{db_name}' is not in the reference model")
             db_id = self.name_to_id[db_name]
@@ -66,25 +77,95 @@ class QueryLocalizer:
             q_idx.append(m[valid, 0])
             p_ids.append(pid[valid])
             p_xyz.append(xyz[m[valid, 1]])
+            db_idx.append(np.full(int(valid.sum()), i, np.int64))
+            db_kp.append(m[valid, 1])
         if not q_idx:
-            return kpq, np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3))
-        return kpq, np.concatenate(q_idx), np.concatenate(p_ids), np.concatenate(p_xyz)
+            out = (kpq, np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)))
+            return (*out, np.zeros(0, int), np.zeros(0, int)) if return_db else out
+        out = (kpq, np.concatenate(q_idx), np.concatenate(p_ids), np.concatenate(p_xyz))
+        if return_db:
+            return (*out, np.concatenate(db_idx), np.concatenate(db_kp))
+        return out
 
-    def localize(self, camera, kpq, q_idx, p_ids, pts3d) -> dict | None:
-        """PnP (LO-RANSAC + refinement) on the gathered 2D-3D correspondences."""
-        if len(q_idx) < self.conf["min_inliers"]:
+    def estimate(self, camera, kpq, q_idx, pts3d) -> dict | None:
+        """pycolmap's PnP (LO-RANSAC + refinement) on the correspondences; None if it fails."""
+        if len(q_idx) < 3:
             return None
         # a query keypoint may match several 3D points (hloc keeps all; duplicates are fine)
         pts2d = kpq[q_idx] + 0.5
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = float(self.conf["ransac"]["max_error"])
         est.ransac.random_seed = 0
-        ret = pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est)
+        with colmap_output(self.conf.get("verbose", False)):
+            return pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est)
+
+    def localize(self, camera, kpq, q_idx, p_ids, pts3d) -> dict | None:
+        """PnP on the gathered 2D-3D correspondences; None below ``min_inliers``."""
+        if len(q_idx) < self.conf["min_inliers"]:
+            return None
+        ret = self.estimate(camera, kpq, q_idx, pts3d)
         if ret is None or ret["num_inliers"] < self.conf["min_inliers"]:
             return None
         ret["points2D_idx"] = q_idx
         ret["points3D_ids"] = p_ids
         return ret
+
+
+def query_log(
+    db_ids: list[int],
+    kpq: np.ndarray,
+    q_idx: np.ndarray,
+    p_ids: np.ndarray,
+    db_idx: np.ndarray,
+    db_kp: np.ndarray,
+    ret: dict | None,
+    success: bool,
+    pose: pycolmap.Rigid3d,
+    camera: pycolmap.Camera,
+) -> dict:
+    """One query's log in hloc's layout (its ``localize_sfm.pose_from_cluster``) plus ours.
+
+    hloc's ``visualization.visualize_loc`` reads ``PnP_ret['inlier_mask']``,
+    ``keypoints_query`` (COLMAP coordinates: ours + 0.5), ``db`` (model image ids) and
+    ``keypoint_index_to_db`` = (query keypoint of each correspondence, [(3D point id,
+    [index into db, ...]), ...]); one entry per correspondence, in PnP input order.
+    ``PnP_ret`` holds pycolmap's answer (``cam_from_world``, ``num_inliers``,
+    ``inlier_mask``) also when the query failed (then ``success`` is False,
+    ``cam_from_world`` is the pose written to the results and the mask is that of the
+    rejected estimate, all False without one).
+    """
+    n = len(q_idx)
+    mask = np.zeros(n, bool)
+    num_inliers = 0
+    if ret is not None:
+        mask = np.asarray(ret["inlier_mask"], bool).reshape(-1)
+        num_inliers = int(ret["num_inliers"])
+    pnp = {k: v for k, v in (ret or {}).items() if k not in ("points2D_idx", "points3D_ids")}
+    pnp.update(
+        success=bool(success),
+        cam_from_world=pose,
+        num_inliers=num_inliers,
+        inlier_mask=mask,
+        camera=camera,
+    )
+    ids = [int(i) for i in p_ids]
+    return {
+        "db": [int(i) for i in db_ids],
+        "PnP_ret": pnp,
+        "keypoints_query": np.asarray(kpq, np.float64)[q_idx] + 0.5,
+        "points3D_ids": ids,
+        "points3D_xyz": None,  # as hloc: the positions are in the model
+        "num_matches": int(n),
+        "keypoint_index_to_db": (
+            [int(i) for i in q_idx],
+            [(pid, [int(d)]) for pid, d in zip(ids, db_idx)],
+        ),
+        "covisibility_clustering": False,
+        # ours: the summary kept from before, and each correspondence's database keypoint
+        "success": bool(success),
+        "num_inliers": num_inliers if success else 0,
+        "keypoints_db_index": np.asarray(db_kp, np.int64),
+    }
 
 
 def main(
@@ -98,7 +179,11 @@ def main(
     features_ref: str | Path | None = None,
     config: dict | None = None,
 ) -> Path:
-    """Localize each query of a queries-with-intrinsics file; write 'name q t' results."""
+    """Localize each query of a queries-with-intrinsics file; write 'name q t' results.
+
+    ``RESULTS_logs.pkl`` holds hloc's logs: top-level ``features``, ``matches``,
+    ``retrieval`` (paths) and ``loc`` = {query: ``query_log(...)``}.
+    """
     rec = (
         reference_sfm
         if isinstance(reference_sfm, pycolmap.Reconstruction)
@@ -108,34 +193,52 @@ def main(
     retrieval_dict = parse_retrieval(retrieval)
     conf = {"ransac": {"max_error": ransac_thresh}, **(config or {})}
     localizer = QueryLocalizer(rec, conf)
-    poses, logs = {}, {"loc": {}, "retrieval": retrieval_dict}
+    logs: dict = {
+        "features": Path(features),
+        "matches": Path(matches),
+        "retrieval": Path(retrieval),
+        "loc": {},
+    }
+    poses = {}
     failed = 0
     for qname, camera in tqdm(queries_list, desc="localize", unit="query"):
         db_names = retrieval_dict.get(qname, [])
-        kpq, q_idx, p_ids, p_xyz = localizer.correspondences(qname, db_names, features, matches)
-        ret = localizer.localize(camera, kpq, q_idx, p_ids, p_xyz)
-        if ret is None:
+        kpq, q_idx, p_ids, p_xyz, db_idx, db_kp = localizer.correspondences(
+            qname, db_names, features, matches, return_db=True
+        )
+        # as localizer.localize, keeping the rejected estimate's inliers for the logs
+        raw = localizer.estimate(camera, kpq, q_idx, p_xyz)
+        need = localizer.conf["min_inliers"]
+        success = raw is not None and len(q_idx) >= need and raw["num_inliers"] >= need
+        if success:
+            pose = raw["cam_from_world"]
+        else:
             failed += 1
             # hloc writes the pose of the best database image when PnP fails
             if db_names:
                 pose = rec.images[localizer.name_to_id[db_names[0]]].cam_from_world()
             else:
                 pose = pycolmap.Rigid3d()
-            poses[qname] = rigid_to_qt(pose)
-            logs["loc"][qname] = {"success": False, "num_matches": int(len(q_idx))}
-        else:
-            poses[qname] = rigid_to_qt(ret["cam_from_world"])
-            logs["loc"][qname] = {
-                "success": True,
-                "num_matches": int(len(q_idx)),
-                "num_inliers": int(ret["num_inliers"]),
-            }
+        poses[qname] = rigid_to_qt(pose)
+        db_ids = [localizer.name_to_id[n] for n in db_names]
+        logs["loc"][qname] = query_log(
+            db_ids, kpq, q_idx, p_ids, db_idx, db_kp, raw, success, pose, camera
+        )
     results = Path(results)
     write_poses(results, poses)
     with open(f"{results}_logs.pkl", "wb") as f:
         pickle.dump(logs, f)
     logger.info("Localized %d/%d queries; results in %s", len(poses) - failed, len(poses), results)
     return results
+
+
+def read_logs(results: str | Path) -> dict:
+    """The logs written next to a results file (``RESULTS_logs.pkl``)."""
+    path = Path(f"{results}_logs.pkl")
+    if not path.exists():
+        raise FileNotFoundError(f"Localization logs do not exist: {path}")
+    with open(path, "rb") as f:
+        return pickle.load(f)
 
 
 def cli(argv: list[str] | None = None) -> Path:
@@ -148,6 +251,7 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--matches", type=Path, required=True)
     p.add_argument("--results", type=Path, required=True)
     p.add_argument("--ransac-thresh", type=float, default=12.0)
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     args = p.parse_args(argv)
     return main(
         args.reference_sfm,
@@ -157,4 +261,5 @@ def cli(argv: list[str] | None = None) -> Path:
         args.matches,
         args.results,
         args.ransac_thresh,
+        config={"verbose": args.verbose},
     )

@@ -11,6 +11,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import logger
+from .utils.colmap_output import colmap_output
 from .utils.geometry import (
     calibration_matrix,
     fundamental_from_poses,
@@ -113,8 +114,12 @@ def main(
     skip_geometric_verification: bool = False,
     max_error: float = 4.0,
     min_track_length: int = 2,
+    verbose: bool = False,
 ) -> pycolmap.Reconstruction:
-    """Triangulate 3D points of a reference model (poses fixed) and write it to sfm_dir."""
+    """Triangulate 3D points of a reference model (poses fixed) and write it to sfm_dir.
+
+    COLMAP's own log lines are shown only when ``verbose``.
+    """
     sfm_dir = Path(sfm_dir)
     sfm_dir.mkdir(parents=True, exist_ok=True)
     if isinstance(reference_model, pycolmap.Reconstruction):
@@ -149,7 +154,7 @@ def main(
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
-    with pycolmap.ostream():
+    with colmap_output(verbose):
         rec = pycolmap.triangulate_points(
             reference, str(database), str(image_dir), str(tmp), options=options
         )
@@ -173,6 +178,7 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction:
     p.add_argument("--features", type=Path, required=True)
     p.add_argument("--matches", type=Path, required=True)
     p.add_argument("--max-error", type=float, default=4.0)
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     args = p.parse_args(argv)
     return main(
         args.sfm_dir,
@@ -182,4 +188,5 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction:
         args.features,
         args.matches,
         max_error=args.max_error,
+        verbose=args.verbose,
     )
