@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from . import logger
 from .utils.base_model import merge_confs
-from .utils.colmap_output import colmap_output
+from .utils.colmap_output import colmap_output, native_output_silenced
 from .utils.io import StoreError, list_h5_names, open_h5
 from .utils.parsers import parse_image_list, parse_retrieval, write_pairs
 
@@ -199,8 +199,9 @@ def build_vocab_tree(
     add.num_neighbors = 1  # as COLMAP indexes database images
     add.num_checks = int(conf["num_checks"])
     add.num_threads = int(conf["num_threads"])
-    with colmap_output(False):
+    with colmap_output(False), native_output_silenced():  # faiss warns on small sets
         index.build(build, pycolmap.FeatureDescriptorsFloat(sift, train.astype(np.float32)))
+    with colmap_output(False):
         for i, (geom, desc) in enumerate(tqdm(feats, desc="index database", unit="img")):
             if len(desc):
                 index.add(

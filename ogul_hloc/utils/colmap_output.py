@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import sys
+import tempfile
 from collections.abc import Iterator
 
 import pycolmap
@@ -38,3 +40,32 @@ def colmap_output(verbose: bool = False) -> Iterator[None]:
         raise
     finally:
         pycolmap.logging.minloglevel = previous
+
+
+@contextlib.contextmanager
+def native_output_silenced(verbose: bool = False) -> Iterator[None]:
+    """Drop what native code writes straight to the stdout / stderr file descriptors (faiss's
+    k-means warnings, for one) unless verbose; on an error the dropped text is shown."""
+    if verbose:
+        yield
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = {fd: os.dup(fd) for fd in (1, 2)}
+    with tempfile.TemporaryFile(mode="w+b") as tmp:
+        try:
+            for fd in (1, 2):
+                os.dup2(tmp.fileno(), fd)
+            yield
+        except BaseException:
+            for fd, copy in saved.items():
+                os.dup2(copy, fd)
+            tmp.seek(0)
+            text = tmp.read().decode(errors="replace")
+            if text:
+                sys.stderr.write(f"--- native output before the error ---\n{text}\n")
+            raise
+        finally:
+            for fd, copy in saved.items():
+                os.dup2(copy, fd)
+                os.close(copy)
