@@ -156,7 +156,7 @@ def build_vocab_tree(
     features, index_path = Path(features), Path(index_path)
     keys = ("num_visual_words", "num_iterations", "num_rounds", "num_checks")
     meta = {
-        "features": str(features.resolve()),
+        "features": features.name,  # a name: the outputs folder may move
         "images": hashlib.sha1("\n".join(db_names).encode()).hexdigest(),
         "conf": {k: conf[k] for k in (*keys, "max_training_descriptors", "seed")},
         "id_offset": DB_ID_OFFSET,

@@ -254,8 +254,9 @@ def _fingerprint(
         "images": hashlib.sha1("\n".join(image_list).encode()).hexdigest(),
         "num_images": len(image_list),
         "pairs": digest,
-        "features": str(Path(features).resolve()),
-        "matches": str(Path(matches).resolve()),
+        # file names, not paths: an outputs folder can be moved and still resume
+        "features": Path(features).name,
+        "matches": Path(matches).name,
         **settings,
     }
 
