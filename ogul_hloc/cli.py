@@ -17,6 +17,8 @@ STAGES = {
     "detect": "ogul_hloc.detect_objects",
     "pairs-exhaustive": "ogul_hloc.pairs_from_exhaustive",
     "pairs-poses": "ogul_hloc.pairs_from_poses",
+    "pairs-retrieval": "ogul_hloc.pairs_from_retrieval",
+    "reconstruct": "ogul_hloc.reconstruction",
 }
 # `ogul benchmark NAME` runs ogul_hloc/benchmarks/NAME.py ('-' in NAME for '_')
 BENCHMARKS = ("wxbs", "speed", "matching-speed", "detection", "object-speed", "geometry", "guided")
@@ -34,9 +36,13 @@ def _demo(argv: list[str]) -> int:
     p.add_argument(
         "--seeds", default=None, help="comma-separated city seeds: one city each, mean and spread"
     )
+    p.add_argument(
+        "--pairs", default="poses", choices=("poses", "retrieval"), help="how queries are paired"
+    )
     a = p.parse_args(argv)
     seeds = [int(x) for x in a.seeds.split(",") if x] if a.seeds else None
-    demo.main(a.out, [m for m in a.methods.split(",") if m], a.city, a.weights_dir, seeds)
+    methods = [m for m in a.methods.split(",") if m]
+    demo.main(a.out, methods, a.city, a.weights_dir, seeds, a.pairs)
     return 0
 
 
@@ -44,18 +50,33 @@ def _run(argv: list[str]) -> int:
     from . import pipeline
     from .config import load_conf
 
-    p = argparse.ArgumentParser(prog="ogul run", description=pipeline.run.__doc__)
-    p.add_argument("--conf", required=True, help="preset name in confs/ or a YAML/JSON file")
-    p.add_argument("--dataset", type=Path, required=True)
+    p = argparse.ArgumentParser(
+        prog="ogul run",
+        description="Run a pipeline preset on an hloc-layout dataset (--dataset), or localize "
+        "query photos against a model reconstructed from unposed photos (--images, --queries).",
+    )
+    p.add_argument("--conf", default="sift-ogul", help="preset name in confs/ or a YAML/JSON file")
+    p.add_argument("--dataset", type=Path, help="images/, sfm_reference/, queries_with_intrinsics")
+    p.add_argument("--images", type=Path, help="folder of database (day) photos")
+    p.add_argument("--queries", type=Path, help="folder of query photos to localize")
     p.add_argument("--outputs", type=Path, required=True)
     p.add_argument(
         "--weights-dir", type=Path, default=None, help="folder holding aliked/ (else downloaded)"
     )
+    p.add_argument("--num-loc", type=int, default=10, help="retrieved database images per query")
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     a = p.parse_args(argv)
+    if (a.dataset is None) == (a.images is None or a.queries is None):
+        p.error("give --dataset, or both --images and --queries")
     conf = load_conf(a.conf)
     if a.weights_dir is not None:
         conf["weights_dir"] = str(a.weights_dir)
-    pipeline.run(conf, a.dataset, a.outputs)
+    if a.dataset is not None:
+        pipeline.run(conf, a.dataset, a.outputs)
+    else:
+        pipeline.run_photos(
+            conf, a.images, a.queries, a.outputs, num_loc_matched=a.num_loc, verbose=a.verbose
+        )
     return 0
 
 

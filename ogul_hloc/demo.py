@@ -22,8 +22,12 @@ def run_city(
     methods: list[str] | tuple[str, ...],
     city_conf: dict,
     weights_dir: str | Path | None = None,
+    pairs: str = "poses",
 ) -> dict[str, dict]:
-    """Generate (or reuse) one city under out/city and run each method; method -> summary."""
+    """Generate (or reuse) one city under out/city and run each method; method -> summary.
+
+    ``pairs``: query pairs from the ground-truth poses ("poses") or retrieved ("retrieval").
+    """
     from .synth import generate_city
 
     city_dir = out / "city"
@@ -34,6 +38,7 @@ def run_city(
     summaries = {}
     for method in methods:
         conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
+        conf["pairs"] = {"query": pairs}
         logger.info("=== %s ===", method)
         summaries[method] = pipeline.run(conf, city_dir, out / "outputs")
     return summaries
@@ -46,6 +51,8 @@ def _results(summaries: dict[str, dict]) -> dict:
     for m, s in summaries.items():
         methods[m] = {c: {k: s[c][k] for k in keys} for c in ("day", "night") if c in s}
         methods[m] |= {"timings": s["timings"], "num_points3D": s["num_points3D"]}
+        if "retrieval_recall" in s:
+            methods[m]["retrieval_recall"] = s["retrieval_recall"]
     return {"methods": methods, "thresholds": [list(t) for t in evaluate.THRESHOLDS]}
 
 
@@ -70,6 +77,19 @@ def seed_statistics(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict]:
     return out
 
 
+def format_city_table(summaries: dict[str, dict]) -> str:
+    """The recall table of one city, with the retrieval recall when pairs were retrieved."""
+    table = evaluate.format_table(summaries)
+    rec = next((s["retrieval_recall"] for s in summaries.values() if "retrieval_recall" in s), None)
+    if rec is not None:
+        cells = [
+            f"{g} " + " / ".join(f"{k} {v:.2f}" for k, v in r.items() if k != "num")
+            for g, r in rec.items()
+        ]
+        table += "\nretrieval recall (vs pose-based pairs): " + "; ".join(cells)
+    return table
+
+
 def format_seed_table(stats: dict[str, dict], seeds: list[int]) -> str:
     """A text table of the mean ± std recall over seeds, per method and condition."""
     head = " / ".join(f"{t}m,{r}°" for t, r in evaluate.THRESHOLDS)
@@ -87,26 +107,29 @@ def main(
     city: str | dict = "default",
     weights_dir: str | Path | None = None,
     seeds: list[int] | tuple[int, ...] | None = None,
+    pairs: str = "poses",
 ) -> dict:
     """Generate (or reuse) the city under out/city and run each method; write results.json.
 
     With ``seeds``, one city per seed (out/seed{N}/, the city conf's seed replaced) and the
-    mean / spread over seeds in out/results.json ("seeds") and out/results.txt.
+    mean / spread over seeds in out/results.json ("seeds") and out/results.txt. ``pairs``:
+    "poses" (query pairs from the ground-truth poses) or "retrieval" (vocabulary tree; the
+    retrieval recall is reported beside the table).
     """
     from .synth import CITY_CONFS
 
     out = Path(out)
     city_conf = copy.deepcopy(CITY_CONFS[city]) if isinstance(city, str) else dict(city)
     if not seeds:
-        results = _results(summaries := run_city(out, methods, city_conf, weights_dir))
-        table = evaluate.format_table(summaries)
+        results = _results(summaries := run_city(out, methods, city_conf, weights_dir, pairs))
+        table = format_city_table(summaries)
     else:
         per_seed, tables = {}, []
         for seed in seeds:
             sub = out / f"seed{seed}"
-            per_seed[seed] = run_city(sub, methods, {**city_conf, "seed": seed}, weights_dir)
+            per_seed[seed] = run_city(sub, methods, {**city_conf, "seed": seed}, weights_dir, pairs)
             (sub / "results.json").write_text(json.dumps(_results(per_seed[seed]), indent=2))
-            tables.append(f"seed {seed}\n" + evaluate.format_table(per_seed[seed]))
+            tables.append(f"seed {seed}\n" + format_city_table(per_seed[seed]))
         stats = seed_statistics(per_seed)
         results = {"seeds": list(seeds), "statistics": stats}
         results["per_seed"] = {str(s): _results(v) for s, v in per_seed.items()}

@@ -55,7 +55,7 @@ confs: dict[str, dict[str, Any]] = {
         "geometry": dict(_GEOMETRY),
         "descriptor": {
             "backbone": "aliked",
-            # None: $OGUL_ALIKED_WEIGHTS or ../shared/weights/aliked/aliked-n16.pth
+            # None: $OGUL_WEIGHTS_DIR/aliked/aliked-n16.pth, else downloaded by kornia
             "weights": None,
             "model_name": "aliked-n16",
             "pooling": "gem",

@@ -96,8 +96,13 @@ class QueryLocalizer:
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = float(self.conf["ransac"]["max_error"])
         est.ransac.random_seed = 0
+        # e.g. {"refine_focal_length": True, "refine_extra_params": True} for photos whose
+        # intrinsics are only a guess (no EXIF focal), as in hloc's demo
+        ref = pycolmap.AbsolutePoseRefinementOptions()
+        for key, value in self.conf.get("refinement", {}).items():
+            setattr(ref, key, value)
         with colmap_output(self.conf.get("verbose", False)):
-            return pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est)
+            return pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
 
     def localize(self, camera, kpq, q_idx, p_ids, pts3d) -> dict | None:
         """PnP on the gathered 2D-3D correspondences; None below ``min_inliers``."""

@@ -23,7 +23,15 @@ from . import (
 )
 from .config import load_conf, resolve_stage_conf
 from .utils.base_model import merge_confs
-from .utils.parsers import parse_image_list
+from .utils.io import list_images
+from .utils.parsers import (
+    parse_image_list,
+    parse_poses,
+    parse_retrieval,
+    write_pairs,
+    write_poses,
+    write_queries_with_intrinsics,
+)
 
 default_pipeline_conf: dict[str, Any] = {
     "name": None,
@@ -31,7 +39,15 @@ default_pipeline_conf: dict[str, Any] = {
     "matcher": "NN-mutual",
     "objects": None,
     "weights_dir": None,
-    "pairs": {"db_num_matched": 8, "query_num_matched": 5, "rotation_threshold": 60.0},
+    # query pairs: "poses" (from gt_poses.txt, or the dataset's pairs_query.txt) or "retrieval"
+    # (vocabulary tree over the database's SIFT features; recall vs the pose-based pairs)
+    "pairs": {
+        "db_num_matched": 8,
+        "query_num_matched": 5,
+        "rotation_threshold": 60.0,
+        "query": "poses",
+        "retrieval_num": 10,
+    },
     "triangulation": {"max_error": 4.0},
     "localization": {"ransac_thresh": 12.0},
     "night_key": "night",
@@ -85,7 +101,7 @@ class _Timer:
         self.timings[stage] = time.time() - t
 
 
-def _pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, Path]:
+def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, Path]:
     """Database pairs from the reference poses; query pairs from the dataset's retrieval file
     (``pairs_query.txt``) or else from the ground-truth poses."""
     pc = conf["pairs"]
@@ -111,6 +127,55 @@ def _pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, P
         rotation_threshold=pc["rotation_threshold"],
     )
     return sfm_pairs, loc_pairs
+
+
+def _retrieval_pairs(
+    conf: dict, reference, images: Path, queries: list[str], features: Path, outputs: Path
+) -> tuple[Path, Path]:
+    """Query pairs from a vocabulary tree over the database's SIFT features: the top
+    ``retrieval_num`` (for recall) and the top ``query_num_matched`` (matched)."""
+    from . import pairs_from_retrieval
+
+    pc = conf["pairs"]
+    if conf["features"]["model"]["name"] != "sift":  # the tree is built on SIFT descriptors
+        sift = extract_features.confs["sift"]
+        db = sorted(im.name for im in reference.images.values())
+        features = extract_features.main(
+            sift, images, image_list=db + queries, feature_path=outputs / f"{sift['output']}.h5"
+        )
+    n = max(pc["retrieval_num"], pc["query_num_matched"])
+    top = pairs_from_retrieval.main(
+        features,
+        outputs / f"pairs-query-retrieval{n}.txt",
+        n,
+        query_list=queries,
+        db_model=reference,
+        index_path=outputs / f"vocab_tree-{features.stem}.bin",
+    )
+    k = pc["query_num_matched"]
+    retrieved = parse_retrieval(top)
+    pairs = [(q, r) for q in queries for r in retrieved.get(q, [])[:k]]
+    return top, write_pairs(outputs / f"pairs-query-retrieval{n}-top{k}.txt", pairs)
+
+
+def _query_pairs(
+    conf: dict, reference, dataset: Path, queries: list[str], features: Path, outputs: Path
+) -> tuple[Path, Path, dict | None]:
+    """Database pairs, query pairs (pairs.query: poses or retrieval) and, for retrieval, its
+    recall against the pose-based pairs."""
+    sfm_pairs, loc_pairs = _pose_pairs(conf, reference, dataset, outputs)
+    mode = conf["pairs"]["query"]
+    if mode == "poses":
+        return sfm_pairs, loc_pairs, None
+    if mode != "retrieval":
+        raise ValueError(f"pairs.query must be 'poses' or 'retrieval', got {mode!r}")
+    from .pairs_from_retrieval import retrieval_recall
+
+    images = dataset / "images"
+    top, retrieved = _retrieval_pairs(conf, reference, images, queries, features, outputs)
+    recall = retrieval_recall(top, loc_pairs)
+    logger.info("Retrieval recall against the pose-based pairs: %s", recall)
+    return sfm_pairs, retrieved, recall
 
 
 def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
@@ -140,7 +205,10 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
             objects = detect_objects.main(oconf, images, image_list=names, objects_path=out)
         mconf["model"]["objects"] = str(objects)
         tag += f"_{oconf.get('output', 'objects')}"  # matches depend on the boxes too
-    sfm_pairs, loc_pairs = _pairs(conf, reference, dataset, outputs)
+    sfm_pairs, loc_pairs, retrieval_recall = _query_pairs(
+        conf, reference, dataset, queries, features, outputs
+    )
+    qtag = tag + ("_retrieval" if retrieval_recall is not None else "")  # other query pairs
     with timer("match_db"):
         sfm_matches = match_features.main(
             mconf, sfm_pairs, features, matches=outputs / f"{tag}_db.h5"
@@ -157,7 +225,7 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
         )
     with timer("match_query"):
         loc_matches = match_features.main(
-            mconf, loc_pairs, features, matches=outputs / f"{tag}_query.h5"
+            mconf, loc_pairs, features, matches=outputs / f"{qtag}_query.h5"
         )
     with timer("localize"):
         results = localize_sfm.main(
@@ -166,15 +234,136 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
             loc_pairs,
             features,
             loc_matches,
-            outputs / f"results_{tag}.txt",
+            outputs / f"results_{qtag}.txt",
             ransac_thresh=conf["localization"]["ransac_thresh"],
         )
     summary: dict[str, Any] = {"name": conf["name"], "results": str(results)}
     summary["timings"] = timer.timings
+    if retrieval_recall is not None:
+        summary["retrieval_recall"] = retrieval_recall
     gt_file = dataset / "gt_poses.txt"
     if gt_file.exists():
         summary.update(evaluate.main(results, gt_file, conf["night_key"]))
     summary["num_points3D"] = sfm.num_points3D()
-    (outputs / f"summary_{tag}.json").write_text(json.dumps(summary, indent=2, default=str))
+    (outputs / f"summary_{qtag}.json").write_text(json.dumps(summary, indent=2, default=str))
     logger.info("Stage times: %s", {k: round(v, 2) for k, v in timer.timings.items()})
     return summary
+
+
+def _photo_root(outputs: Path, images: Path, queries: Path) -> tuple[Path, list[str], list[str]]:
+    """outputs/images with links db -> images and query -> queries; db and query names."""
+    root = outputs / "images"
+    root.mkdir(parents=True, exist_ok=True)
+    for link, target in (("db", images), ("query", queries)):
+        path = root / link
+        if path.is_symlink() and path.resolve() != target.resolve():
+            path.unlink()
+        if not path.exists():
+            path.symlink_to(target.resolve(), target_is_directory=True)
+    db = [f"db/{n}" for n in list_images(images)]
+    q = [f"query/{n}" for n in list_images(queries)]
+    return root, db, q
+
+
+def _query_intrinsics(root: Path, queries: list[str], path: Path) -> Path:
+    """queries_with_intrinsics.txt from each query's EXIF, or pycolmap's default guess."""
+    cams = [(n, pycolmap.infer_camera_from_image(str(root / n))) for n in queries]
+    return write_queries_with_intrinsics(path, cams)
+
+
+def _write_photo_results(results: Path, outputs: Path) -> dict[str, dict]:
+    """OUT/poses.txt (hloc's results format) and OUT/localization.json, names as given."""
+    loc = localize_sfm.read_logs(results)["loc"]
+    poses = parse_poses(results)
+    strip = len("query/")
+    write_poses(outputs / "poses.txt", {n[strip:]: p for n, p in poses.items()})
+    report = {
+        n[strip:]: {
+            "success": bool(log["PnP_ret"]["success"]),
+            "num_inliers": int(log["PnP_ret"]["num_inliers"]),
+            "num_matches": int(log["num_matches"]),
+        }
+        for n, log in loc.items()
+    }
+    (outputs / "localization.json").write_text(json.dumps(report, indent=2))
+    return report
+
+
+def run_photos(
+    conf: dict | str,
+    images: str | Path,
+    queries: str | Path,
+    outputs: str | Path,
+    num_sfm_matched: int = 20,
+    num_loc_matched: int = 10,
+    exhaustive_below: int = 40,
+    verbose: bool = False,
+) -> dict[str, dict]:
+    """Localize query photos against a day model reconstructed from unposed photos.
+
+    Reconstructs ``images`` (SIFT, NN-mutual matches of exhaustive pairs, or of retrieved pairs
+    above ``exhaustive_below`` images), retrieves ``num_loc_matched`` database images per query
+    with a vocabulary tree, matches them with the conf's matcher (objects detected when it
+    needs them), localizes the queries with intrinsics from EXIF (or inferred) and writes
+    OUT/poses.txt, OUT/localization.json and OUT/model_with_queries.png. Every stage resumes.
+    """
+    from . import pairs_from_retrieval, reconstruction
+    from .viz_localization import plot_model_with_queries
+
+    conf = resolve(conf)
+    images, queries, outputs = Path(images), Path(queries), Path(outputs)
+    for d, what in ((images, "images"), (queries, "queries")):
+        if not d.is_dir():
+            raise FileNotFoundError(f"The {what} folder does not exist: {d}")
+    outputs.mkdir(parents=True, exist_ok=True)
+    root, db, qs = _photo_root(outputs, images, queries)
+    fconf, mconf, oconf = conf["features"], conf["matcher"], conf["objects"]
+    sfm = reconstruction.run_from_images(
+        root,
+        outputs,
+        feature_conf=fconf,
+        matcher_conf=match_features.confs["NN-mutual"],
+        pairs="exhaustive" if len(db) < exhaustive_below else "retrieval",
+        num_matched=num_sfm_matched,
+        image_list=db,
+        verbose=verbose,
+    )
+    if sfm is None:
+        raise RuntimeError(f"No model could be reconstructed from the photos in {images}")
+    feats = extract_features.main(
+        fconf, root, image_list=db + qs, feature_path=outputs / f"{fconf['output']}.h5"
+    )
+    loc_pairs = pairs_from_retrieval.main(
+        feats,
+        outputs / f"pairs-query-retrieval{num_loc_matched}.txt",
+        num_loc_matched,
+        query_list=qs,
+        db_model=sfm,
+        index_path=outputs / "vocab_tree.bin",
+    )
+    tag = f"{fconf['output']}_{mconf['output']}"
+    if oconf is not None:
+        out = outputs / f"{oconf.get('output', 'objects')}.h5"
+        objects = detect_objects.main(oconf, root, image_list=db + qs, objects_path=out)
+        mconf["model"]["objects"] = str(objects)
+        tag += f"_{oconf.get('output', 'objects')}"
+    loc_matches = match_features.main(mconf, loc_pairs, feats, matches=outputs / f"{tag}_query.h5")
+    results = localize_sfm.main(
+        sfm,
+        _query_intrinsics(root, qs, outputs / "queries_with_intrinsics.txt"),
+        loc_pairs,
+        feats,
+        loc_matches,
+        outputs / f"results_{tag}.txt",
+        ransac_thresh=conf["localization"]["ransac_thresh"],
+        # intrinsics from EXIF or a guess: refine the focal length and distortion with the pose
+        config={"refinement": {"refine_focal_length": True, "refine_extra_params": True}},
+    )
+    report = _write_photo_results(results, outputs)
+    fig = plot_model_with_queries(sfm, results, path=outputs / "model_with_queries.png")
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+    ok = sum(r["success"] for r in report.values())
+    logger.info("Localized %d / %d query photos: %s", ok, len(report), outputs / "poses.txt")
+    return report

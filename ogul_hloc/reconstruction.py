@@ -333,23 +333,8 @@ def main(
     threads = num_threads if num_threads is not None else min(os.cpu_count() or 1, 16)
     t0 = time.time()
     database = sfm_dir / "database.db"
-    create_empty_db(database)
-    image_ids = import_images(image_dir, database, mode, names, camera_model, verbose)
-    check_image_sizes(database, features, image_ids)
-    import_features(image_ids, database, features)
-    stats: dict[str, Any] = import_matches(
-        image_ids, database, pairs, matches, min_match_score, skip_geometric_verification
-    )
-    if not skip_geometric_verification:
-        stats.update(geometric_verification(database, verbose, num_threads=threads, seed=seed))
-    logger.info(
-        "Imported %d images, %d pairs with %d matches%s",
-        len(image_ids),
-        stats["pairs"],
-        stats["matches"],
-        f"; {stats['verified_pairs']} pairs verified with {stats['inliers']} inliers"
-        if "verified_pairs" in stats
-        else "",
+    image_ids, stats = _build_database(
+        database, image_dir, names, features, pairs, matches, settings, threads, verbose
     )
     options = mapper_options(threads, seed, len(image_ids), **(mapper_conf or {}))
     logger.info("Running incremental mapping on %d images...", len(image_ids))
@@ -369,6 +354,47 @@ def main(
     (sfm_dir / STATS_FILE).write_text(json.dumps(record, indent=2))
     logger.info("Reconstruction: %s of %d input images", _describe(rec), len(image_ids))
     return rec
+
+
+def _build_database(
+    database: Path,
+    image_dir: Path,
+    names: list[str],
+    features: Path,
+    pairs: Path,
+    matches: Path,
+    settings: dict,
+    threads: int,
+    verbose: bool,
+) -> tuple[dict[str, int], dict[str, Any]]:
+    """A COLMAP database of the images, their features and (verified) matches; import stats."""
+    create_empty_db(database)
+    image_ids = import_images(
+        image_dir, database, settings["camera_mode"], names, settings["camera_model"], verbose
+    )
+    check_image_sizes(database, features, image_ids)
+    import_features(image_ids, database, features)
+    stats: dict[str, Any] = import_matches(
+        image_ids,
+        database,
+        pairs,
+        matches,
+        settings["min_match_score"],
+        settings["skip_geometric_verification"],
+    )
+    if not settings["skip_geometric_verification"]:
+        seed = settings["seed"]
+        stats.update(geometric_verification(database, verbose, num_threads=threads, seed=seed))
+    logger.info(
+        "Imported %d images, %d pairs with %d matches%s",
+        len(image_ids),
+        stats["pairs"],
+        stats["matches"],
+        f"; {stats['verified_pairs']} pairs verified with {stats['inliers']} inliers"
+        if "verified_pairs" in stats
+        else "",
+    )
+    return image_ids, stats
 
 
 def _describe(rec: pycolmap.Reconstruction) -> str:

@@ -3,7 +3,6 @@ model (points + cameras) with the localized query cameras. One call each."""
 
 from __future__ import annotations
 
-import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -17,12 +16,7 @@ from .utils.parsers import parse_poses, qt_to_rigid
 
 
 def _pyplot(saving: bool):
-    """pyplot; Agg only when a figure is saved and there is no display (never at import)."""
-    import matplotlib
-
-    headless = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    if saving and headless and "inline" not in matplotlib.get_backend().lower():
-        matplotlib.use("Agg", force=False)
+    """pyplot (matplotlib picks a non-interactive backend by itself on a headless machine)."""
     import matplotlib.pyplot as plt
 
     return plt

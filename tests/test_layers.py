@@ -11,19 +11,8 @@ from pathlib import Path
 
 PACKAGE = Path(__file__).resolve().parents[1] / "ogul_hloc"
 
-# layer of a module (first component below ogul_hloc, or the stage module's name)
-STAGES = {
-    "extract_features",
-    "match_features",
-    "detect_objects",
-    "triangulation",
-    "localize_sfm",
-    "evaluate",
-    "pairs_from_exhaustive",
-    "pairs_from_poses",
-    "config",
-    "methods",
-}
+# top-level modules that are not stages; every other top-level module is a stage module
+TOP = {"pipeline", "demo", "cli"}
 ALGORITHMS = {"geometry", "detection", "ogul"}
 # what each layer may import (besides itself and the package's logger in __init__)
 ALLOWED = {
@@ -56,7 +45,9 @@ def layer(module: str) -> str | None:
     if parts[0] != "ogul_hloc" or len(parts) == 1:
         return None
     top = parts[1]
-    return "stages" if top in STAGES else top
+    if (PACKAGE / top).is_dir() or top in TOP:
+        return top
+    return "stages"
 
 
 def _module_or_parent(parent: str, name: str) -> str:

@@ -162,6 +162,25 @@ def test_nn_pipeline_from_config_dict(city_dir, sift_features, tmp_path):
     assert (out / "sfm_feats-sift_matches-NN-mutual" / "images.bin").exists()
 
 
+def test_pipeline_with_retrieved_query_pairs(city_dir, sift_features, tmp_path):
+    """pairs.query = retrieval: queries paired by the vocabulary tree, its recall against the
+    pose-based pairs reported, and the queries still localized by day."""
+    work, _, _ = sift_features
+    out = tmp_path / "outputs"
+    out.mkdir()
+    (out / "feats-sift.h5").symlink_to(work / "feats-sift.h5")
+    conf = {"features": "sift", "matcher": "NN-mutual", "pairs": {"query": "retrieval"}}
+    summary = pipeline.run(conf, city_dir, out)
+    rec = summary["retrieval_recall"]
+    assert rec["day"]["num"] == 5 and rec["night"]["num"] == 5
+    assert rec["day"]["R@10"] == 1.0 and rec["day"]["R@5"] >= 0.8, rec
+    pairs = parse_pairs(out / "pairs-query-retrieval10-top5.txt")
+    assert len(pairs) == 10 * 5 and {q for q, _ in pairs} == set(summary["per_query"])
+    assert summary["day"]["recall"][2] >= 0.6, summary["per_query"]
+    with pytest.raises(ValueError, match="pairs.query"):
+        pipeline.run({**conf, "pairs": {"query": "magic"}}, city_dir, out)
+
+
 def test_reversed_and_duplicate_pairs_are_matched_once(sift_features, tmp_path):
     work, feats, ref = sift_features
     names = sorted(im.name for im in ref.images.values())[:3]

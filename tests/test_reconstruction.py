@@ -200,3 +200,44 @@ def test_camera_mode_names():
         "PER_FOLDER",
         "PER_IMAGE",
     ]
+
+
+def test_ogul_run_localizes_a_held_out_photo(sacre, tmp_path):
+    """`ogul run --images --queries`: 9 photos reconstructed, the 10th localized; its rotation
+    relative to every database camera agrees with the 10-photo model (a gauge-free check);
+    poses.txt / localization.json / figure written; a second run resumes every stage."""
+    from ogul_hloc.cli import main as cli_main
+    from ogul_hloc.utils.parsers import parse_poses
+
+    full = sacre["rec"]
+    by_name = {im.name: im for im in full.images.values()}
+    query = sorted(by_name)[-1]
+    db, qdir = tmp_path / "db", tmp_path / "q"
+    db.mkdir()
+    qdir.mkdir()
+    for name in by_name:
+        shutil.copy(sacre["images"] / name, (qdir if name == query else db) / name)
+    conf = tmp_path / "light.json"
+    conf.write_text(json.dumps({"features": LIGHT_SIFT, "matcher": "NN-mutual"}))
+    args = ["run", "--conf", str(conf), "--images", str(db), "--queries", str(qdir)]
+    args += ["--outputs", str(tmp_path / "out")]
+    assert cli_main(args) == 0
+    out = tmp_path / "out"
+    report = json.loads((out / "localization.json").read_text())
+    assert set(report) == {query} and report[query]["success"]
+    assert report[query]["num_inliers"] >= 50 and report[query]["num_matches"] >= 50
+    q, t = parse_poses(out / "poses.txt")[query]
+    R_q = pycolmap.Rotation3d(np.array([q[1], q[2], q[3], q[0]])).matrix()
+    model = pycolmap.Reconstruction(str(out / "sfm"))
+    angles = []
+    for im in model.images.values():
+        R_db = im.cam_from_world().rotation.matrix()
+        R_full = by_name[im.name.removeprefix("db/")].cam_from_world().rotation.matrix()
+        R_fq = by_name[query].cam_from_world().rotation.matrix()
+        rel = (R_q @ R_db.T) @ (R_fq @ R_full.T).T
+        angles.append(np.degrees(np.arccos(np.clip((np.trace(rel) - 1) / 2, -1, 1))))
+    assert len(angles) >= 8 and np.median(angles) < 2.0, angles
+    assert (out / "model_with_queries.png").stat().st_size > 0
+    mtime = (out / "sfm" / "images.bin").stat().st_mtime
+    assert cli_main(args) == 0  # resumes: the model is reused, not rebuilt
+    assert (out / "sfm" / "images.bin").stat().st_mtime == mtime
