@@ -265,7 +265,7 @@ def _photo_root(outputs: Path, images: Path, queries: Path) -> tuple[Path, list[
     return root, db, q
 
 
-def _query_intrinsics(root: Path, queries: list[str], path: Path) -> Path:
+def query_intrinsics(root: Path, queries: list[str], path: Path) -> Path:
     """queries_with_intrinsics.txt from each query's EXIF, or pycolmap's default guess."""
     cams = [(n, pycolmap.infer_camera_from_image(str(root / n))) for n in queries]
     return write_queries_with_intrinsics(path, cams)
@@ -350,7 +350,7 @@ def run_photos(
     loc_matches = match_features.main(mconf, loc_pairs, feats, matches=outputs / f"{tag}_query.h5")
     results = localize_sfm.main(
         sfm,
-        _query_intrinsics(root, qs, outputs / "queries_with_intrinsics.txt"),
+        query_intrinsics(root, qs, outputs / "queries_with_intrinsics.txt"),
         loc_pairs,
         feats,
         loc_matches,

@@ -56,3 +56,24 @@ def test_wxbs_notebook_runs(tmp_path):
     assert (tmp_path / "wxbs" / "recall_curves.png").exists()
     assert (tmp_path / "wxbs" / "wxbs.json").exists()
     assert (tmp_path / "wxbs" / "matches.png").exists()
+
+
+def test_own_photos_notebook_runs(tmp_path):
+    photos = SHARED / "data" / "sacre_coeur" / "mapping"
+    if not photos.exists():
+        pytest.skip(f"needs ../shared data ({photos} is absent)")
+    env = {
+        "OGUL_NB_SMALL": "1",
+        "OGUL_NB_OUT": str(tmp_path / "own"),
+        "OGUL_PHOTOS": str(photos),
+        "OGUL_WEIGHTS_DIR": str(SHARED / "weights"),
+    }
+    nb = run_notebook(NOTEBOOKS / "own_photos.ipynb", tmp_path, env)
+    text = "".join(o.get("text", "") for c in nb.cells if c.cell_type == "code" for o in c.outputs)
+    assert "9 / 9 registered" in text or "8 / 9 registered" in text, text[-2000:]
+    assert text.count("success True") == 2  # NN and OGuL localize the held-out photo
+    figures = [
+        o for c in nb.cells for o in c.get("outputs", []) if "image/png" in o.get("data", {})
+    ]
+    assert len(figures) >= 3  # inline: model, matches, model with the query
+    assert (tmp_path / "own" / "model_with_query.png").exists()
