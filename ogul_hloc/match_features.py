@@ -39,10 +39,11 @@ confs = {
     },
     "adalam": {"output": "matches-adalam", "model": {"name": "adalam"}},
     "ogul": {"output": "matches-ogul", "model": {"name": "ogul"}},
-    # learned descriptors (ALIKED): mutual NN matches are kept, guided matches fill in
+    # learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
+    # homographies fill in (an unverified one adds nothing)
     "ogul-aliked": {
         "output": "matches-ogul-aliked",
-        "model": {"name": "ogul", "keep_mutual_nn": True},
+        "model": {"name": "ogul", "keep_mutual_nn": True, "unverified": "drop"},
     },
 }
 
@@ -96,6 +97,8 @@ _CONF_IGNORED = ("objects",)
 def conf_fingerprint(model_conf: dict) -> str:
     """JSON of a matcher's resolved conf (defaults included), as stored in the matches file."""
     c = {k: v for k, v in dict(model_conf).items() if k not in _CONF_IGNORED}
+    if c.get("images") is not None:  # whether images are used changes the matches, not where
+        c["images"] = True
     return json.dumps(c, sort_keys=True, default=str)
 
 

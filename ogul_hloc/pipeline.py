@@ -116,6 +116,8 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
         )
         timings["objects"] = time.time() - t
         conf["matcher"]["model"]["objects"] = str(objects_path)
+        if conf["matcher"]["model"]["name"] == "ogul":  # image evidence of the homographies
+            conf["matcher"]["model"].setdefault("images", str(images))
 
     pc = conf["pairs"]
     sfm_pairs = pairs_from_poses.main(

@@ -20,7 +20,9 @@ import numpy as np
 from .. import extract_features, logger, match_features
 from ..pipeline import apply_weights_dir
 from ..utils.base_model import merge_confs
+from ..utils.io import read_objects
 from ..utils.parsers import write_pairs
+from . import wxbs_diagnose
 
 THRESHOLDS = list(range(20))
 NIGHT_PAIRS = {
@@ -180,8 +182,12 @@ def run(
     weights_dir: str | Path | None = None,
     work_dir: str | Path | None = None,
     pairs_filter: list[str] | None = None,
+    diagnose: bool = False,
 ) -> dict:
-    """Run the benchmark; writes the JSON contract to out and prints night/day averages."""
+    """Run the benchmark; writes the JSON contract to out and prints night/day averages.
+
+    With ``diagnose``, each OGuL pair also gets ``"homographies"`` (``wxbs_diagnose``).
+    """
     root, out = Path(root), Path(out)
     work = Path(work_dir) if work_dir else out.parent / f"{out.stem}_work"
     work.mkdir(parents=True, exist_ok=True)
@@ -204,6 +210,7 @@ def run(
                 oconf, root, image_list=images, objects_path=work / f"{oconf['output']}.h5"
             )
             mconf["model"]["objects"] = str(objects)
+            mconf["model"].setdefault("images", str(root))
         model = match_features.build_matcher(mconf)
         cache = match_features.FeatureCache()
         per_pair = {}
@@ -222,10 +229,19 @@ def run(
                 "num_matches": int(len(idx)),
                 "match_time_s": float(dt),
             }
+            if diagnose and oconf is not None:
+                per_pair[pid]["homographies"] = wxbs_diagnose.diagnose_pair(
+                    pred.get("diagnostics") or {},
+                    read_objects(objects, a)["boxes"],
+                    load_corrs(corrs_path),
+                    model.conf,
+                )
         result["methods"][method] = {"pairs": per_pair}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(format_summary(result))
+    if diagnose:
+        print(wxbs_diagnose.summarize(result, NIGHT_PAIRS))
     return result
 
 
@@ -274,6 +290,7 @@ def cli(argv: list[str] | None = None) -> dict:
     p.add_argument("--weights-dir", type=Path, default=None)
     p.add_argument("--work-dir", type=Path, default=None, help="feature/object cache folder")
     p.add_argument("--pairs", default=None, help="comma-separated CATEGORY/SCENE subset")
+    p.add_argument("--diagnose", action="store_true", help="GT check of every box homography")
     a = p.parse_args(argv)
     methods = [m for m in a.methods.split(",") if m]
     if a.weights_dir is None and any("aliked" in m or "ogul" in m for m in methods):
@@ -283,7 +300,13 @@ def cli(argv: list[str] | None = None) -> dict:
         if a.weights_dir is not None:
             logger.info("Using weights from %s", a.weights_dir)
     return run(
-        a.root, a.out, methods, a.weights_dir, a.work_dir, a.pairs.split(",") if a.pairs else None
+        a.root,
+        a.out,
+        methods,
+        a.weights_dir,
+        a.work_dir,
+        a.pairs.split(",") if a.pairs else None,
+        a.diagnose,
     )
 
 

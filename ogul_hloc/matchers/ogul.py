@@ -9,12 +9,24 @@ from .. import logger
 from ..ogul.guided import (
     GUIDED_DEFAULTS,
     convex_hull,
-    guided_matching,
     in_support,
     nn_on_remaining,
     similarity_matrix,
 )
 from ..ogul.object_matching import BOX_MATCH_DEFAULTS, match_boxes
+from ..ogul.refine import REFINE_DEFAULTS, refine_homography
+from ..ogul.verify import (
+    STATUS_REJECTED,
+    STATUS_UNVERIFIED,
+    STATUS_VETOED,
+    VERIFY_DEFAULTS,
+    EvidenceCache,
+    EvidenceRanker,
+    candidate_diagnostics,
+    dilated_polygon,
+    guided_with_trust,
+    score_candidates,
+)
 from ..utils.base_model import BaseModel
 from .nearest_neighbor import mutual_check, select_matches, topk_rows_cols
 
@@ -132,6 +144,8 @@ class OGuL(BaseModel):
         "keep_confident_nn": True,
         # keep all mutual NN matches, guided matches fill in the rest (for learned descriptors)
         "keep_mutual_nn": False,
+        **VERIFY_DEFAULTS,
+        **REFINE_DEFAULTS,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
 
@@ -168,7 +182,11 @@ class OGuL(BaseModel):
         nn_args = nn_args + (nn_conf["do_mutual_check"],)
         sim = similarity_matrix(desc0, desc1)
         obj0, obj1 = self._objects(data, 0), self._objects(data, 1)
-        boxes = match_boxes(obj0, obj1, self.conf)
+        boxes = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
+        cand = boxes  # every box homography, before any check (diagnostics)
+        status = np.zeros(len(cand), np.uint8)
+        kept_ids = np.arange(len(cand))
+        r_cand = np.full(len(cand), np.nan)
         source = np.zeros(n0, np.uint8)
         m0 = torch.full((n0,), -1, dtype=torch.long)
         s0 = torch.zeros(n0)
@@ -182,18 +200,24 @@ class OGuL(BaseModel):
         conf_nn = mut_nn = top = None
         keep_nn = self.conf["keep_confident_nn"] or self.conf["keep_mutual_nn"]
         keep_nn = keep_nn and self.conf["additional_matches"]
-        if len(boxes) and (self.conf["nn_check"] or keep_nn):
+        ver = self._verify(data, boxes, hulls, obj1, kp0, kp1, sim)
+        if len(boxes) and (self.conf["nn_check"] or keep_nn or not ver["verified"].all()):
             # top-8: the NN pass on the remaining features reuses it for most rows / columns
             top = topk_rows_cols(sim, 8) if n0 and n1 else None
             conf_nn, mut_nn = self._full_nn(top, n0)
         if len(boxes) and self.conf["nn_check"]:
             vetoed = self._appearance_veto(kp0, kp1, conf_nn, boxes.homographies, hulls)
-            if vetoed.any():
-                keep = np.nonzero(~vetoed)[0]
-                boxes = _subset_boxes(boxes, keep)
-                hulls = [hulls[i] for i in keep]
-                g["homographies"] = boxes.homographies
-                g["refined"] = np.zeros(len(boxes), np.uint8)
+        drop = vetoed | (~ver["verified"] & (self.conf["unverified"] == "drop"))
+        status[~ver["verified"]] = STATUS_UNVERIFIED
+        status[drop & ~vetoed] = STATUS_REJECTED
+        status[vetoed] = STATUS_VETOED
+        if drop.any():
+            keep = np.nonzero(~drop)[0]
+            kept_ids = kept_ids[keep]
+            boxes = _subset_boxes(boxes, keep)
+            hulls = [hulls[i] for i in keep]
+            g["homographies"] = boxes.homographies
+            g["refined"] = np.zeros(len(boxes), np.uint8)
         if len(boxes):
             pre0 = pre1 = None
             if keep_nn:
@@ -205,9 +229,16 @@ class OGuL(BaseModel):
                 source[keep] = SOURCE_ADDITIONAL
                 pre0, pre1 = keep, np.zeros(n1, bool)
                 pre1[conf_nn[keep]] = True
-            g = guided_matching(
-                kp0, kp1, sim.numpy(), boxes.homographies, hulls, self.conf, pre0, pre1
+            trusted = ver["verified"][kept_ids]
+            Hs, radius, refined = self._refine(data, boxes.homographies, hulls, trusted)
+            if self.conf["grow_refined"]:  # a refined homography holds beyond its boxes
+                g_ = self.conf["grow_refined"]
+                hulls = [dilated_polygon(h, g_, 0.0) if r else h for h, r in zip(hulls, refined)]
+            g = guided_with_trust(
+                kp0, kp1, sim.numpy(), Hs, hulls, self.conf, trusted, pre0, pre1, mut_nn, radius
             )
+            g["refined"] = np.maximum(g["refined"], refined)
+            r_cand[kept_ids] = radius
             gm = (g["matches0"] >= 0) & (source == 0)
             m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
             s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])
@@ -237,8 +268,68 @@ class OGuL(BaseModel):
                 "match_source": source,
                 "match_homography": np.asarray(g["homography"], np.int64),
                 "num_vetoed": np.array(int(vetoed.sum()), np.int64),
+                **candidate_diagnostics(cand, status, kept_ids, g, ver["score"], r_cand),
             }
         return out
+
+    def _evidence(self, data: dict):
+        """Image evidence of both images (None, None without ``images`` or when unreadable)."""
+        root = self.conf["images"]
+        names = [data.get(f"name{i}") for i in (0, 1)]
+        names = [n[0] if isinstance(n, (list, tuple)) else n for n in names]
+        if root is None or None in names:
+            return None, None
+        if not hasattr(self, "_evidence_cache"):
+            self._evidence_cache = EvidenceCache()
+        s = self.conf["verify_image_scale"]
+        return tuple(self._evidence_cache.get(root, n, s) for n in names)
+
+    def _refine(self, data, Hs, hulls, trusted):
+        """Verified homographies refined on the images (``refine``): (H, radius, refined)."""
+        Hs = np.array(Hs, np.float64).reshape(-1, 3, 3)
+        radius = np.full(len(Hs), float(self.conf["r_search"]))
+        refined = np.zeros(len(Hs), np.uint8)
+        if not self.conf["refine"] or not trusted.any():
+            return Hs, radius, refined
+        ev0, ev1 = self._evidence(data)
+        margin = (self.conf["support_margin"], self.conf["support_margin_px"])
+        for h in np.nonzero(trusted)[0]:
+            Hs[h], ok = refine_homography(
+                ev0, ev1, Hs[h], dilated_polygon(hulls[h], *margin), self.conf
+            )
+            if ok:
+                radius[h] = self.conf["r_search_refined"]
+                refined[h] = 1
+        return Hs, radius, refined
+
+    def _ranker(self, data, obj0, obj1, kp0, kp1, sim):
+        """Evidence ranking of the box-homography candidates (``rank_by_evidence``), or None."""
+        if not (self.conf["verify"] and self.conf["rank_by_evidence"]):
+            return None
+        ev0, ev1 = self._evidence(data)
+        return EvidenceRanker(
+            obj0["boxes"], obj1["boxes"], kp0, kp1, sim.numpy(), self.conf, ev0, ev1
+        )
+
+    def _verify(self, data, boxes, hulls, obj1, kp0, kp1, sim) -> dict[str, np.ndarray]:
+        """Evidence scores of every box homography; all verified when ``verify`` is off."""
+        n = len(boxes)
+        if not self.conf["verify"] or n == 0:
+            return {"verified": np.ones(n, bool), "score": np.full(n, np.nan)}
+        ev0, ev1 = self._evidence(data)
+        support1 = [boxes.boxes_of(h)[1] for h in range(n)]
+        return score_candidates(
+            boxes.homographies,
+            hulls,
+            support1,
+            obj1["boxes"],
+            kp0,
+            kp1,
+            sim.numpy(),
+            self.conf,
+            ev0,
+            ev1,
+        )
 
     def _full_nn(self, top, n0: int) -> tuple[np.ndarray, np.ndarray]:
         """Mutual NN matches0 on the full matrix: with the ratio test nn_check_ratio, and without.

@@ -8,6 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .. import logger
+from .box_index import BoxIndex
 from .homography import (
     fit_homographies,
     fit_homography,
@@ -29,6 +30,9 @@ BOX_MATCH_DEFAULTS = {
     "max_homographies": 20,
     "lo_iterations": 3,
     "lo_candidates": 10,
+    # most box projections scored at once: beyond, hypotheses are first scored on a subset of
+    # the image-0 boxes and only the most promising ones on all boxes (preemptive scoring)
+    "max_projections": 20000,
 }
 
 
@@ -115,11 +119,13 @@ def score_hypotheses(
     valid0: np.ndarray | None = None,
     valid1: np.ndarray | None = None,
     max_neighbors: int = 4,
+    index1: BoxIndex | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All (hypothesis, box0, box1) pairs with IoU(H box0, box1) > threshold, vectorized.
 
     Each projected box is compared with the ``max_neighbors`` detected boxes of nearest centre
-    (a detected box more than half covered by the projection is, in practice, among them).
+    (a detected box more than half covered by the projection is, in practice, among them), or,
+    with a ``BoxIndex`` of quads1, with the detected box under its centre (one gather).
 
     Returns flat arrays hyp, i0, i1, iou. Projected boxes that are flipped, non-convex or cross
     the line at infinity cannot support.
@@ -133,10 +139,23 @@ def score_hypotheses(
     idx1 = np.nonzero(valid1)[0]
     if len(idx1) == 0:
         return empty
-    pts = np.broadcast_to(quads0.reshape(1, -1, 2), (nh, m0 * 4, 2))
-    proj, w = project(H, pts)
-    proj = proj.reshape(nh * m0, 4, 2)
-    ok = (w.reshape(nh * m0, 4) > 0).all(1) & np.tile(valid0, nh)
+    sel0 = np.nonzero(valid0)[0]
+    m0 = len(sel0)
+    if m0 == 0:
+        return empty
+    # all corners by all homographies, elementwise (faster than a batched 3x3 matmul)
+    x, y = quads0[sel0, :, 0].reshape(1, -1), quads0[sel0, :, 1].reshape(1, -1)
+    Hf = np.asarray(H, np.float64).reshape(nh, 9)
+    w = Hf[:, 6:7] * x + Hf[:, 7:8] * y + Hf[:, 8:9]
+    safe = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    proj = np.stack(
+        [
+            (Hf[:, 0:1] * x + Hf[:, 1:2] * y + Hf[:, 2:3]) / safe,
+            (Hf[:, 3:4] * x + Hf[:, 4:5] * y + Hf[:, 5:6]) / safe,
+        ],
+        -1,
+    ).reshape(nh * m0, 4, 2)
+    ok = (w.reshape(nh * m0, 4) > 0).all(1)
     flat = np.nonzero(ok)[0]
     # projected boxes that miss the bounds of every detected box cannot overlap one
     box1 = aabb(quads1)
@@ -150,10 +169,21 @@ def score_hypotheses(
     if len(flat) == 0:
         return empty
     pq = proj[flat]
-    k = min(max_neighbors, len(idx1))
-    _, nb = cKDTree(quads1[idx1].mean(1)).query(pq.mean(1), k=k)
-    r = np.repeat(np.arange(len(flat)), k)
-    j = idx1[nb.reshape(-1)]
+    if index1 is not None:
+        # the boxes under the centre and under the points halfway to the corners
+        c = pq.mean(1, keepdims=True)
+        probe = np.concatenate([c, 0.5 * (c + pq)], 1)  # (P, 5, 2)
+        j = index1.lookup(probe.reshape(-1, 2)).reshape(len(pq), -1)
+        j = np.where(valid1[np.maximum(j, 0)] & (j >= 0), j, -1)
+        j = np.sort(j, axis=1)
+        j[:, 1:][j[:, 1:] == j[:, :-1]] = -1  # each box once per projection
+        r, col = np.nonzero(j >= 0)
+        j = j[r, col]
+    else:
+        k = min(max_neighbors, len(idx1))
+        _, nb = cKDTree(quads1[idx1].mean(1)).query(pq.mean(1), k=k)
+        r = np.repeat(np.arange(len(flat)), k)
+        j = idx1[nb.reshape(-1)]
     area0, area1 = polygon_area(pq), polygon_area(quads1)
     keep = may_exceed_iou(b0[r], box1[j], area0[r], area1[j], iou_threshold)
     r, j = r[keep], j[keep]
@@ -161,7 +191,64 @@ def score_hypotheses(
     good = iou > iou_threshold
     r, j, iou = r[good], j[good], iou[good]
     f = flat[r]
-    return f // m0, f % m0, j, iou
+    return f // m0, sel0[f % m0], j, iou
+
+
+class _LazyScores:
+    """IoU pairs of the hypotheses, scored on all boxes on demand (``ensure``).
+
+    Under ``max_projections`` every hypothesis is scored at once. Beyond, each is first scored
+    on an evenly spread subset of the image-0 boxes; ``estimate`` ranks the unscored ones by
+    their free subset support (plus their generating pair when it is not in the subset).
+    """
+
+    def __init__(self, H, pairs, q0, q1, valid0, valid1, conf, index1):
+        self.H, self.gen = H, pairs
+        self.args = (q0, q1, conf["iou_threshold"])
+        self.valid0, self.valid1, self.index1 = valid0, valid1, index1
+        nh, m0 = len(H), len(q0)
+        self.budget = int(conf["max_projections"])
+        self.scored = np.zeros(nh, bool)
+        self.parts: list[tuple[np.ndarray, ...]] = []
+        self.sub = None
+        if nh * m0 > self.budget and nh:
+            ids = np.nonzero(valid0)[0]
+            n_sub = int(np.clip(self.budget // nh, 8, len(ids)))
+            sub = ids[np.linspace(0, len(ids) - 1, n_sub).round().astype(int)]
+            mask = np.zeros(m0, bool)
+            mask[sub] = True
+            self.sub = score_hypotheses(H, q0, q1, self.args[2], mask, valid1, index1=index1)
+            self.gen_outside = ~mask[pairs[:, 0]]
+        else:
+            self.ensure(np.arange(nh))
+
+    def estimate(self, alive: np.ndarray, used0: np.ndarray, used1: np.ndarray) -> np.ndarray:
+        """(nh,) subset support of the alive hypotheses among the free boxes."""
+        hyp, i0, i1, _ = self.sub
+        live = alive[hyp] & ~used0[i0] & ~used1[i1]
+        est = np.bincount(hyp[live], minlength=len(self.H)).astype(np.float64)
+        return np.where(alive, est + self.gen_outside, -1.0)
+
+    def ensure(self, ids: np.ndarray) -> None:
+        """Score the hypotheses ids on all boxes (once each)."""
+        ids = np.asarray(ids, np.int64)
+        ids = ids[~self.scored[ids]]
+        if len(ids) == 0:
+            return
+        q0, q1, thr = self.args
+        hyp, i0, i1, iou = score_hypotheses(
+            self.H[ids], q0, q1, thr, self.valid0, self.valid1, index1=self.index1
+        )
+        self.parts.append((ids[hyp], i0, i1, iou))
+        self.scored[ids] = True
+
+    def pairs(self) -> tuple[np.ndarray, ...]:
+        """hyp, i0, i1, iou of every hypothesis scored so far."""
+        if len(self.parts) > 1:
+            self.parts = [tuple(np.concatenate(x) for x in zip(*self.parts))]
+        if not self.parts:
+            return (np.zeros(0, np.int64),) * 3 + (np.zeros(0),)
+        return self.parts[0]
 
 
 def _vp_direction_angle(v_pred: np.ndarray, v_obs: np.ndarray, c: np.ndarray) -> float:
@@ -237,6 +324,7 @@ def _local_optimization(
     free0: np.ndarray,
     free1: np.ndarray,
     conf: dict,
+    index1: BoxIndex | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """Per candidate (box0, box1, quality): refit on its support and re-score on the free boxes
     while the support grows. All candidates are scored together in one call per iteration."""
@@ -258,7 +346,9 @@ def _local_optimization(
         if not ids:
             break
         fits = H_fit[ok]
-        hyp, i0, i1, iou = score_hypotheses(fits, q0, q1, conf["iou_threshold"], free0, free1)
+        hyp, i0, i1, iou = score_hypotheses(
+            fits, q0, q1, conf["iou_threshold"], free0, free1, index1=index1
+        )
         keep = _greedy_one_to_one(hyp, i0, i1, iou, len(fits), len(q0), len(q1))
         hyp, i0, i1, iou = hyp[keep], i0[keep], i1[keep], iou[keep]
         active = []
@@ -270,8 +360,13 @@ def _local_optimization(
     return out
 
 
-def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None) -> BoxMatches:
-    """Greedy object matching of the paper (Sec. 3.2) with a VP-constrained refit per homography."""
+def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=None) -> BoxMatches:
+    """Greedy object matching of the paper (Sec. 3.2) with a VP-constrained refit per homography.
+
+    ``rank(b0s, b1s) -> (C,)``, when given, scores the locally optimised candidates of a round
+    (image evidence, ``ogul.verify.EvidenceRanker``) and the best score wins instead of the
+    largest support.
+    """
     conf = {**BOX_MATCH_DEFAULTS, **(conf or {})}
     q0 = np.asarray(objects0["boxes"], np.float64).reshape(-1, 4, 2)
     q1 = np.asarray(objects1["boxes"], np.float64).reshape(-1, 4, 2)
@@ -290,19 +385,27 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None) -> Box
         ok[ok] &= homography_ok(H[ok], q0[pairs[ok, 0]], **lim)
     pairs, H = pairs[ok], H[ok]
     nh = len(H)
-    hyp, i0, i1, iou = score_hypotheses(H, q0, q1, conf["iou_threshold"], valid0, valid1)
-    logger.debug(f"Box matching: {m0}x{m1} boxes, {nh} hypotheses, {len(hyp)} IoU pairs")
+    index1 = BoxIndex(q1, valid1)
+    lazy = _LazyScores(H, pairs, q0, q1, valid0, valid1, conf, index1)
+    n_lo = conf["lo_candidates"] if rank is None else conf.get("rank_candidates", 30)
+    logger.debug(f"Box matching: {m0}x{m1} boxes, {nh} hypotheses")
     used0, used1 = np.zeros(m0, bool), np.zeros(m1, bool)
     alive_h = np.ones(nh, bool)
     out_H, out_hyp, out_pairs, out_support, out_vp = [], [], [], [], []
     while alive_h.any() and len(out_H) < conf["max_homographies"]:
+        if lazy.sub is not None:  # the most promising alive hypotheses, on all boxes
+            est = lazy.estimate(alive_h, used0, used1)
+            n_full = max(4 * int(n_lo), lazy.budget // max(m0, 1))
+            top = np.argsort(-est, kind="stable")[:n_full]
+            lazy.ensure(top[est[top] >= max(conf["min_support"] - 1, 1)])
+        hyp, i0, i1, iou = lazy.pairs()
         live = alive_h[hyp] & ~used0[i0] & ~used1[i1]
         idx = np.nonzero(live)[0]
         keep = idx[_greedy_one_to_one(hyp[idx], i0[idx], i1[idx], iou[idx], nh, m0, m1)]
         support = np.bincount(hyp[keep], minlength=nh)
         quality = np.bincount(hyp[keep], weights=iou[keep], minlength=nh)
         support[~alive_h] = 0
-        ranked = np.lexsort((-quality, -support))[: max(1, int(conf["lo_candidates"]))]
+        ranked = np.lexsort((-quality, -support))[: max(1, int(n_lo))]
         ranked = ranked[support[ranked] >= conf["min_support"]]
         if len(ranked) == 0:
             break
@@ -312,12 +415,13 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None) -> Box
         for cand in ranked:
             sel = keep[hyp[keep] == cand]
             cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
-        los = _local_optimization(cands, q0, q1, valid0 & ~used0, valid1 & ~used1, conf)
-        best_lo = None
-        for cand, lo in zip(ranked, los):
-            if best_lo is None or (len(lo[0]), lo[2]) > (len(best_lo[1][0]), best_lo[1][2]):
-                best_lo = (int(cand), lo)
-        best, (b0, b1, _) = best_lo
+        los = _local_optimization(cands, q0, q1, valid0 & ~used0, valid1 & ~used1, conf, index1)
+        key = [(len(lo[0]), lo[2]) for lo in los]
+        if rank is not None and len(los) > 1:  # evidence first, box support breaks ties
+            score = np.asarray(rank([lo[0] for lo in los], [lo[1] for lo in los]), np.float64)
+            key = [(sc, *k) for sc, k in zip(np.nan_to_num(score, nan=-np.inf), key)]
+        i_best = max(range(len(los)), key=lambda i: key[i])  # the first on ties
+        best, (b0, b1, _) = int(ranked[i_best]), los[i_best]
         vp0, vp1 = _vp_pairs(b0, b1, objects0, objects1)
         H_fit, vp_used = refit_homography(H[best], q0[b0], q1[b1], vp0, vp1, conf)
         h_id = len(out_H)

@@ -1,0 +1,63 @@
+"""Constant-time lookup of the detected box under a point (box matching's candidate pairs).
+
+A projected box can have IoU > 0.5 with a detected box only when they overlap by more than
+half, and then (for convex boxes of comparable size) the projected box's centre lies inside the
+detected one. A label map of image 1's boxes, rasterised on a coarse grid, gives that box for
+any number of projected centres with one gather, instead of a KD-tree query per projection.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+class BoxIndex:
+    """Label map of (M, 4, 2) quads: ``lookup(points) -> (P, layers) box indices or -1``.
+
+    Overlapping boxes (a window inside a larger detection) keep up to ``layers`` labels per cell.
+    """
+
+    def __init__(
+        self,
+        quads: np.ndarray,
+        valid: np.ndarray | None = None,
+        cell: float = 2.0,
+        layers: int = 3,
+    ):
+        q = np.asarray(quads, np.float64).reshape(-1, 4, 2)
+        valid = np.ones(len(q), bool) if valid is None else np.asarray(valid, bool)
+        ids = np.nonzero(valid & np.isfinite(q).all((1, 2)))[0]
+        self.cell = float(cell)
+        if len(ids) == 0:
+            self.origin, self.labels = np.zeros(2), -np.ones((1, 1, 1), np.int32)
+            return
+        lo, hi = q[ids].reshape(-1, 2).min(0), q[ids].reshape(-1, 2).max(0)
+        self.origin = np.floor(lo) - self.cell
+        size = np.ceil((hi - self.origin) / self.cell).astype(int) + 2
+        labels = np.full((layers, size[1], size[0]), -1, np.int32)
+        for k in ids:
+            pts = np.round((q[k] - self.origin) / self.cell).astype(np.int32)
+            x0, y0 = pts.min(0)
+            x1, y1 = pts.max(0) + 1
+            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
+            cv2.fillConvexPoly(mask, pts - [x0, y0], 1)
+            mask = mask.astype(bool)
+            for layer in labels[:, y0:y1, x0:x1]:  # the first free layer of each cell
+                free = mask & (layer < 0)
+                layer[free] = k
+                mask &= ~free
+                if not mask.any():
+                    break
+        self.labels = labels
+
+    def lookup(self, points: np.ndarray) -> np.ndarray:
+        """(P, layers) indices of the boxes whose cells hold each (P, 2) point, -1 for none."""
+        p = np.floor((np.asarray(points, np.float64) - self.origin) / self.cell + 0.5)
+        n_layers, h, w = self.labels.shape
+        ok = np.isfinite(p).all(1)
+        p = np.where(ok[:, None], p, -1)
+        ok &= (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
+        out = np.full((len(p), n_layers), -1, np.int64)
+        out[ok] = self.labels[:, p[ok, 1].astype(np.int64), p[ok, 0].astype(np.int64)].T
+        return out

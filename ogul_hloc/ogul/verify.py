@@ -1,0 +1,457 @@
+"""Verification of box homographies from image evidence (beyond the paper's box IoU).
+
+Every box homography found by object matching is a *candidate*. Each one gets a status:
+verified (its guided matches may replace NN matches), unverified (it may only add matches to
+features NN left unmatched), vetoed by the confident NN matches, or rejected by the evidence.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .. import logger
+from ..geometry.quads import cross2d, polygon_area
+from .guided import in_support
+from .homography import project
+
+VERIFY_DEFAULTS = {
+    # image root (like ``objects``): images add orientation evidence; None: features only
+    "images": None,
+    # score each box homography against its shifted projections; off: every one is verified
+    "verify": True,
+    # combined z-score (feature + image evidence) a homography needs to be verified
+    "verify_min_score": 2.5,
+    # shifts (2-4 r_search, spread over all directions) that make the null of the z-scores
+    "verify_null_shifts": 12,
+    # evidence image scale (orientation fields are computed at this fraction of the size)
+    "verify_image_scale": 0.5,
+    # an unverified homography "add"s matches only to features NN left unmatched, or "drop"s
+    "unverified": "add",
+    # most support keypoints the feature evidence uses (evenly strided subset)
+    "verify_max_keypoints": 150,
+    # choose each box homography among the locally optimised candidates by evidence
+    "rank_by_evidence": True,
+    # candidates (by box support) optimised and scored per round when ranking by evidence
+    "rank_candidates": 30,
+}
+
+STATUS_VERIFIED, STATUS_UNVERIFIED, STATUS_VETOED, STATUS_REJECTED = 0, 1, 2, 3
+STATUS_NAMES = {
+    STATUS_VERIFIED: "verified",
+    STATUS_UNVERIFIED: "unverified",
+    STATUS_VETOED: "vetoed",
+    STATUS_REJECTED: "rejected",
+}
+
+
+def candidate_diagnostics(
+    cand,
+    status: np.ndarray,
+    kept_ids: np.ndarray,
+    guided: dict,
+    score: np.ndarray | None = None,
+    radius: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Diagnostics of every candidate homography (kept, vetoed or rejected), numpy arrays.
+
+    ``cand`` is the BoxMatches of object matching, ``kept_ids`` the candidate index of each
+    kept homography (in ``guided['homographies']``, refined where accepted).
+    """
+    n = len(cand)
+    box_H = np.asarray(cand.homographies, np.float64).reshape(-1, 3, 3)
+    final = box_H.copy()
+    kept_ids = np.asarray(kept_ids, np.int64)
+    gh = np.asarray(guided.get("homographies", np.zeros((0, 3, 3))), np.float64).reshape(-1, 3, 3)
+    if len(gh) == len(kept_ids) and len(kept_ids):
+        final[kept_ids] = gh
+    return {
+        "candidate_homographies": box_H,
+        "candidate_final": final,
+        "candidate_box_pairs": np.asarray(cand.box_pairs, np.int64).reshape(-1, 3),
+        "candidate_status": np.asarray(status, np.uint8).reshape(n),
+        "homography_candidate": kept_ids,
+        "homography_score": (
+            np.full(n, np.nan) if score is None else np.asarray(score, np.float64).reshape(n)
+        ),
+        "candidate_r_search": (
+            np.full(n, np.nan) if radius is None else np.asarray(radius, np.float64).reshape(n)
+        ),
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# Image evidence
+# ---------------------------------------------------------------------------------------------
+
+
+def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
+    """Doubled-angle gradient orientation field (H, W) complex64, locally contrast-normalised.
+
+    z = exp(2iθ)·m / (m + local mean of m): a contrast reversal (a window lit at night, dark by
+    day) keeps z, and the weight saturates so that bright lights do not dominate.
+    """
+    g = np.asarray(gray, np.float32)
+    if sigma > 0:
+        g = cv2.GaussianBlur(g, (0, 0), sigma)
+    gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    m2 = gx * gx + gy * gy
+    m = np.sqrt(m2)
+    w = m / (m + cv2.blur(m, (norm_size, norm_size)) + 1e-3)
+    z = ((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)
+    return (z * w).astype(np.complex64)
+
+
+@dataclass
+class ImageEvidence:
+    """One image at the evidence scale: blurred grey and its orientation field."""
+
+    gray: np.ndarray  # (h, w) float32 at ``scale``
+    field: np.ndarray  # (h, w) complex64
+    scale: float
+    full: np.ndarray  # (H, W) float32, the original size (refinement)
+
+
+def image_evidence(path: str | Path, scale: float) -> ImageEvidence:
+    """Read an image and build its evidence maps (``scale`` of the original size)."""
+    from ..utils.io import read_image
+
+    full = read_image(path, grayscale=True).astype(np.float32)
+    g = full
+    if scale != 1.0:
+        g = cv2.resize(full, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+    return ImageEvidence(g, orientation_field(g), float(scale), full)
+
+
+class EvidenceCache:
+    """A small LRU cache of ImageEvidence by image path (pairs share images in a pipeline)."""
+
+    def __init__(self, size: int = 16):
+        self.size = size
+        self.items: OrderedDict[tuple[str, float], ImageEvidence | None] = OrderedDict()
+
+    def get(self, root: str | Path, name: str, scale: float) -> ImageEvidence | None:
+        """Evidence of root/name, or None (logged once) when it cannot be read."""
+        key = (str(Path(root) / name), float(scale))
+        if key in self.items:
+            self.items.move_to_end(key)
+            return self.items[key]
+        try:
+            ev = image_evidence(key[0], scale)
+        except (FileNotFoundError, ValueError, cv2.error) as e:
+            logger.warning(f"OGuL: no image evidence for {name!r}: {e}")
+            ev = None
+        self.items[key] = ev
+        if len(self.items) > self.size:
+            self.items.popitem(last=False)
+        return ev
+
+
+def dilated_polygon(hull: np.ndarray, margin_rel: float, margin_px: float) -> np.ndarray:
+    """The support region of ``in_support`` as a polygon: the hull's edges moved outwards."""
+    hull = np.asarray(hull, np.float64).reshape(-1, 2)
+    if len(hull) < 3 or polygon_area(hull) <= 1e-9:
+        pad = margin_px + margin_rel * (np.ptp(hull, axis=0).max(initial=0) if len(hull) else 0)
+        lo, hi = hull.min(0) - pad, hull.max(0) + pad
+        return np.array([[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]])
+    m = margin_rel * np.sqrt(float(polygon_area(hull))) + margin_px
+    e = np.roll(hull, -1, axis=0) - hull
+    n = np.stack([e[:, 1], -e[:, 0]], 1) / np.maximum(np.linalg.norm(e, axis=1), 1e-12)[:, None]
+    # outward normal of a positively oriented (y-down) polygon is (ey, -ex)
+    a, d = hull + m * n, e  # line k: a_k + t d_k
+    ap, dp = np.roll(a, 1, axis=0), np.roll(d, 1, axis=0)
+    den = cross2d(dp, d)
+    t = np.where(np.abs(den) > 1e-12, cross2d(a - ap, d) / np.where(den == 0, 1, den), 0.0)
+    return ap + t[:, None] * dp
+
+
+def _translation(d: np.ndarray) -> np.ndarray:
+    return np.array([[1.0, 0, d[0]], [0, 1.0, d[1]], [0, 0, 1.0]])
+
+
+def orientation_scores(
+    ev0: ImageEvidence, ev1: ImageEvidence, H: np.ndarray, poly0: np.ndarray, shifts: np.ndarray
+) -> np.ndarray:
+    """Cosine similarity of image 1's orientation field with image 0's warped by T_d·H, per
+    shift d (S, 2) in image-1 pixels (row 0 should be (0, 0)); NaN where undefined.
+
+    One warp serves every shift: T_d·H is the warp by H moved by d.
+    """
+    s = ev0.scale
+    S = np.diag([s, s, 1.0])
+    Hs = S @ np.asarray(H, np.float64) @ np.linalg.inv(S)
+    out = np.full(len(shifts), np.nan)
+    q, w = project(Hs, np.asarray(poly0, np.float64) * s)
+    h1, w1 = ev1.field.shape
+    if not (w > 0).all() or not np.isfinite(q).all():
+        return out
+    lo = np.maximum(np.floor(q.min(0)).astype(int), 0)
+    hi = np.minimum(np.ceil(q.max(0)).astype(int), [w1 - 1, h1 - 1])
+    if (hi - lo < 4).any():
+        return out
+    size = (int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1))
+    Tt = _translation(-lo) @ Hs
+    h0, w0 = ev0.gray.shape
+    mask0 = np.zeros((h0, w0), np.uint8)
+    cv2.fillPoly(mask0, [np.round(np.asarray(poly0) * s).astype(np.int32)], 1)
+    mask = cv2.warpPerspective(mask0, Tt, size, flags=cv2.INTER_NEAREST).astype(np.float32)
+    if mask.sum() < 16:
+        return out
+    t = orientation_field(cv2.warpPerspective(ev0.gray, Tt, size, flags=cv2.INTER_LINEAR))
+    t = t * mask
+    nt = float(np.sqrt((np.abs(t) ** 2).sum()))
+    d = np.round(np.asarray(shifts, np.float64) * s).astype(int)
+    for k, (dx, dy) in enumerate(d):
+        x0, y0 = lo[0] + dx, lo[1] + dy
+        x1, y1 = x0 + size[0], y0 + size[1]
+        # the part of the shifted window inside image 1 (outside: no evidence, counts as 0)
+        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w1), min(y1, h1)
+        if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+            out[k] = 0.0
+            continue
+        z = ev1.field[cy0:cy1, cx0:cx1]
+        tt = t[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
+        mm = mask[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
+        nz = float(np.sqrt((np.abs(z) ** 2 * mm).sum()))
+        out[k] = float((z * np.conj(tt)).real.sum()) / max(nt * nz, 1e-9)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Feature evidence and the shifted-projection null
+# ---------------------------------------------------------------------------------------------
+
+
+def similarity_scores(
+    kp0: np.ndarray,
+    tree1: cKDTree,
+    n1: int,
+    sim: np.ndarray,
+    H: np.ndarray,
+    sel0: np.ndarray,
+    shifts: np.ndarray,
+    r: float,
+    max_candidates: int = 8,
+) -> np.ndarray:
+    """Mean over the support keypoints sel0 of the best similarity within r of T_d·H(x), per
+    shift d (S, 2); NaN where no keypoint has a candidate."""
+    out = np.full(len(shifts), np.nan)
+    if len(sel0) == 0 or n1 == 0:
+        return out
+    p, w = project(np.asarray(H, np.float64), kp0[sel0])
+    good = (w > 0) & np.isfinite(p).all(1)
+    p, rows = p[good], sel0[good]
+    if len(rows) == 0:
+        return out
+    pts = (p[None] + np.asarray(shifts, np.float64)[:, None]).reshape(-1, 2)
+    k = int(min(max_candidates, n1))
+    _, j = tree1.query(pts, k=k, distance_upper_bound=r)
+    j = j.reshape(len(shifts), len(rows), k)
+    valid = j < n1
+    best = np.where(valid, sim[rows[None, :, None], np.where(valid, j, 0)], -np.inf).max(2)
+    has = valid.any(2)
+    cnt = has.sum(1)
+    tot = np.where(has, best, 0.0).sum(1)
+    return np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan)
+
+
+def null_shifts(n: int, r: float, rng: np.random.Generator) -> np.ndarray:
+    """(n, 2) shifts of the null: directions evenly spread, lengths in [2r, 4r]."""
+    ang = (np.arange(n) + rng.uniform(0, 1)) * (2 * np.pi / max(n, 1))
+    mag = rng.uniform(2 * r, 4 * r, n)
+    return np.stack([mag * np.cos(ang), mag * np.sin(ang)], 1)
+
+
+def facade_periods(boxes1: np.ndarray, b1: np.ndarray) -> np.ndarray:
+    """(4, 2) shifts by one window period along the facade's rows and columns in image 1.
+
+    From each supporting box of image 1 to its nearest detected boxes: the median horizontal-
+    and vertical-ish displacements (at least 1.2 box sizes; 1.6 box sizes when none is found).
+    """
+    q = np.asarray(boxes1, np.float64).reshape(-1, 4, 2)
+    c = q.mean(1)
+    sb = q[b1]
+    bw = float(np.median(np.linalg.norm(sb[:, 1] - sb[:, 0], axis=1)))
+    bh = float(np.median(np.linalg.norm(sb[:, 3] - sb[:, 0], axis=1)))
+    px, py = np.array([1.6 * bw, 0.0]), np.array([0.0, 1.6 * bh])
+    if len(c) >= 2:
+        k = min(3, len(c))
+        _, nb = cKDTree(c).query(c[b1], k=k)
+        disp = (c[nb[:, 1:].reshape(-1)] - np.repeat(c[b1], k - 1, 0)).reshape(-1, 2)
+        hor = disp[np.abs(disp[:, 0]) >= np.abs(disp[:, 1])]
+        ver = disp[np.abs(disp[:, 0]) < np.abs(disp[:, 1])]
+        if len(hor):
+            hor = hor * np.sign(hor[:, :1])
+            px = np.median(hor, 0)
+            px *= max(1.0, 1.2 * bw / max(np.linalg.norm(px), 1e-9))
+        if len(ver):
+            ver = ver * np.sign(ver[:, 1:])
+            py = np.median(ver, 0)
+            py *= max(1.0, 1.2 * bh / max(np.linalg.norm(py), 1e-9))
+    return np.stack([px, -px, py, -py])
+
+
+def _z(values: np.ndarray, n_per: int) -> tuple[float, float]:
+    """(z of values[0] against the null values[1 + n_per:], its margin over the period shifts
+    values[1 : 1 + n_per] in units of the null's spread)."""
+    v0, per, null = values[0], values[1 : 1 + n_per], values[1 + n_per :]
+    null = null[np.isfinite(null)]
+    if not np.isfinite(v0) or len(null) < 3:
+        return np.nan, np.nan
+    sd = max(float(np.std(null)), 1e-3)
+    per = per[np.isfinite(per)]
+    margin = (v0 - per.max()) / sd if len(per) else np.nan
+    return (v0 - float(np.mean(null))) / sd, margin
+
+
+def score_candidates(
+    Hs: np.ndarray,
+    hulls: list[np.ndarray],
+    support1: list[np.ndarray],
+    boxes1: np.ndarray,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    sim: np.ndarray,
+    conf: dict,
+    ev0: ImageEvidence | None = None,
+    ev1: ImageEvidence | None = None,
+) -> dict[str, np.ndarray]:
+    """Evidence of each homography (A,) against its shifted projections.
+
+    z_feat / z_img: the guided similarity / the orientation correlation of H against the null
+    of H moved by ``verify_null_shifts`` shifts of 2-4·r_search, in units of the null's
+    spread; per_feat / per_img: margins over H moved by one window period (``facade_periods``).
+    score: the mean of the available z; verified: score ≥ verify_min_score and the summed
+    period margins ≥ 0 (H beats its period shifts).
+    """
+    n = len(Hs)
+    out = {k: np.full(n, np.nan) for k in ("z_feat", "z_img", "per_feat", "per_img", "score")}
+    out["verified"] = np.zeros(n, bool)
+    if n == 0:
+        return out
+    r = float(conf["r_search"])
+    rng = np.random.default_rng(0)
+    kp1f = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
+    tree1 = cKDTree(kp1f) if len(kp1f) else None
+    margin = (conf["support_margin"], conf["support_margin_px"])
+    for h in range(n):
+        per = facade_periods(boxes1, support1[h])
+        shifts = np.concatenate(
+            [np.zeros((1, 2)), per, null_shifts(conf["verify_null_shifts"], r, rng)]
+        )
+        if tree1 is not None:
+            sel0 = np.nonzero(in_support(kp0, hulls[h], *margin))[0]
+            step = int(np.ceil(len(sel0) / max(int(conf["verify_max_keypoints"]), 1)))
+            sel0 = sel0[:: max(step, 1)]
+            v = similarity_scores(kp0, tree1, len(kp1f), sim, Hs[h], sel0, shifts, r)
+            out["z_feat"][h], out["per_feat"][h] = _z(v, len(per))
+        if ev0 is not None and ev1 is not None:
+            v = orientation_scores(ev0, ev1, Hs[h], dilated_polygon(hulls[h], *margin), shifts)
+            out["z_img"][h], out["per_img"][h] = _z(v, len(per))
+    z = np.stack([out["z_feat"], out["z_img"]], 1)
+    fin = np.isfinite(z)
+    out["score"] = np.where(
+        fin.any(1), np.where(fin, z, 0).sum(1) / np.maximum(fin.sum(1), 1), np.nan
+    )
+    pm = np.nansum(np.stack([out["per_feat"], out["per_img"]], 1), 1)
+    out["verified"] = np.nan_to_num(out["score"], nan=-np.inf) >= conf["verify_min_score"]
+    out["verified"] &= pm >= 0
+    return out
+
+
+def guided_with_trust(
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    sim: np.ndarray,
+    Hs: np.ndarray,
+    hulls: list[np.ndarray],
+    conf: dict,
+    verified: np.ndarray,
+    used0: np.ndarray | None,
+    used1: np.ndarray | None,
+    mutual_nn: np.ndarray | None,
+    radius: np.ndarray | None = None,
+) -> dict[str, np.ndarray]:
+    """Guided matching, verified homographies first; the unverified ones only match features
+    that neither a kept match nor a mutual NN match (``mutual_nn``, matches0) uses.
+
+    ``radius`` (H,): the search radius per homography (default ``r_search``). Same output as
+    ``guided_matching`` (homography ids index ``Hs``).
+    """
+    from .guided import guided_matching
+
+    n0, n1 = len(kp0), len(kp1)
+    used0 = np.zeros(n0, bool) if used0 is None else np.asarray(used0, bool).copy()
+    used1 = np.zeros(n1, bool) if used1 is None else np.asarray(used1, bool).copy()
+    verified = np.asarray(verified, bool)
+    Hs = np.asarray(Hs, np.float64).reshape(-1, 3, 3)
+    out = {
+        "matches0": np.full(n0, -1, np.int64),
+        "scores0": np.zeros(n0, np.float32),
+        "homography": np.full(n0, -1, np.int64),
+        "homographies": Hs.copy(),
+        "refined": np.zeros(len(Hs), np.uint8),
+    }
+    radius = np.full(len(Hs), float(conf["r_search"])) if radius is None else np.asarray(radius)
+    groups = [(t, r) for t in (True, False) for r in np.unique(radius[verified == t])]
+    for trusted, r in groups:
+        ids = np.nonzero((verified == trusted) & (radius == r))[0]
+        u0, u1 = used0 | (out["matches0"] >= 0), used1.copy()
+        u1[out["matches0"][out["matches0"] >= 0]] = True
+        if not trusted and mutual_nn is not None:
+            nn = np.asarray(mutual_nn, np.int64)
+            u0 |= nn >= 0
+            u1[nn[nn >= 0]] = True
+        c = {**conf, "r_search": float(r)}
+        g = guided_matching(kp0, kp1, sim, Hs[ids], [hulls[i] for i in ids], c, u0, u1)
+        new = g["matches0"] >= 0
+        out["matches0"][new] = g["matches0"][new]
+        out["scores0"][new] = g["scores0"][new]
+        out["homography"][new] = ids[g["homography"][new]]
+        out["homographies"][ids] = g["homographies"]
+        out["refined"][ids] = g["refined"]
+    return out
+
+
+class EvidenceRanker:
+    """``rank`` callback of ``match_boxes``: the evidence score of locally optimised box sets."""
+
+    def __init__(self, q0, q1, kp0, kp1, sim, conf, ev0=None, ev1=None):
+        self.q0 = np.asarray(q0, np.float64).reshape(-1, 4, 2)
+        self.q1 = np.asarray(q1, np.float64).reshape(-1, 4, 2)
+        self.args = (kp0, kp1, sim, conf, ev0, ev1)
+        self.cache: dict[tuple, float] = {}
+
+    def __call__(self, b0s: list[np.ndarray], b1s: list[np.ndarray]) -> np.ndarray:
+        """(C,) scores (NaN for a set that cannot be fitted); repeated sets are scored once."""
+        from .guided import convex_hull
+        from .homography import fit_homography, homography_ok
+
+        out = np.full(len(b0s), np.nan)
+        todo, Hs, hulls, sup1 = [], [], [], []
+        for c, (b0, b1) in enumerate(zip(b0s, b1s)):
+            key = (tuple(np.asarray(b0).tolist()), tuple(np.asarray(b1).tolist()))
+            if key in self.cache:
+                out[c] = self.cache[key]
+                continue
+            p0 = self.q0[b0].reshape(-1, 2)
+            H = fit_homography(p0, self.q1[b1].reshape(-1, 2))
+            if H is None or not homography_ok(H[None], p0[None])[0]:
+                self.cache[key] = np.nan
+                continue
+            todo.append((c, key))
+            Hs.append(H)
+            hulls.append(convex_hull(p0))
+            sup1.append(np.asarray(b1))
+        if todo:
+            kp0, kp1, sim, conf, ev0, ev1 = self.args
+            sc = score_candidates(np.stack(Hs), hulls, sup1, self.q1, kp0, kp1, sim, conf, ev0, ev1)
+            for (c, key), v in zip(todo, sc["score"]):
+                out[c] = self.cache[key] = v
+        return out
