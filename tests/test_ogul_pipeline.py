@@ -104,6 +104,7 @@ def test_wxbs_benchmark_contract(city, tmp_path):
             "sift+nn-mutual,sift+ogul-rawdesc",
             "--work-dir",
             str(tmp_path / "work"),
+            "--diagnose",
         ]
     )
     assert rc == 0
@@ -115,6 +116,20 @@ def test_wxbs_benchmark_contract(city, tmp_path):
         for p in method["pairs"].values():
             assert len(p["recall"]) == 20 and p["recall"] == sorted(p["recall"])
             assert isinstance(p["num_matches"], int) and p["match_time_s"] >= 0
+    # --diagnose: every candidate homography of the OGuL method, judged on the GT inside it
+    assert all("homographies" not in p for p in res["methods"]["sift+nn-mutual"]["pairs"].values())
+    entries = [h for p in res["methods"]["sift+ogul-rawdesc"]["pairs"].values()
+               for h in p["homographies"]]  # fmt: skip
+    assert entries, "the city's night pairs give box homographies"
+    for h in entries:
+        assert h["status"] in {"verified", "unverified", "vetoed", "rejected"}
+        assert h["support"] >= 2 and h["num_gt"] >= 0 and h["r_search"] > 0
+        if h["num_gt"]:
+            assert h["correct"] == (h["median_error"] < 10.0)
+            assert h["correct_box"] == (h["median_error_box"] < 10.0)
+        else:
+            assert h["correct"] is None and h["median_error"] is None
+    assert any(h["num_gt"] and h["correct"] for h in entries)
     # the F-recall of a perfect F is 1 at 1 px: the evaluation itself is right
     from ogul_hloc.utils.geometry import calibration_matrix, fundamental_from_poses
 

@@ -28,7 +28,7 @@ from ..ogul.verify import (
     score_candidates,
 )
 from ..utils.base_model import BaseModel
-from .nearest_neighbor import mutual_check, select_matches, topk_rows_cols
+from .nearest_neighbor import mutual_check, select_matches
 
 SOURCE_NONE, SOURCE_GUIDED, SOURCE_ADDITIONAL = 0, 1, 2
 
@@ -203,7 +203,7 @@ class OGuL(BaseModel):
         ver = self._verify(data, boxes, hulls, obj1, kp0, kp1, sim)
         if len(boxes) and (self.conf["nn_check"] or keep_nn or not ver["verified"].all()):
             # top-8: the NN pass on the remaining features reuses it for most rows / columns
-            top = topk_rows_cols(sim, 8) if n0 and n1 else None
+            top = _topk_rows_cols(sim, 8) if n0 and n1 else None
             conf_nn, mut_nn = self._full_nn(top, n0)
         if len(boxes) and self.conf["nn_check"]:
             vetoed = self._appearance_veto(kp0, kp1, conf_nn, boxes.homographies, hulls)
@@ -389,6 +389,15 @@ class OGuL(BaseModel):
             frac = float(np.mean(err[inside] < c["nn_check_radius"]))
             veto[h] = frac < c["nn_check_min_fraction"]
         return veto
+
+
+def _topk_rows_cols(sim: torch.Tensor, k: int):
+    """``topk_rows_cols`` with the column pass on a transposed contiguous copy (a top-k along
+    dim 0 of a row-major matrix is 2-2.5x slower on CPU than along dim 1 of its transpose)."""
+    n0, n1 = sim.shape
+    row_s, row_i = sim.topk(min(k, n1), dim=1)
+    col_s, col_i = sim.t().contiguous().topk(min(k, n0), dim=1)
+    return row_s, row_i, col_s, col_i
 
 
 def _subset_boxes(boxes, keep: np.ndarray):

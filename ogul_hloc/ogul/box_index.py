@@ -15,7 +15,8 @@ import numpy as np
 class BoxIndex:
     """Label map of (M, 4, 2) quads: ``lookup(points) -> (P, layers) box indices or -1``.
 
-    Overlapping boxes (a window inside a larger detection) keep up to ``layers`` labels per cell.
+    Overlapping boxes (a window inside a larger detection) get one label layer each where they
+    overlap: layers are added as the overlaps need them (``layers`` to start with).
     """
 
     def __init__(
@@ -43,12 +44,15 @@ class BoxIndex:
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             cv2.fillConvexPoly(mask, pts - [x0, y0], 1)
             mask = mask.astype(bool)
-            for layer in labels[:, y0:y1, x0:x1]:  # the first free layer of each cell
-                free = mask & (layer < 0)
-                layer[free] = k
+            layer = 0
+            while mask.any():  # the first free layer of each cell
+                if layer == len(labels):
+                    labels = np.concatenate([labels, np.full_like(labels[:1], -1)])
+                crop = labels[layer, y0:y1, x0:x1]
+                free = mask & (crop < 0)
+                crop[free] = k
                 mask &= ~free
-                if not mask.any():
-                    break
+                layer += 1
         self.labels = labels
 
     def lookup(self, points: np.ndarray) -> np.ndarray:

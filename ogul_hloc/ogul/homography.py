@@ -66,14 +66,18 @@ def homography_from_quads(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, n
     T0, T1 = normalization_transform(q0), normalization_transform(q1)
     x0 = to_homogeneous(q0) @ np.swapaxes(T0, -1, -2)
     x1 = to_homogeneous(q1) @ np.swapaxes(T1, -1, -2)
-    # 4 points give 8 independent rows; the 9th eigenvalue gap tells degeneracy (rank < 8)
+    # 4 points give 8 rows: with h33 = 1 in the normalised frames (h33 = 0 would send the
+    # quad's centroid to infinity) an 8x8 linear system, singular exactly when degenerate
     A = dlt_rows(x0, x1)
-    AtA = np.swapaxes(A, -1, -2) @ A
-    w, v = np.linalg.eigh(AtA)
-    h = v[..., :, 0]
-    w = np.clip(w, 0, None)
-    ok = finite & (w[:, 1] > 1e-10 * np.maximum(w[:, -1], 1e-300))
-    Hn = h.reshape(-1, 3, 3)
+    A8, b = A[..., :8], -A[..., 8]
+    det = np.linalg.det(A8)
+    ok = finite & (np.abs(det) > 1e-9)
+    h = np.zeros((len(A), 9))
+    h[:, 8] = 1.0
+    if ok.any():
+        h[ok, :8] = np.linalg.solve(A8[ok], b[ok][..., None])[..., 0]
+    ok &= np.isfinite(h).all(1)
+    Hn = np.nan_to_num(h).reshape(-1, 3, 3)
     H = np.linalg.inv(T1) @ Hn @ T0
     H = H / _scale(H)[:, None, None]
     return H, ok

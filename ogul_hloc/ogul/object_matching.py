@@ -32,7 +32,7 @@ BOX_MATCH_DEFAULTS = {
     "lo_candidates": 10,
     # most box projections scored at once: beyond, hypotheses are first scored on a subset of
     # the image-0 boxes and only the most promising ones on all boxes (preemptive scoring)
-    "max_projections": 20000,
+    "max_projections": 5000,
 }
 
 
@@ -387,7 +387,7 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=N
     nh = len(H)
     index1 = BoxIndex(q1, valid1)
     lazy = _LazyScores(H, pairs, q0, q1, valid0, valid1, conf, index1)
-    n_lo = conf["lo_candidates"] if rank is None else conf.get("rank_candidates", 30)
+    n_lo = conf["lo_candidates"]
     logger.debug(f"Box matching: {m0}x{m1} boxes, {nh} hypotheses")
     used0, used1 = np.zeros(m0, bool), np.zeros(m1, bool)
     alive_h = np.ones(nh, bool)

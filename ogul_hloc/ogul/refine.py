@@ -25,6 +25,8 @@ REFINE_DEFAULTS = {
     "ecc_eps": 1e-4,
     # Gaussian pre-filter of ECC's images (odd size in px)
     "ecc_blur": 3,
+    # larger supports are aligned on crops downscaled to about this many pixels
+    "ecc_max_pixels": 100000,
     # a refined homography's support grows by this fraction of sqrt(hull area) (0: no growth)
     "grow_refined": 0.5,
 }
@@ -53,15 +55,21 @@ def ecc_refine(
     lo0, hi0 = _crop(poly0.min(0) - 8, poly0.max(0) + 8, ev0.full.shape)
     if (hi1 - lo1 < 16).any() or (hi0 - lo0 < 16).any():
         return None
-    template = np.abs(orientation_field(ev1.full[lo1[1] : hi1[1] + 1, lo1[0] : hi1[0] + 1]))
-    image = np.abs(orientation_field(ev0.full[lo0[1] : hi0[1] + 1, lo0[0] : hi0[0] + 1]))
+    crop1 = ev1.full[lo1[1] : hi1[1] + 1, lo1[0] : hi1[0] + 1]
+    crop0 = ev0.full[lo0[1] : hi0[1] + 1, lo0[0] : hi0[0] + 1]
+    s = min(1.0, float(np.sqrt(conf["ecc_max_pixels"] / max(crop1.size, crop0.size, 1))))
+    S = np.diag([s, s, 1.0])
+    if s < 1.0:
+        crop1 = cv2.resize(crop1, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        crop0 = cv2.resize(crop0, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+    template, image = np.abs(orientation_field(crop1)), np.abs(orientation_field(crop0))
     # the mask marks the valid pixels of the input image (image 0): its support
     mask = np.zeros(image.shape, np.uint8)
-    cv2.fillPoly(mask, [np.round(poly0 - lo0).astype(np.int32)], 1)
+    cv2.fillPoly(mask, [np.round((poly0 - lo0) * s).astype(np.int32)], 1)
     if mask.sum() < 256:
         return None
     # ECC's warp maps template pixels to input pixels: the inverse of H between the crops
-    W = _translation(-lo0) @ np.linalg.inv(H) @ _translation(lo1)
+    W = S @ _translation(-lo0) @ np.linalg.inv(H) @ _translation(lo1) @ np.linalg.inv(S)
     W = (W / W[2, 2]).astype(np.float32)
     crit = (
         cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
@@ -83,7 +91,8 @@ def ecc_refine(
         return None
     if not np.isfinite(W).all():
         return None
-    H_new = _translation(lo1) @ np.linalg.inv(W.astype(np.float64)) @ _translation(-lo0)
+    W = np.linalg.inv(S) @ W.astype(np.float64) @ S
+    H_new = _translation(lo1) @ np.linalg.inv(W) @ _translation(-lo0)
     return H_new / H_new[2, 2] if abs(H_new[2, 2]) > 1e-12 else None
 
 

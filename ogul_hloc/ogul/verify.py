@@ -36,9 +36,7 @@ VERIFY_DEFAULTS = {
     # most support keypoints the feature evidence uses (evenly strided subset)
     "verify_max_keypoints": 150,
     # choose each box homography among the locally optimised candidates by evidence
-    "rank_by_evidence": True,
-    # candidates (by box support) optimised and scored per round when ranking by evidence
-    "rank_candidates": 30,
+    "rank_by_evidence": False,
 }
 
 STATUS_VERIFIED, STATUS_UNVERIFIED, STATUS_VETOED, STATUS_REJECTED = 0, 1, 2, 3
@@ -118,11 +116,15 @@ class ImageEvidence:
     full: np.ndarray  # (H, W) float32, the original size (refinement)
 
 
-def image_evidence(path: str | Path, scale: float) -> ImageEvidence:
-    """Read an image and build its evidence maps (``scale`` of the original size)."""
+def image_evidence(image: str | Path | np.ndarray, scale: float) -> ImageEvidence:
+    """Evidence maps of an image (a path, or a grey / RGB array) at ``scale`` of its size."""
+    from ..geometry.lines import to_gray_uint8
     from ..utils.io import read_image
 
-    full = read_image(path, grayscale=True).astype(np.float32)
+    if isinstance(image, (str, Path)):
+        full = read_image(image, grayscale=True).astype(np.float32)
+    else:
+        full = to_gray_uint8(np.asarray(image)).astype(np.float32)
     g = full
     if scale != 1.0:
         g = cv2.resize(full, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
@@ -233,32 +235,45 @@ def similarity_scores(
     tree1: cKDTree,
     n1: int,
     sim: np.ndarray,
-    H: np.ndarray,
-    sel0: np.ndarray,
+    Hs: np.ndarray,
+    sels: list[np.ndarray],
     shifts: np.ndarray,
     r: float,
     max_candidates: int = 8,
 ) -> np.ndarray:
-    """Mean over the support keypoints sel0 of the best similarity within r of T_d·H(x), per
-    shift d (S, 2); NaN where no keypoint has a candidate."""
-    out = np.full(len(shifts), np.nan)
-    if len(sel0) == 0 or n1 == 0:
+    """(A, S): per homography Hs[a] and shift shifts[a, s], the mean over its support keypoints
+    sels[a] of the best similarity within r of T_d·H(x); NaN where no keypoint has a candidate.
+
+    All homographies and shifts go through one KD-tree query.
+    """
+    Hs = np.asarray(Hs, np.float64).reshape(-1, 3, 3)
+    shifts = np.asarray(shifts, np.float64).reshape(len(Hs), -1, 2)
+    n_h, n_s = shifts.shape[:2]
+    out = np.full((n_h, n_s), np.nan)
+    pts, rows, grp = [], [], []
+    for a, (H, sel) in enumerate(zip(Hs, sels)):
+        if len(sel) == 0:
+            continue
+        p, w = project(H, kp0[sel])
+        good = (w > 0) & np.isfinite(p).all(1)
+        if not good.any():
+            continue
+        p, sel = p[good], sel[good]
+        pts.append((p[None] + shifts[a][:, None]).reshape(-1, 2))
+        rows.append(np.tile(sel, n_s))
+        grp.append(a * n_s + np.repeat(np.arange(n_s), len(sel)))
+    if not pts or n1 == 0:
         return out
-    p, w = project(np.asarray(H, np.float64), kp0[sel0])
-    good = (w > 0) & np.isfinite(p).all(1)
-    p, rows = p[good], sel0[good]
-    if len(rows) == 0:
-        return out
-    pts = (p[None] + np.asarray(shifts, np.float64)[:, None]).reshape(-1, 2)
+    pts, rows, grp = np.concatenate(pts), np.concatenate(rows), np.concatenate(grp)
     k = int(min(max_candidates, n1))
     _, j = tree1.query(pts, k=k, distance_upper_bound=r)
-    j = j.reshape(len(shifts), len(rows), k)
+    j = j.reshape(len(pts), k)
     valid = j < n1
-    best = np.where(valid, sim[rows[None, :, None], np.where(valid, j, 0)], -np.inf).max(2)
-    has = valid.any(2)
-    cnt = has.sum(1)
-    tot = np.where(has, best, 0.0).sum(1)
-    return np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan)
+    best = np.where(valid, sim[rows[:, None], np.where(valid, j, 0)], -np.inf).max(1)
+    has = valid.any(1)
+    cnt = np.bincount(grp[has], minlength=n_h * n_s)
+    tot = np.bincount(grp[has], weights=best[has], minlength=n_h * n_s)
+    return np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan).reshape(n_h, n_s)
 
 
 def null_shifts(n: int, r: float, rng: np.random.Generator) -> np.ndarray:
@@ -268,11 +283,12 @@ def null_shifts(n: int, r: float, rng: np.random.Generator) -> np.ndarray:
     return np.stack([mag * np.cos(ang), mag * np.sin(ang)], 1)
 
 
-def facade_periods(boxes1: np.ndarray, b1: np.ndarray) -> np.ndarray:
+def facade_periods(boxes1: np.ndarray, b1: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
     """(4, 2) shifts by one window period along the facade's rows and columns in image 1.
 
     From each supporting box of image 1 to its nearest detected boxes: the median horizontal-
     and vertical-ish displacements (at least 1.2 box sizes; 1.6 box sizes when none is found).
+    ``tree``: a KD-tree of the box centres, when the caller has one.
     """
     q = np.asarray(boxes1, np.float64).reshape(-1, 4, 2)
     c = q.mean(1)
@@ -282,7 +298,7 @@ def facade_periods(boxes1: np.ndarray, b1: np.ndarray) -> np.ndarray:
     px, py = np.array([1.6 * bw, 0.0]), np.array([0.0, 1.6 * bh])
     if len(c) >= 2:
         k = min(3, len(c))
-        _, nb = cKDTree(c).query(c[b1], k=k)
+        _, nb = (tree if tree is not None else cKDTree(c)).query(c[b1], k=k)
         disp = (c[nb[:, 1:].reshape(-1)] - np.repeat(c[b1], k - 1, 0)).reshape(-1, 2)
         hor = disp[np.abs(disp[:, 0]) >= np.abs(disp[:, 1])]
         ver = disp[np.abs(disp[:, 0]) < np.abs(disp[:, 1])]
@@ -338,22 +354,27 @@ def score_candidates(
     r = float(conf["r_search"])
     rng = np.random.default_rng(0)
     kp1f = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
-    tree1 = cKDTree(kp1f) if len(kp1f) else None
     margin = (conf["support_margin"], conf["support_margin_px"])
+    centres1 = np.asarray(boxes1, np.float64).reshape(-1, 4, 2).mean(1)
+    tree_c = cKDTree(centres1) if len(centres1) >= 2 else None
+    n_null = int(conf["verify_null_shifts"])
+    shifts, sels = [], []
     for h in range(n):
-        per = facade_periods(boxes1, support1[h])
-        shifts = np.concatenate(
-            [np.zeros((1, 2)), per, null_shifts(conf["verify_null_shifts"], r, rng)]
-        )
-        if tree1 is not None:
-            sel0 = np.nonzero(in_support(kp0, hulls[h], *margin))[0]
-            step = int(np.ceil(len(sel0) / max(int(conf["verify_max_keypoints"]), 1)))
-            sel0 = sel0[:: max(step, 1)]
-            v = similarity_scores(kp0, tree1, len(kp1f), sim, Hs[h], sel0, shifts, r)
-            out["z_feat"][h], out["per_feat"][h] = _z(v, len(per))
+        per = facade_periods(boxes1, support1[h], tree_c)
+        shifts.append(np.concatenate([np.zeros((1, 2)), per, null_shifts(n_null, r, rng)]))
+        poly = dilated_polygon(hulls[h], *margin)
         if ev0 is not None and ev1 is not None:
-            v = orientation_scores(ev0, ev1, Hs[h], dilated_polygon(hulls[h], *margin), shifts)
+            v = orientation_scores(ev0, ev1, Hs[h], poly, shifts[h])
             out["z_img"][h], out["per_img"][h] = _z(v, len(per))
+        inbox = (kp0 >= poly.min(0)).all(1) & (kp0 <= poly.max(0)).all(1)
+        sel0 = np.nonzero(inbox)[0]
+        sel0 = sel0[in_support(kp0[sel0], hulls[h], *margin)]
+        step = int(np.ceil(len(sel0) / max(int(conf["verify_max_keypoints"]), 1)))
+        sels.append(sel0[:: max(step, 1)])
+    if len(kp1f):
+        v = similarity_scores(kp0, cKDTree(kp1f), len(kp1f), sim, Hs, sels, np.stack(shifts), r)
+        for h in range(n):
+            out["z_feat"][h], out["per_feat"][h] = _z(v[h], 4)
     z = np.stack([out["z_feat"], out["z_img"]], 1)
     fin = np.isfinite(z)
     out["score"] = np.where(

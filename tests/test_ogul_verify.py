@@ -1,0 +1,202 @@
+"""Tests of box-homography verification, refinement and the drop-in safety of OGuL: periodic
+facades with known ground truth, where a homography shifted by one window must lose."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
+from ogul_hloc.matchers.ogul import OGuL
+from ogul_hloc.ogul.box_index import BoxIndex
+from ogul_hloc.ogul.guided import convex_hull, similarity_matrix
+from ogul_hloc.ogul.homography import corner_error, project
+from ogul_hloc.ogul.object_matching import match_boxes, score_hypotheses
+from ogul_hloc.ogul.polygon import is_valid_quad
+from ogul_hloc.ogul.refine import REFINE_DEFAULTS, refine_homography
+from ogul_hloc.ogul.synthetic import make_facade_pair, matcher_data
+from ogul_hloc.ogul.verify import (
+    STATUS_UNVERIFIED,
+    dilated_polygon,
+    guided_with_trust,
+    image_evidence,
+    score_candidates,
+)
+
+torch.set_num_threads(1)
+
+PERIOD = (90.0, 110.0)  # window period of the facade, facade pixels (x, y)
+
+
+def _translation(d) -> np.ndarray:
+    return np.array([[1.0, 0, d[0]], [0, 1.0, d[1]], [0, 0, 1.0]])
+
+
+def _facade(rng: np.random.Generator, night: bool) -> tuple[np.ndarray, np.ndarray]:
+    """A 640x520 facade of 4x6 windows (frames, mullions at random heights, a door), by day or
+    by night (dark wall, lit windows: contrast reversed). Returns the image and window quads."""
+    h, w = 520, 640
+    wall = cv2.GaussianBlur(rng.uniform(120, 170, (h, w)).astype(np.float32), (0, 0), 3)
+    img = wall.copy()
+    quads = []
+    for r in range(4):
+        for c in range(6):
+            x0, y0 = 40 + c * PERIOD[0], 40 + r * PERIOD[1]
+            x1, y1 = x0 + 50, y0 + 70
+            quads.append([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+            img[int(y0) - 4 : int(y1) + 4, int(x0) - 4 : int(x1) + 4] = 90  # frame
+            img[int(y0) : int(y1), int(x0) : int(x1)] = 40
+            m = int(y0) + int(rng.integers(15, 55))  # a transom at a window-specific height
+            img[m - 2 : m + 2, int(x0) : int(x1)] = 90
+    img[400:510, 290:350] = 60  # a door below the grid: the facade is not purely periodic
+    if night:
+        lit = rng.random(len(quads)) < 0.7
+        img = 0.25 * img
+        for q, on in zip(quads, lit):
+            if on:
+                (x0, y0), (x1, y1) = q[0], q[2]
+                img[int(y0) : int(y1), int(x0) : int(x1)] = (
+                    230 - 0.5 * img[int(y0) : int(y1), int(x0) : int(x1)]
+                )
+        img += rng.normal(0, 4, img.shape)
+    return np.clip(img, 0, 255).astype(np.uint8), np.array(quads, np.float64)
+
+
+@pytest.fixture(scope="module")
+def facade_pair() -> dict:
+    """Day image 0, night image 1 of one facade under two perspective views, and H (0 -> 1)."""
+    rng = np.random.default_rng(3)
+    day, quads = _facade(rng, False)
+    night, _ = _facade(np.random.default_rng(3), True)  # same windows, other light
+    src = np.array([[0, 0], [640, 0], [640, 520], [0, 520]], np.float32)
+    G0 = cv2.getPerspectiveTransform(src, np.float32([[60, 40], [700, 70], [690, 560], [50, 540]]))
+    G1 = cv2.getPerspectiveTransform(src, np.float32([[90, 60], [680, 30], [700, 580], [80, 530]]))
+    img0 = cv2.warpPerspective(day, G0, (760, 620))
+    img1 = cv2.warpPerspective(night, G1, (760, 620))
+    q0 = project(G0, quads.reshape(-1, 2))[0].reshape(-1, 4, 2)
+    q1 = project(G1, quads.reshape(-1, 2))[0].reshape(-1, 4, 2)
+    H = G1 @ np.linalg.inv(G0)
+    return {"img0": img0, "img1": img1, "H": H / H[2, 2], "q0": q0, "q1": q1, "G1": G1}
+
+
+def _conf(**kw) -> dict:
+    return {**OGuL.default_conf, **kw}
+
+
+def _period_shift(pair: dict) -> np.ndarray:
+    """H moved by one window period along the facade rows, in image 1."""
+    c = pair["q1"].mean(1)
+    return _translation(c[1] - c[0]) @ pair["H"]
+
+
+def test_image_evidence_prefers_the_true_homography_over_one_window_shift(facade_pair):
+    p = facade_pair
+    ev0, ev1 = image_evidence(p["img0"], 0.5), image_evidence(p["img1"], 0.5)
+    hull = convex_hull(p["q0"][[7, 8, 13, 14]].reshape(-1, 2))  # four windows in the middle
+    Hs = np.stack([p["H"], _period_shift(p)])
+    empty = np.zeros((0, 2))
+    out = score_candidates(
+        Hs, [hull, hull], [np.array([7, 8, 13, 14])] * 2, p["q1"], empty, empty,
+        np.zeros((0, 0)), _conf(), ev0, ev1,
+    )  # fmt: skip
+    assert np.isnan(out["z_feat"]).all()  # no keypoints: image evidence only
+    assert out["z_img"][0] > out["z_img"][1] + 1.0
+    assert out["per_img"][0] > 0 > out["per_img"][1]  # H beats its period shifts, the shift not
+    assert out["verified"].tolist() == [True, False]
+
+
+def test_feature_evidence_rejects_a_one_window_shift():
+    s = make_facade_pair(2, grid=(4, 6), n_points=2000, n_clutter=500, desc_noise1=3.0)
+    sim = similarity_matrix(torch.from_numpy(s["desc0"]), torch.from_numpy(s["desc1"])).numpy()
+    q0, q1 = s["objects0"]["boxes"].astype(np.float64), s["objects1"]["boxes"].astype(np.float64)
+    b0, b1 = s["box_gt"][:, 0], s["box_gt"][:, 1]
+    c1 = q1[b1].mean(1)  # window centres in image 1, GT order: row-major 4x6 grid
+    Hs = np.stack([s["H"], _translation(c1[1] - c1[0]) @ s["H"]])
+    hull = convex_hull(q0[b0].reshape(-1, 2))
+    out = score_candidates(Hs, [hull, hull], [b1, b1], q1, s["kp0"], s["kp1"], sim, _conf())
+    assert out["z_feat"][0] > 5 and out["z_feat"][1] < 2
+    assert out["verified"].tolist() == [True, False]
+
+
+def test_ecc_refinement_reduces_the_error_of_a_perturbed_homography(facade_pair):
+    p = facade_pair
+    ev0, ev1 = image_evidence(p["img0"], 0.5), image_evidence(p["img1"], 0.5)
+    hull = convex_hull(p["q0"][[7, 8, 9, 13, 14, 15]].reshape(-1, 2))
+    poly = dilated_polygon(hull, 0.25, 10.0)
+    rng = np.random.default_rng(0)
+    conf = _conf(**REFINE_DEFAULTS)
+    errs = []
+    for _ in range(3):  # the box corners moved by up to 4 px: a detector's box fit
+        noisy = p["q1"][[7, 8, 9, 13, 14, 15]] + rng.uniform(-4, 4, (6, 4, 2))
+        H0 = cv2.findHomography(
+            p["q0"][[7, 8, 9, 13, 14, 15]].reshape(-1, 2), noisy.reshape(-1, 2)
+        )[0]
+        H1, ok = refine_homography(ev0, ev1, H0, poly, conf)
+        errs.append((corner_error(H0, p["H"], hull), corner_error(H1, p["H"], hull), ok))
+    for before, after, ok in errs:
+        assert ok and after < 0.5 * before and after < 1.5
+    # without images nothing is refined
+    assert refine_homography(None, None, p["H"], poly, conf) == (p["H"], False)
+
+
+def test_unverified_homography_never_replaces_an_nn_match():
+    s = make_facade_pair(1, grid=(3, 4), n_points=1500, n_clutter=1000, desc_noise1=3.0)
+    data = matcher_data(s)
+    nn = NearestNeighbor()(data)["matches0"][0].numpy()
+    has_nn = nn >= 0
+    for preset in ({}, {"keep_mutual_nn": True, "unverified": "drop"}):
+        # nothing can pass: every box homography is unverified
+        out = OGuL({**preset, "verify_min_score": 1e9})(data)
+        d = out["diagnostics"]
+        m0, src = out["matches0"][0].numpy(), d["match_source"]
+        assert len(d["candidate_status"]) >= 1
+        if preset:  # ogul-aliked: an unverified homography adds nothing
+            assert (src != 1).all() and (d["candidate_status"] == 3).all()
+        else:
+            assert (d["candidate_status"] == STATUS_UNVERIFIED).all() and (src == 1).any()
+        assert (m0[has_nn] == nn[has_nn]).all()  # every mutual NN match survives
+        assert not np.isin(m0[src == 1], nn[has_nn]).any()  # guided ones use free features
+    # a verified one does replace NN matches inside its support (the SIFT order)
+    out = OGuL()(data)
+    assert (out["diagnostics"]["candidate_status"] == 0).any()
+    assert (out["matches0"][0].numpy()[has_nn] != nn[has_nn]).any()
+
+
+def test_guided_with_trust_orders_verified_first_and_guards_nn_features():
+    rng = np.random.default_rng(0)
+    kp0 = rng.uniform(0, 500, (300, 2))
+    kp1 = kp0 + 0.3
+    sim = np.where(np.eye(300) > 0, 0.9, 0.0)
+    hull = np.array([[0.0, 0], [500, 0], [500, 500], [0, 500]])
+    Hs = np.stack([_translation((0.3, 0.3))] * 2)
+    nn = np.where(rng.random(300) < 0.5, np.arange(300), -1)
+    out = guided_with_trust(kp0, kp1, sim, Hs, [hull, hull], _conf(), np.array([False, False]),
+                            None, None, nn)  # fmt: skip
+    assert (out["matches0"][nn >= 0] == -1).all() and (out["matches0"][nn < 0] >= 0).all()
+    out = guided_with_trust(kp0, kp1, sim, Hs, [hull, hull], _conf(), np.array([True, False]),
+                            None, None, nn)  # fmt: skip
+    assert (out["matches0"] == np.arange(300)).all() and (out["homography"] == 0).all()
+
+
+def test_box_index_finds_the_same_iou_pairs_as_the_kd_tree():
+    rng = np.random.default_rng(1)
+    s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)
+    q1 = rng.uniform(0, 400, (120, 1, 2)) + rng.uniform(5, 25, (120, 1, 1)) * s
+    q1 = np.concatenate([q1, q1[:20] * 0.98 + 4])  # nested and overlapping boxes
+    q0 = q1 + rng.normal(0, 2, q1.shape)
+    H = np.stack([_translation(rng.normal(0, 3, 2)) for _ in range(30)])
+    v0, v1 = is_valid_quad(q0), is_valid_quad(q1)
+    a = score_hypotheses(H, q0, q1, 0.5, v0, v1)
+    b = score_hypotheses(H, q0, q1, 0.5, v0, v1, index1=BoxIndex(q1, v1))
+    assert len(a[0]) > 100
+    assert set(zip(*[x.tolist() for x in a[:3]])) == set(zip(*[x.tolist() for x in b[:3]]))
+
+
+def test_preemptive_scoring_recovers_a_large_facade():
+    s = make_facade_pair(1, grid=(8, 12), n_distractors=10, n_points=10, n_clutter=10)
+    full = match_boxes(s["objects0"], s["objects1"], {"max_projections": 10**9})
+    pre = match_boxes(s["objects0"], s["objects1"], {"max_projections": 2000})
+    assert pre.support[0] >= 0.95 * full.support[0] >= 80
+    assert corner_error(pre.homographies[0], s["H"], s["facade_pts0"]) < 1.0
