@@ -240,11 +240,14 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--out", type=Path, required=True, help="matches .h5 path")
     p.add_argument("--conf", default="NN-mutual", choices=list(confs))
     p.add_argument("--objects", type=Path, default=None, help="object store (ogul)")
+    p.add_argument("--images", type=Path, default=None, help="image root: evidence (ogul)")
     p.add_argument("--overwrite", action="store_true")
     args = p.parse_args(argv)
     conf = merge_confs(confs[args.conf], {})
     if args.objects is not None:
         conf["model"]["objects"] = str(args.objects)
+    if args.images is not None:
+        conf["model"]["images"] = str(args.images)
     return main(
         conf,
         args.pairs,

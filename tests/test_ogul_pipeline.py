@@ -59,6 +59,10 @@ def test_ogul_matches_are_read_by_hloc_readers(city, tmp_path):
         assert "matching_scores0" in grp
         assert "ogul_match_source" in grp and "ogul_homographies" in grp
         assert grp["ogul_match_source"].shape == grp["matches0"].shape
+        # every candidate homography, kept or not, with its verification score
+        n_cand = len(grp["ogul_candidate_status"])
+        assert grp["ogul_homography_score"].shape == (n_cand,)
+        assert grp["ogul_candidate_homographies"].shape == (n_cand, 3, 3)
         # a self pair: the identity must be recovered for most keypoints
         self_m0 = f[f"{db.replace('/', '-')}/{db.replace('/', '-')}"]["matches0"][()]
     assert np.mean(self_m0 == np.arange(len(self_m0))) > 0.9

@@ -331,7 +331,18 @@ def _local_optimization(
     lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
     out = list(cands)
     active = list(range(len(out)))
+    alias: dict[int, int] = {}  # a candidate with the same box pairs as an earlier one
     for _ in range(int(conf["lo_iterations"])):
+        seen: dict[bytes, int] = {}
+        for c in list(active):
+            b0, b1 = out[c][0], out[c][1]
+            o = np.lexsort((b1, b0))
+            key = np.stack([b0[o], b1[o]]).tobytes()
+            if key in seen:
+                alias[c] = seen[key]
+                active.remove(c)
+            else:
+                seen[key] = c
         if not active:
             break
         # corners of each active candidate's support, padded by repeating its first box
@@ -357,6 +368,8 @@ def _local_optimization(
             if sel.sum() > len(out[c][0]):
                 out[c] = (i0[sel], i1[sel], float(iou[sel].sum()))
                 active.append(c)
+    for c in sorted(alias):  # representatives come first, so chains resolve in order
+        out[c] = out[alias[c]]
     return out
 
 
