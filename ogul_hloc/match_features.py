@@ -39,10 +39,11 @@ confs = {
     },
     "adalam": {"output": "matches-adalam", "model": {"name": "adalam"}},
     "ogul": {"output": "matches-ogul", "model": {"name": "ogul"}},
-    # learned descriptors (ALIKED): mutual NN matches are kept, guided matches fill in
+    # learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
+    # homographies fill in (an unverified one adds nothing)
     "ogul-aliked": {
         "output": "matches-ogul-aliked",
-        "model": {"name": "ogul", "keep_mutual_nn": True},
+        "model": {"name": "ogul", "keep_mutual_nn": True, "unverified": "drop"},
     },
 }
 
@@ -96,6 +97,8 @@ _CONF_IGNORED = ("objects",)
 def conf_fingerprint(model_conf: dict) -> str:
     """JSON of a matcher's resolved conf (defaults included), as stored in the matches file."""
     c = {k: v for k, v in dict(model_conf).items() if k not in _CONF_IGNORED}
+    if c.get("images") is not None:  # whether images are used changes the matches, not where
+        c["images"] = True
     return json.dumps(c, sort_keys=True, default=str)
 
 
@@ -237,11 +240,14 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--out", type=Path, required=True, help="matches .h5 path")
     p.add_argument("--conf", default="NN-mutual", choices=list(confs))
     p.add_argument("--objects", type=Path, default=None, help="object store (ogul)")
+    p.add_argument("--images", type=Path, default=None, help="image root: evidence (ogul)")
     p.add_argument("--overwrite", action="store_true")
     args = p.parse_args(argv)
     conf = merge_confs(confs[args.conf], {})
     if args.objects is not None:
         conf["model"]["objects"] = str(args.objects)
+    if args.images is not None:
+        conf["model"]["images"] = str(args.images)
     return main(
         conf,
         args.pairs,

@@ -204,6 +204,8 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
         with timer("objects"):
             objects = detect_objects.main(oconf, images, image_list=names, objects_path=out)
         mconf["model"]["objects"] = str(objects)
+        if mconf["model"]["name"] == "ogul":  # image evidence of the homographies
+            mconf["model"].setdefault("images", str(images))
         tag += f"_{oconf.get('output', 'objects')}"  # matches depend on the boxes too
     sfm_pairs, loc_pairs, retrieval_recall = _query_pairs(
         conf, reference, dataset, queries, features, outputs
@@ -346,6 +348,8 @@ def run_photos(
         out = outputs / f"{oconf.get('output', 'objects')}.h5"
         objects = detect_objects.main(oconf, root, image_list=db + qs, objects_path=out)
         mconf["model"]["objects"] = str(objects)
+        if mconf["model"]["name"] == "ogul":  # image evidence of the homographies
+            mconf["model"].setdefault("images", str(root))
         tag += f"_{oconf.get('output', 'objects')}"
     loc_matches = match_features.main(mconf, loc_pairs, feats, matches=outputs / f"{tag}_query.h5")
     results = localize_sfm.main(

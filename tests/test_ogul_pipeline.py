@@ -60,6 +60,10 @@ def test_ogul_matches_are_read_by_hloc_readers(city, tmp_path):
         assert "matching_scores0" in grp
         assert "ogul_match_source" in grp and "ogul_homographies" in grp
         assert grp["ogul_match_source"].shape == grp["matches0"].shape
+        # every candidate homography, kept or not, with its verification score
+        n_cand = len(grp["ogul_candidate_status"])
+        assert grp["ogul_homography_score"].shape == (n_cand,)
+        assert grp["ogul_candidate_homographies"].shape == (n_cand, 3, 3)
         # a self pair: the identity must be recovered for most keypoints
         self_m0 = f[f"{db.replace('/', '-')}/{db.replace('/', '-')}"]["matches0"][()]
     assert np.mean(self_m0 == np.arange(len(self_m0))) > 0.9
@@ -105,6 +109,7 @@ def test_wxbs_benchmark_contract(city, tmp_path):
             "sift+nn-mutual,sift+ogul-rawdesc",
             "--work-dir",
             str(tmp_path / "work"),
+            "--diagnose",
         ]
     )
     assert rc == 0
@@ -116,6 +121,20 @@ def test_wxbs_benchmark_contract(city, tmp_path):
         for p in method["pairs"].values():
             assert len(p["recall"]) == 20 and p["recall"] == sorted(p["recall"])
             assert isinstance(p["num_matches"], int) and p["match_time_s"] >= 0
+    # --diagnose: every candidate homography of the OGuL method, judged on the GT inside it
+    assert all("homographies" not in p for p in res["methods"]["sift+nn-mutual"]["pairs"].values())
+    entries = [h for p in res["methods"]["sift+ogul-rawdesc"]["pairs"].values()
+               for h in p["homographies"]]  # fmt: skip
+    assert entries, "the city's night pairs give box homographies"
+    for h in entries:
+        assert h["status"] in {"verified", "unverified", "vetoed", "rejected"}
+        assert h["support"] >= 2 and h["num_gt"] >= 0 and h["r_search"] > 0
+        if h["num_gt"]:
+            assert h["correct"] == (h["median_error"] < 10.0)
+            assert h["correct_box"] == (h["median_error_box"] < 10.0)
+        else:
+            assert h["correct"] is None and h["median_error"] is None
+    assert any(h["num_gt"] and h["correct"] for h in entries)
     # the F-recall of a perfect F is 1 at 1 px: the evaluation itself is right
     from ogul_hloc.utils.geometry import calibration_matrix, fundamental_from_poses
 

@@ -18,7 +18,9 @@ import numpy as np
 
 from .. import detect_objects, extract_features, logger, match_features, pipeline
 from ..methods import METHODS, method_conf
+from ..utils.io import read_objects
 from ..utils.parsers import parse_image_list, write_pairs
+from . import wxbs_diagnose
 
 THRESHOLDS = list(range(20))
 # the night-vs-day pairs of ../shared/data/wxbs (one CATEGORY/SCENE per line)
@@ -115,8 +117,8 @@ def method_stage_confs(method: str, weights_dir: Path | None) -> dict:
     return {k: conf[k] for k in ("features", "matcher", "objects")}
 
 
-def match_pair(model, cache, feats: Path, a: str, b: str) -> tuple[np.ndarray, np.ndarray, float]:
-    """Matched keypoints (M,2) of both images of a pair and the matcher's time (s)."""
+def match_pair(model, cache, feats: Path, a: str, b: str):
+    """Matched keypoints (M,2) of both images of a pair, the matcher's time (s), diagnostics."""
     f0, f1 = cache.get(feats, a), cache.get(feats, b)
     data = match_features.make_data(f0, f1, a, b)
     t = time.perf_counter()
@@ -124,11 +126,19 @@ def match_pair(model, cache, feats: Path, a: str, b: str) -> tuple[np.ndarray, n
     dt = time.perf_counter() - t
     m0 = pred["matches0"][0].numpy()
     idx = np.where(m0 > -1)[0]
-    return f0["keypoints"][idx], f1["keypoints"][m0[idx]], dt
+    return f0["keypoints"][idx], f1["keypoints"][m0[idx]], dt, pred.get("diagnostics") or {}
 
 
-def run_method(method: str, root: Path, work: Path, pairs: list, weights_dir: Path | None):
-    """Per-pair recall, match count and time of one method ({pair id: {...}})."""
+def run_method(
+    method: str,
+    root: Path,
+    work: Path,
+    pairs: list,
+    weights_dir: Path | None,
+    diagnose: bool = False,
+) -> dict:
+    """Per-pair recall, match count and time of one method ({pair id: {...}}); with diagnose,
+    an OGuL pair also gets ``"homographies"`` (``wxbs_diagnose``)."""
     confs = method_stage_confs(method, weights_dir)
     fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
     images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
@@ -140,11 +150,12 @@ def run_method(method: str, root: Path, work: Path, pairs: list, weights_dir: Pa
             oconf, root, image_list=images, objects_path=work / f"{oconf['output']}.h5"
         )
         mconf["model"]["objects"] = str(objects)
+        mconf["model"].setdefault("images", str(root))
     model = match_features.build_matcher(mconf)
     cache = match_features.FeatureCache()
     per_pair = {}
     for pid, a, b, corrs_path in pairs:
-        p0, p1, dt = match_pair(model, cache, feats, a, b)
+        p0, p1, dt, diagnostics = match_pair(model, cache, feats, a, b)
         F = estimate_f(p0, p1)
         if F is None and len(p0) >= 8:
             logger.warning("%s, %s: no fundamental matrix from %d matches", method, pid, len(p0))
@@ -153,6 +164,10 @@ def run_method(method: str, root: Path, work: Path, pairs: list, weights_dir: Pa
             "num_matches": int(len(p0)),
             "match_time_s": float(dt),
         }
+        if diagnose and oconf is not None:
+            per_pair[pid]["homographies"] = wxbs_diagnose.diagnose_pair(
+                diagnostics, read_objects(objects, a)["boxes"], load_corrs(corrs_path), model.conf
+            )
     return per_pair
 
 
@@ -164,8 +179,12 @@ def run(
     work_dir: str | Path | None = None,
     pairs_filter: list[str] | None = None,
     night_pairs_file: str | Path | None = None,
+    diagnose: bool = False,
 ) -> dict:
-    """Run the benchmark; writes the JSON contract to out and prints night/day averages."""
+    """Run the benchmark; writes the JSON contract to out and prints night/day averages.
+
+    With ``diagnose``, each OGuL pair also gets ``"homographies"`` (``wxbs_diagnose``).
+    """
     root, out = Path(root), Path(out)
     work = Path(work_dir) if work_dir else out.parent / f"{out.stem}_work"
     work.mkdir(parents=True, exist_ok=True)
@@ -185,10 +204,13 @@ def run(
             night_pairs_file or DEFAULT_NIGHT_PAIRS,
         )
     for method in methods:
-        result["methods"][method] = {"pairs": run_method(method, root, work, pairs, weights_dir)}
+        per_pair = run_method(method, root, work, pairs, weights_dir, diagnose)
+        result["methods"][method] = {"pairs": per_pair}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
     print(format_summary(result))
+    if diagnose:
+        print(wxbs_diagnose.summarize(result, night))
     return result
 
 
@@ -244,10 +266,11 @@ def cli(argv: list[str] | None = None) -> dict:
         default=None,
         help="file of night-vs-day CATEGORY/SCENE ids, one per line (default: ../shared's list)",
     )
+    p.add_argument("--diagnose", action="store_true", help="GT check of every box homography")
     a = p.parse_args(argv)
     methods = [m for m in a.methods.split(",") if m]
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         p.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
     pairs = a.pairs.split(",") if a.pairs else None
-    return run(a.root, a.out, methods, a.weights_dir, a.work_dir, pairs, a.night_pairs)
+    return run(a.root, a.out, methods, a.weights_dir, a.work_dir, pairs, a.night_pairs, a.diagnose)

@@ -57,11 +57,15 @@ def top2(sim: torch.Tensor):
 
 
 def topk_rows_cols(sim: torch.Tensor, k: int):
-    """Sorted top-k similarities/indices per row (N0, k) and per column (N1, k) of a matrix."""
+    """Sorted top-k similarities/indices per row (N0, k) and per column (N1, k) of a matrix.
+
+    The column pass runs on a transposed contiguous copy: a top-k along dim 0 of a row-major
+    matrix is 2-2.5x slower on the CPU than along dim 1 of its transpose.
+    """
     n0, n1 = sim.shape
     row_s, row_i = sim.topk(min(k, n1), dim=1)
-    col_s, col_i = sim.topk(min(k, n0), dim=0)
-    return row_s, row_i, col_s.t(), col_i.t()
+    col_s, col_i = sim.t().contiguous().topk(min(k, n0), dim=1)
+    return row_s, row_i, col_s, col_i
 
 
 def select_matches(sim_nn, ind_nn, ratio_thresh, distance_thresh):
