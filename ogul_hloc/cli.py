@@ -19,7 +19,19 @@ STAGES = {
     "pairs-poses": "ogul_hloc.pairs_from_poses",
 }
 # `ogul benchmark NAME` runs ogul_hloc/benchmarks/NAME.py ('-' in NAME for '_')
-BENCHMARKS = ("wxbs", "speed", "matching-speed", "detection", "object-speed", "geometry", "guided")
+BENCHMARKS = (
+    "wxbs",
+    "speed",
+    "matching-speed",
+    "detection",
+    "object-speed",
+    "geometry",
+    "guided",
+    "faults",
+)
+# errors of the user's input: bad or missing files, refused resumes, locked stores
+USER_ERRORS = (ValueError, OSError)
+USER_ERROR_STATUS = 2
 
 
 def _demo(argv: list[str]) -> int:
@@ -63,12 +75,34 @@ def _generate(argv: list[str]) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of ``ogul``."""
+    """Entry point of ``ogul``: user errors print one line and exit 2 (``--debug``: traceback)."""
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv
+    argv = [a for a in argv if a != "--debug"]
+    try:
+        return _dispatch(argv)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print(f"ogul {' '.join(argv[:1])}: interrupted", file=sys.stderr)
+        return 130
+    except USER_ERRORS as e:
+        if debug:
+            raise
+        message = " ".join(str(e).split()) or type(e).__name__
+        print(
+            f"ogul {' '.join(argv[:2] if argv[:1] == ['benchmark'] else argv[:1])}: error: "
+            f"{message} (--debug shows the traceback)",
+            file=sys.stderr,
+        )
+        return USER_ERROR_STATUS
+
+
+def _dispatch(argv: list[str]) -> int:
     commands = ["demo", "run", "generate-city", *STAGES, "benchmark"]
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
-        print("usage: ogul {" + ",".join(commands) + "} [options]")
-        print("       ogul benchmark {" + ",".join(BENCHMARKS) + "} [options]")
+        print("usage: ogul {" + ",".join(commands) + "} [options] [--debug]")
+        print("       ogul benchmark {" + ",".join(BENCHMARKS) + "} [options] [--debug]")
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     cmd, rest = argv[0], argv[1:]
     if cmd == "demo":

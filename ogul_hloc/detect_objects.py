@@ -5,7 +5,7 @@ Mirrors hloc's ``extract_features``: a dict of presets ``confs`` and
 Per image: detect at the configured scales (O boxes), estimate vanishing points, adjust the boxes
 to them (OA), detect on each rectified facade plane and map the boxes back (R), optionally adjust
 those again (RA); fuse the selected sources with a quad-IoU NMS, describe the quads (GeM over a
-dense map) and write one HDF5 group per image atomically (``io.write_group``).
+dense map) and write one HDF5 group per image atomically (``io.StoreWriter``).
 """
 
 from __future__ import annotations
@@ -417,6 +417,11 @@ def _in_plane_columns(quads: np.ndarray, columns: Any, width: int) -> np.ndarray
 # --------------------------------------------------------------------------------------------
 
 
+def objects_fingerprint(pipeline: ObjectPipeline) -> dict:
+    """What an objects store's items depend on: detector, geometry and descriptor settings."""
+    return {"conf": {k: json.loads(v) for k, v in pipeline.attrs().items()}}
+
+
 def run_pipeline(
     pipeline: ObjectPipeline,
     image_dir: Path,
@@ -425,34 +430,51 @@ def run_pipeline(
     overwrite: bool = False,
     detections: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> Path:
-    """Process and store the named images, skipping those already in the store (resumable)."""
-    done = set() if overwrite else io.names_in_store(objects_path)
-    todo = [n for n in names if n not in done]
-    if len(todo) < len(names):
-        logger.info("Skipping %d images already in %s", len(names) - len(todo), objects_path)
+    """Process and store the named images, skipping those already in the store (resumable).
+
+    Resuming a store written with other settings is refused (``overwrite``: the whole
+    store); unreadable images are skipped and named in an error at the end.
+    """
     attrs = pipeline.attrs()
-    for name in tqdm(todo, desc="objects", disable=len(todo) < 2):
-        image = io.read_image(image_dir / name)
-        boxes = scores = None
-        if detections is not None:
-            boxes, scores = detections.get(
-                name, (np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
+    bad: list[str] = []
+    with io.StoreWriter(objects_path, "objects", objects_fingerprint(pipeline), overwrite) as w:
+        done = w.done()
+        todo = [n for n in names if n not in done]
+        if len(todo) < len(names):
+            logger.info("Skipping %d images already in %s", len(names) - len(todo), objects_path)
+        for name in tqdm(todo, desc="objects", disable=len(todo) < 2):
+            try:
+                image = io.read_image(image_dir / name)
+            except io.InputError as e:
+                logger.error("%s", e)
+                bad.append(f"{name} ({e})")
+                continue
+            boxes = scores = None
+            if detections is not None:
+                boxes, scores = detections.get(
+                    name, (np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
+                )
+            out = pipeline.process(image, boxes, scores, name=name)
+            data, clean = io.objects_item(
+                name,
+                out["boxes"],
+                out["box_scores"],
+                out["box_source"],
+                out["box_descriptors"],
+                out["vps"],
+                out["vp_kinds"],
+                out["box_vps"],
+                out["box_plane"],
+                attrs,
             )
-        out = pipeline.process(image, boxes, scores, name=name)
-        io.write_objects(
-            objects_path,
-            name,
-            out["boxes"],
-            out["box_scores"],
-            out["box_source"],
-            out["box_descriptors"],
-            out["vps"],
-            out["vp_kinds"],
-            out["box_vps"],
-            out["box_plane"],
-            attrs,
+            w.write(name, data, clean)
+        total = len(w.done())
+    if bad:
+        raise io.InputError(
+            f"{len(bad)} of {len(todo)} images could not be read and have no objects in "
+            f"{objects_path}: {'; '.join(bad[:5])}" + (" ..." if len(bad) > 5 else "")
         )
-    logger.info("Object store: %d images in %s", len(io.names_in_store(objects_path)), objects_path)
+    logger.info("Object store: %d images in %s", total, objects_path)
     return objects_path
 
 
@@ -471,6 +493,7 @@ def main(
             raise ValueError("Give export_dir or objects_path")
         objects_path = Path(export_dir) / (conf.get("output", "objects") + ".h5")
     objects_path = Path(objects_path)
+    io.check_output_path(objects_path, {"images": image_dir})
     names = list_images(image_dir, image_list)
     logger.info(
         "Detecting objects in %d images with conf:\n%s", len(names), json.dumps(conf, default=str)
@@ -495,7 +518,7 @@ def import_detections(
     image_dir = Path(image_dir)
     conf = dict(conf if conf is not None else confs["windownet-aliked"])
     names_on_disk = list_images(image_dir) if image_dir.is_dir() else []
-    dets = read_detections(detections_path, fmt, names_on_disk)
+    dets = _finite_detections(read_detections(detections_path, fmt, names_on_disk))
     on_disk = set(names_on_disk)
     unknown = sorted(n for n in dets if n not in on_disk and not (image_dir / n).is_file())
     if unknown:
@@ -516,6 +539,22 @@ def import_detections(
     return run_pipeline(
         pipeline, image_dir, sorted(dets), Path(objects_path), overwrite, detections=dets
     )
+
+
+def _finite_detections(dets: dict) -> dict:
+    """The detections without boxes or scores holding NaN/Inf (dropped, with a count)."""
+    out, dropped = {}, 0
+    for name, (boxes, scores) in dets.items():
+        boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
+        scores = np.asarray(scores, np.float32).reshape(-1)
+        ok = np.isfinite(boxes).all(1) & np.isfinite(scores)
+        dropped += int((~ok).sum())
+        out[name] = (boxes[ok], scores[ok])
+    if dropped:
+        logger.warning(
+            "External detections: dropped %d boxes with NaN/Inf coordinates or scores", dropped
+        )
+    return out
 
 
 def cli(argv: list[str] | None = None) -> Path:

@@ -12,7 +12,15 @@ from tqdm import tqdm
 
 from . import logger
 from .utils.base_model import dynamic_load, merge_confs
-from .utils.io import list_images, names_in_store, read_image, write_group
+from .utils.io import (
+    InputError,
+    StoreWriter,
+    check_features,
+    check_output_path,
+    finite_keypoints,
+    list_images,
+    read_image,
+)
 
 confs = {
     "sift": {
@@ -65,6 +73,50 @@ def build_extractor(conf: dict):
     return dynamic_load("ogul_hloc.extractors", name)(model_conf)
 
 
+# where the weights lie does not change the features
+_CONF_IGNORED = ("weights",)
+
+
+def features_fingerprint(conf: dict, as_half: bool) -> dict:
+    """What a features store's items depend on: the resolved extractor conf and the dtype."""
+    model_conf = dict(conf["model"])
+    name = model_conf.pop("name")
+    cls = dynamic_load("ogul_hloc.extractors", name)
+    resolved = merge_confs(cls.default_conf, model_conf)
+    resolved = {k: v for k, v in resolved.items() if k not in _CONF_IGNORED}
+    return {
+        "conf": {"model": {"name": name, **resolved}, "preprocessing": conf["preprocessing"]},
+        "as_half": bool(as_half),
+    }
+
+
+def finish_prediction(name: str, pred: dict, size: np.ndarray, scale: np.ndarray, as_half: bool):
+    """Rescale to the original image, drop NaN/Inf keypoints (counted), cast to store dtypes."""
+    pred = {k: v[0].cpu().numpy() for k, v in pred.items()}
+    check_features(name, pred, "the extractor's output")
+    ok = finite_keypoints(pred)
+    if not ok.all():
+        logger.warning(
+            "Image %s: dropped %d of %d keypoints with NaN/Inf coordinates or descriptors",
+            name,
+            int((~ok).sum()),
+            len(ok),
+        )
+        for k in ("keypoints", "scores", "scales", "oris"):
+            if k in pred:
+                pred[k] = pred[k][ok]
+        pred["descriptors"] = pred["descriptors"][:, ok]
+    pred["keypoints"] = (pred["keypoints"] + 0.5) * scale[None] - 0.5
+    if "scales" in pred:
+        pred["scales"] = pred["scales"] * scale.mean()
+    pred["image_size"] = size
+    if as_half:  # keypoints stay float32, as in hloc
+        for k in ("descriptors", "scores", "scales", "oris"):
+            if k in pred and pred[k].dtype == np.float32:
+                pred[k] = pred[k].astype(np.float16)
+    return pred
+
+
 def main(
     conf: dict,
     image_dir: str | Path,
@@ -74,7 +126,11 @@ def main(
     feature_path: str | Path | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Extract features of every image (or of image_list) into feature_path; resumable."""
+    """Extract features of every image (or of image_list) into feature_path; resumable.
+
+    Resuming a store written with another conf is refused (``overwrite=True`` replaces the
+    whole store). Unreadable images are skipped and named in an error at the end.
+    """
     conf = merge_confs({"preprocessing": {"grayscale": False, "resize_max": None}}, conf)
     image_dir = Path(image_dir)
     if feature_path is None:
@@ -82,37 +138,46 @@ def main(
             raise ValueError("Give export_dir or feature_path")
         feature_path = Path(export_dir) / f"{conf['output']}.h5"
     feature_path = Path(feature_path)
+    check_output_path(feature_path, {"images": image_dir, "image list": _as_path(image_list)})
     names = list_images(image_dir, image_list)
-    done = set() if overwrite else names_in_store(feature_path)
-    todo = [n for n in names if n not in done]
-    if not todo:
-        logger.info("Skipping extraction: all %d images are in %s", len(names), feature_path)
-        return feature_path
-    logger.info(
-        "Extracting %s features of %d images into %s",
-        conf["model"]["name"],
-        len(todo),
-        feature_path,
-    )
-    model = build_extractor(conf)
-    pre = conf["preprocessing"]
-    for name in tqdm(todo, desc="extract", unit="img"):
-        image, size, scale = load_image_tensor(
-            image_dir / name, pre["grayscale"], pre["resize_max"]
+    fingerprint = features_fingerprint(conf, as_half)
+    bad: list[str] = []
+    with StoreWriter(feature_path, "features", fingerprint, overwrite) as store:
+        done = store.done()
+        todo = [n for n in names if n not in done]
+        if not todo:
+            logger.info("Skipping extraction: all %d images are in %s", len(names), feature_path)
+            return feature_path
+        logger.info(
+            "Extracting %s features of %d images into %s",
+            conf["model"]["name"],
+            len(todo),
+            feature_path,
         )
-        pred = model({"image": image})
-        pred = {k: v[0].cpu().numpy() for k, v in pred.items()}
-        pred["keypoints"] = (pred["keypoints"] + 0.5) * scale[None] - 0.5
-        if "scales" in pred:
-            pred["scales"] = pred["scales"] * scale.mean()
-        pred["image_size"] = size
-        if as_half:  # keypoints stay float32, as in hloc
-            for k in ("descriptors", "scores", "scales", "oris"):
-                if k in pred and pred[k].dtype == np.float32:
-                    pred[k] = pred[k].astype(np.float16)
-        write_group(feature_path, name, pred)
+        model = build_extractor(conf)
+        pre = conf["preprocessing"]
+        for name in tqdm(todo, desc="extract", unit="img"):
+            try:
+                image, size, scale = load_image_tensor(
+                    image_dir / name, pre["grayscale"], pre["resize_max"]
+                )
+            except InputError as e:
+                logger.error("%s", e)
+                bad.append(f"{name} ({e})")
+                continue
+            pred = finish_prediction(name, model({"image": image}), size, scale, as_half)
+            store.write(name, pred)
+    if bad:
+        raise InputError(
+            f"{len(bad)} of {len(todo)} images could not be read and have no features in "
+            f"{feature_path}: {'; '.join(bad[:5])}" + (" ..." if len(bad) > 5 else "")
+        )
     logger.info("Finished extraction into %s", feature_path)
     return feature_path
+
+
+def _as_path(value) -> Path | None:
+    return Path(value) if isinstance(value, (str, Path)) else None
 
 
 def cli(argv: list[str] | None = None) -> Path:

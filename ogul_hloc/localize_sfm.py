@@ -11,7 +11,7 @@ import pycolmap
 from tqdm import tqdm
 
 from . import logger
-from .utils.io import StoreError, get_keypoints, get_matches
+from .utils.io import StoreError, check_output_path, get_keypoints, get_matches
 from .utils.parsers import parse_image_list, parse_retrieval, rigid_to_qt, write_poses
 
 
@@ -99,6 +99,13 @@ def main(
     config: dict | None = None,
 ) -> Path:
     """Localize each query of a queries-with-intrinsics file; write 'name q t' results."""
+    inputs = {"--queries": queries, "--retrieval": retrieval, "--features": features}
+    inputs.update({"--matches": matches, "--features-ref": features_ref})
+    if not isinstance(reference_sfm, pycolmap.Reconstruction):
+        inputs["--reference-sfm"] = reference_sfm
+        if not Path(reference_sfm).is_dir():
+            raise FileNotFoundError(f"Reference model does not exist: {reference_sfm}")
+    check_output_path(results, inputs)
     rec = (
         reference_sfm
         if isinstance(reference_sfm, pycolmap.Reconstruction)

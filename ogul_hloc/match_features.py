@@ -14,13 +14,18 @@ from tqdm import tqdm
 from . import logger
 from .utils.base_model import dynamic_load, merge_confs
 from .utils.io import (
+    InputError,
     StoreError,
+    StoreReader,
+    StoreWriter,
+    check_output_path,
+    check_pair_collisions,
+    finite_keypoints,
+    matches_item,
     names_in_store,
     names_to_pair,
-    names_to_pair_old,
-    open_h5,
     read_features,
-    write_matches,
+    store_id,
 )
 from .utils.parsers import parse_pairs
 
@@ -48,23 +53,90 @@ confs = {
 
 
 class FeatureCache:
-    """A small LRU cache of per-image feature dicts read from features files."""
+    """A small LRU cache of per-image feature dicts read from features files.
+
+    Keypoints whose coordinates or descriptor are NaN/Inf are left unmatched: ``get`` returns
+    the finite ones and their indices in the store, with one warning per image that counts them.
+    """
 
     def __init__(self, size: int = 64):
         self.size = size
-        self.items: OrderedDict[tuple[str, str], dict] = OrderedDict()
+        self.items: OrderedDict[tuple[str, str], tuple[dict, np.ndarray | None, int]] = (
+            OrderedDict()
+        )
+        self.warned: set[tuple[str, str]] = set()
+        self.raw: OrderedDict[tuple[str, str], dict] = OrderedDict()
 
     def get(self, path: Path, name: str) -> dict:
-        """Features of one image (cached)."""
+        """Features of one image (cached), all keypoints included."""
+        key = (str(path), name)
+        if key in self.raw:
+            self.raw.move_to_end(key)
+            return self.raw[key]
+        feats = read_features(path, name)
+        self.raw[key] = feats
+        if len(self.raw) > self.size:
+            self.raw.popitem(last=False)
+        return feats
+
+    def get_finite(self, path: Path, name: str) -> tuple[dict, np.ndarray | None, int]:
+        """(finite features, their store indices or None when all are finite, N in the store)."""
         key = (str(path), name)
         if key in self.items:
             self.items.move_to_end(key)
             return self.items[key]
         feats = read_features(path, name)
-        self.items[key] = feats
+        n = len(feats["keypoints"])
+        ok = finite_keypoints(feats)
+        idx = None
+        if not ok.all():
+            idx = np.nonzero(ok)[0]
+            feats = _subset(feats, ok)
+            if key not in self.warned:
+                self.warned.add(key)
+                logger.warning(
+                    "Image %s in %s: %d of %d keypoints have NaN/Inf coordinates or descriptors; "
+                    "they are left unmatched",
+                    name,
+                    path,
+                    n - len(idx),
+                    n,
+                )
+        self.items[key] = (feats, idx, n)
         if len(self.items) > self.size:
             self.items.popitem(last=False)
-        return feats
+        return self.items[key]
+
+
+_PER_KEYPOINT = ("keypoints", "scores", "scales", "oris")
+
+
+def _subset(feats: dict, ok: np.ndarray) -> dict:
+    """The features of the keypoints in the mask ok (descriptors are D×N)."""
+    out = dict(feats)
+    for k in _PER_KEYPOINT:
+        if k in out:
+            out[k] = out[k][ok]
+    if "descriptors" in out:
+        out["descriptors"] = out["descriptors"][:, ok]
+    return out
+
+
+def _to_store_indices(m0, s0, diag, idx0, idx1, n0, fills):
+    """matches0 / scores / per-keypoint diagnostics of subsets mapped back to store indices."""
+    if idx1 is not None:
+        m0 = np.where(m0 >= 0, idx1[np.clip(m0, 0, max(len(idx1) - 1, 0))], -1).astype(np.int32)
+    if idx0 is None:
+        return m0, s0, diag
+    full_m, full_s = -np.ones(n0, np.int32), np.zeros(n0, np.float32)
+    full_m[idx0], full_s[idx0] = m0, s0
+    diag = dict(diag)
+    for k, fill in fills.items():
+        if k in diag and len(diag[k]) == len(idx0):
+            v = np.full(n0, fill, np.asarray(diag[k]).dtype)
+            v[idx0] = diag[k]
+            diag[k] = v
+    return full_m, full_s, diag
 
 
 def build_matcher(conf: dict):
@@ -88,8 +160,7 @@ def make_data(feats0: dict, feats1: dict, name0: str, name1: str) -> dict:
     return data
 
 
-CONF_ATTR = "matcher_conf"
-# where a store lives does not change the matches
+# where a store lives does not change the matches (its identity is in the inputs)
 _CONF_IGNORED = ("objects",)
 
 
@@ -99,26 +170,35 @@ def conf_fingerprint(model_conf: dict) -> str:
     return json.dumps(c, sort_keys=True, default=str)
 
 
-def check_matcher_conf(path: Path, fingerprint: str, overwrite: bool) -> bool:
-    """Refuse to resume a matches file written with another matcher conf; True if it has none."""
-    if overwrite or not path.exists():
-        return True
-    with open_h5(path) as f:
-        old = f.attrs.get(CONF_ATTR)
-    if old is None:
-        return False  # an older file: resumed as before, left unlabelled
-    if old != fingerprint:
-        a, b = json.loads(old), json.loads(fingerprint)
-        diff = sorted(k for k in set(a) | set(b) if a.get(k) != b.get(k))
-        raise StoreError(
-            f"{path} holds matches of another matcher conf (differs in {', '.join(diff)}); "
-            "pass overwrite=True (--overwrite) or write to a new file"
-        )
-    return True
+def matches_fingerprint(
+    model_conf: dict, features_q: Path, features_r: Path, objects: str | Path | None
+) -> dict:
+    """What a matches store's pairs depend on: the matcher conf and the input stores' ids."""
+    inputs = {"features": store_id(features_q)}
+    if features_r != features_q:
+        inputs["features_ref"] = store_id(features_r)
+    if objects is not None:
+        if not Path(objects).exists():
+            raise FileNotFoundError(f"Object store does not exist: {objects}")
+        inputs["objects"] = store_id(objects)
+    for label, sid in inputs.items():
+        if sid is None:
+            logger.warning(
+                "The %s store has no store id (written by another tool or an older ogul-hloc): "
+                "resuming cannot check that it is the same store",
+                label,
+            )
+    return {"conf": json.loads(conf_fingerprint(model_conf)), "inputs": inputs}
 
 
-def find_unique_new_pairs(pairs: list[tuple[str, str]], match_path: Path | None, overwrite: bool):
-    """Drop duplicate pairs (either order) and pairs already in the matches file."""
+def find_unique_new_pairs(
+    pairs: list[tuple[str, str]], match_path: Path | None, overwrite: bool
+) -> list[tuple[str, str]]:
+    """Drop duplicate pairs (either order) and pairs already in the matches file.
+
+    Two pairs that share an hloc key, in the list or with a stored pair (whose real names
+    are in its ``name0`` / ``name1`` attributes), are refused with an error naming both.
+    """
     seen: set[tuple[str, str]] = set()
     unique = []
     for a, b in pairs:
@@ -126,21 +206,77 @@ def find_unique_new_pairs(pairs: list[tuple[str, str]], match_path: Path | None,
             continue
         seen.add((a, b))
         unique.append((a, b))
+    check_pair_collisions(unique, "pairs")
     if overwrite or match_path is None or not match_path.exists():
         return unique
     out = []
-    with open_h5(match_path) as f:
+    with StoreReader(match_path) as f:
+        done = f.names()
         for a, b in unique:
-            keys = (
-                names_to_pair(a, b),
-                names_to_pair(b, a),
-                names_to_pair_old(a, b),
-                names_to_pair_old(b, a),
-            )
-            if any(k in f and "matches0" in f[k] for k in keys):
+            key = next((k for k in (names_to_pair(a, b), names_to_pair(b, a)) if k in done), None)
+            if key is None:
+                out.append((a, b))
                 continue
-            out.append((a, b))
+            attrs = f[key].attrs
+            stored = (attrs.get("name0"), attrs.get("name1"))
+            if stored[0] is not None and {str(stored[0]), str(stored[1])} != {a, b}:
+                raise InputError(
+                    f"Pair ({a}, {b}) has the hloc key '{key}' of the pair {stored} already in "
+                    f"{match_path} (hloc replaces '/' in names by '-'); rename one image"
+                )
     return out
+
+
+def _check_inputs(pairs: Path, pair_list, features_q: Path, features_r: Path) -> None:
+    """Every image of every pair is in its features file (errors give the line)."""
+    names_q = names_in_store(features_q)
+    if not features_q.exists():
+        raise FileNotFoundError(f"Features file does not exist: {features_q}")
+    if not features_r.exists():
+        raise FileNotFoundError(f"Features file does not exist: {features_r}")
+    names_r = names_q if features_r == features_q else names_in_store(features_r)
+    for a, b in pair_list:
+        for name, present, path in ((a, names_q, features_q), (b, names_r, features_r)):
+            if name not in present:
+                lines = pairs.read_text().splitlines()
+                lineno = next(
+                    (i + 1 for i, ln in enumerate(lines) if ln.split()[:2] == [a, b]), "?"
+                )
+                raise StoreError(
+                    f"{pairs}:{lineno}: pair ({a}, {b}): image '{name}' is missing from the "
+                    f"features file {path}"
+                )
+
+
+def match_pair(model, cache: FeatureCache, fq: Path, fr: Path, a: str, b: str):
+    """matches0, scores0 and diagnostics of one pair, in the stores' keypoint indices."""
+    f0, idx0, n0 = cache.get_finite(fq, a)
+    f1, idx1, _ = cache.get_finite(fr, b)
+    for feats, name, path in ((f0, a, fq), (f1, b, fr)):
+        if "descriptors" not in feats:
+            raise StoreError(f"Image '{name}' in {path} has no descriptors")
+    d0, d1 = f0["descriptors"].shape[0], f1["descriptors"].shape[0]
+    if d0 != d1 and len(f0["keypoints"]) and len(f1["keypoints"]):
+        raise InputError(
+            f"Pair ({a}, {b}): descriptors of dimension {d0} ({fq}) and {d1} ({fr}) "
+            "cannot be matched"
+        )
+    data = make_data(f0, f1, a, b)
+    try:
+        pred = model(data)
+    except (InputError, StoreError):
+        raise
+    except Exception as e:
+        raise RuntimeError(f"Matching failed on pair ({a}, {b}): {e}") from e
+    m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
+    s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
+    diag = {}
+    for k, v in (pred.get("diagnostics") or {}).items():
+        diag[k] = np.asarray(v)
+    fills = getattr(model, "keypoint_diagnostics", {})
+    m0, s0, diag = _to_store_indices(m0, s0, diag, idx0, idx1, n0, fills)
+    extra = {(f"ogul_{k}" if not k.startswith("ogul_") else k): v for k, v in diag.items()}
+    return m0, s0, extra
 
 
 def main(
@@ -152,7 +288,11 @@ def main(
     features_ref: str | Path | None = None,
     overwrite: bool = False,
 ) -> Path:
-    """Match every pair of a pairs file and write matches0/matching_scores0 per pair."""
+    """Match every pair of a pairs file and write matches0/matching_scores0 per pair.
+
+    Resuming a matches file written with another matcher conf or other input stores is
+    refused, naming the differing keys; ``overwrite=True`` replaces the whole store.
+    """
     pairs = Path(pairs)
     if isinstance(features, Path) or Path(str(features)).suffix == ".h5":
         features_q = Path(features)
@@ -166,45 +306,25 @@ def main(
             matches = Path(export_dir) / f"{features}_{conf['output']}_{pairs.stem}.h5"
     features_r = Path(features_ref) if features_ref is not None else features_q
     matches = Path(matches)
+    objects = conf["model"].get("objects")
+    check_output_path(
+        matches,
+        {"pairs": pairs, "features": features_q, "features_ref": features_r, "objects": objects},
+    )
     pair_list = parse_pairs(pairs)
-    names_q = names_in_store(features_q)
-    names_r = names_q if features_r == features_q else names_in_store(features_r)
-    for a, b in pair_list:
-        for name, present, path in ((a, names_q, features_q), (b, names_r, features_r)):
-            if name not in present:
-                lines = pairs.read_text().splitlines()
-                lineno = next(
-                    (i + 1 for i, ln in enumerate(lines) if ln.split()[:2] == [a, b]), "?"
-                )
-                raise StoreError(
-                    f"{pairs}:{lineno}: pair ({a}, {b}): image '{name}' is missing from the "
-                    f"features file {path}"
-                )
+    _check_inputs(pairs, pair_list, features_q, features_r)
     model = build_matcher(conf)
-    fingerprint = conf_fingerprint(model.conf)
-    label = check_matcher_conf(matches, fingerprint, overwrite)
-    todo = find_unique_new_pairs(pair_list, matches, overwrite)
-    if not todo:
-        logger.info("Skipping matching: all pairs are in %s", matches)
-        return matches
-    logger.info("Matching %d pairs with %s into %s", len(todo), conf["model"]["name"], matches)
-    if label:
-        matches.parent.mkdir(parents=True, exist_ok=True)
-        with open_h5(matches, "a") as f:
-            f.attrs[CONF_ATTR] = fingerprint
-    cache = FeatureCache()
-    for a, b in tqdm(todo, desc="match", unit="pair"):
-        data = make_data(cache.get(features_q, a), cache.get(features_r, b), a, b)
-        try:
-            pred = model(data)
-        except Exception as e:
-            raise RuntimeError(f"Matching failed on pair ({a}, {b}): {e}") from e
-        m0 = pred["matches0"][0].cpu().numpy().astype(np.int32)
-        s0 = pred["matching_scores0"][0].cpu().numpy().astype(np.float32)
-        extra = {}
-        for k, v in (pred.get("diagnostics") or {}).items():
-            extra[f"ogul_{k}" if not k.startswith("ogul_") else k] = np.asarray(v)
-        write_matches(matches, a, b, m0, s0, extra=extra)
+    fingerprint = matches_fingerprint(model.conf, features_q, features_r, objects)
+    with StoreWriter(matches, "matches", fingerprint, overwrite) as store:
+        todo = find_unique_new_pairs(pair_list, matches, overwrite)
+        if not todo:
+            logger.info("Skipping matching: all pairs are in %s", matches)
+            return matches
+        logger.info("Matching %d pairs with %s into %s", len(todo), conf["model"]["name"], matches)
+        cache = FeatureCache()
+        for a, b in tqdm(todo, desc="match", unit="pair"):
+            m0, s0, extra = match_pair(model, cache, features_q, features_r, a, b)
+            store.write(*matches_item(a, b, m0, s0, extra))
     logger.info("Finished matching into %s", matches)
     return matches
 

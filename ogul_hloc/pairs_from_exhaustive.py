@@ -20,6 +20,10 @@ def _names(image_list, features=None) -> list[str]:
     return list(image_list or [])
 
 
+def _path(value) -> Path | None:
+    return Path(value) if isinstance(value, (str, Path)) else None
+
+
 def main(
     output: str | Path,
     image_list: str | Path | list[str] | None = None,
@@ -28,6 +32,10 @@ def main(
     ref_features: str | Path | None = None,
 ) -> Path:
     """Write every pair within a list, or every (query, reference) pair when refs are given."""
+    from .utils.io import check_output_path
+
+    check_output_path(output, {"image list": _path(image_list), "features": features})
+    check_output_path(output, {"ref list": _path(ref_list), "ref features": ref_features})
     names_q = _names(image_list, features)
     if ref_list is not None or ref_features is not None:
         names_r = _names(ref_list, ref_features)

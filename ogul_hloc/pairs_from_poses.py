@@ -51,6 +51,8 @@ def main(
     rotation_threshold: float = 45.0,
 ) -> Path:
     """Pairs by pose: database-database (query_poses None) or query-database from a poses file."""
+    if not isinstance(model, pycolmap.Reconstruction) and not Path(model).is_dir():
+        raise FileNotFoundError(f"Model does not exist: {model}")
     rec = (
         model if isinstance(model, pycolmap.Reconstruction) else pycolmap.Reconstruction(str(model))
     )

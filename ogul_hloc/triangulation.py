@@ -17,7 +17,7 @@ from .utils.geometry import (
     max_epipolar_distance,
     relative_pose,
 )
-from .utils.io import get_keypoints, get_matches
+from .utils.io import InputError, check_output_path, get_keypoints, get_matches
 from .utils.parsers import parse_pairs
 
 
@@ -70,7 +70,11 @@ def import_matches_with_known_poses(
 
     for name0, name1 in tqdm(parse_pairs(pairs_path), desc="import matches", unit="pair"):
         if name0 not in image_ids or name1 not in image_ids:
-            raise KeyError(f"Pair ({name0}, {name1}) names an image not in the reference model")
+            missing = name0 if name0 not in image_ids else name1
+            raise InputError(
+                f"{pairs_path}: pair ({name0}, {name1}) names the image '{missing}', which is "
+                "not in the reference model"
+            )
         id0, id1 = image_ids[name0], image_ids[name1]
         if id0 == id1 or (id0, id1) in seen or (id1, id0) in seen:
             continue
@@ -114,6 +118,13 @@ def main(
 ) -> pycolmap.Reconstruction:
     """Triangulate 3D points of a reference model (poses fixed) and write it to sfm_dir."""
     sfm_dir = Path(sfm_dir)
+    inputs = {"--images": image_dir, "--pairs": pairs, "--features": features, "--matches": matches}
+    if not isinstance(reference_model, pycolmap.Reconstruction):
+        inputs["--reference"] = reference_model
+    check_output_path(sfm_dir, inputs)
+    for label in ("--pairs", "--features", "--matches"):
+        if not Path(inputs[label]).exists():
+            raise FileNotFoundError(f"{label} does not exist: {inputs[label]}")
     sfm_dir.mkdir(parents=True, exist_ok=True)
     if isinstance(reference_model, pycolmap.Reconstruction):
         reference = reference_model

@@ -93,29 +93,40 @@ def test_more_than_32767_keypoints_do_not_wrap(tmp_path):
     np.testing.assert_array_equal(rev, np.flip(m, -1))
 
 
-def test_atomic_write_leaves_no_half_group(tmp_path, monkeypatch):
+def test_interrupted_write_leaves_old_or_complete_item(tmp_path, monkeypatch):
+    from ogul_hloc.utils import store
+
     path = tmp_path / "s.h5"
     io.write_group(path, "ok.png", {"keypoints": np.zeros((3, 2), np.float32)})
-    real = h5py.Group.create_dataset
-    calls = {"n": 0}
+    before = path.read_bytes()
+    real_encode, real_write = store.encode_record, store._H5Writer.write
 
-    def flaky(self, name, *a, **k):
-        calls["n"] += 1
-        if calls["n"] == 2:
-            raise KeyboardInterrupt("simulated interruption")
-        return real(self, name, *a, **k)
+    def dying(*a, **k):
+        raise KeyboardInterrupt("simulated interruption")
 
-    monkeypatch.setattr(h5py.Group, "create_dataset", flaky)
+    # interrupted before its journal record is written: the item is not there at all
+    monkeypatch.setattr(store, "encode_record", dying)
     with pytest.raises(KeyboardInterrupt):
-        io.write_group(
-            path, "half.png", {"keypoints": np.zeros((3, 2)), "descriptors": np.zeros(3)}
-        )
-    monkeypatch.setattr(h5py.Group, "create_dataset", real)
+        io.write_group(path, "half.png", {"keypoints": np.zeros((3, 2)), "scores": np.zeros(3)})
+    monkeypatch.setattr(store, "encode_record", real_encode)
     assert io.names_in_store(path) == {"ok.png"}
+    assert path.read_bytes() == before
+    # interrupted while committing: the main file is untouched, the journal holds the item
+    monkeypatch.setattr(store._H5Writer, "write", dying)
+    with pytest.raises(KeyboardInterrupt):
+        io.write_group(path, "late.png", {"keypoints": np.ones((4, 2), np.float32)})
+    monkeypatch.setattr(store._H5Writer, "write", real_write)
+    assert path.read_bytes() == before
+    with h5py.File(path, "r") as f:  # what hloc sees: the last committed state
+        assert "late.png" not in f and "ok.png" in f
+    assert io.names_in_store(path) == {"ok.png", "late.png"}
+    np.testing.assert_array_equal(io.get_keypoints(path, "late.png"), np.ones((4, 2)))
+    # the next writer commits the journal and removes the temporary copy
     io.write_group(path, "half.png", {"keypoints": np.zeros((3, 2))})
-    assert io.names_in_store(path) == {"ok.png", "half.png"}
     with h5py.File(path, "r") as f:
+        assert {"ok.png", "late.png", "half.png"} <= set(f)
         assert io.TMP_ROOT not in f
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.h5"]
 
 
 def test_extraction_resumes_after_interruption(tmp_path, monkeypatch):
@@ -130,23 +141,25 @@ def test_extraction_resumes_after_interruption(tmp_path, monkeypatch):
         cv2.imwrite(str(img_dir / "sub" / f"{i}.png"), img)
     fpath = tmp_path / "feats.h5"
     calls = {"n": 0}
-    real = io.write_group
+    real = io.StoreWriter.write
 
-    def dying(*a, **k):
+    def dying(self, name, *a, **k):
         calls["n"] += 1
         if calls["n"] == 2:
             raise KeyboardInterrupt
-        return real(*a, **k)
+        return real(self, name, *a, **k)
 
-    monkeypatch.setattr(extract_features, "write_group", dying)
+    monkeypatch.setattr(io.StoreWriter, "write", dying)
     with pytest.raises(KeyboardInterrupt):
         extract_features.main(extract_features.confs["sift"], img_dir, feature_path=fpath)
     assert io.names_in_store(fpath) == {"sub/0.png"}
-    monkeypatch.setattr(extract_features, "write_group", real)
     done = []
-    monkeypatch.setattr(
-        extract_features, "write_group", lambda p, n, *a, **k: (done.append(n), real(p, n, *a, **k))
-    )
+
+    def counting(self, name, *a, **k):
+        done.append(name)
+        return real(self, name, *a, **k)
+
+    monkeypatch.setattr(io.StoreWriter, "write", counting)
     extract_features.main(extract_features.confs["sift"], img_dir, feature_path=fpath)
     assert done == ["sub/1.png", "sub/2.png"]
     feats = io.read_features(fpath, "sub/0.png")

@@ -82,6 +82,8 @@ class OGuL(BaseModel):
         "keep_mutual_nn": False,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
+    # per-keypoint diagnostics of image 0 and their value for a keypoint left out of matching
+    keypoint_diagnostics = {"match_source": SOURCE_NONE, "match_homography": -1}
 
     def _init(self, conf: dict) -> None:
         if not conf["additional_matches"] and (conf["keep_confident_nn"] or conf["keep_mutual_nn"]):
@@ -116,6 +118,7 @@ class OGuL(BaseModel):
         nn_args = nn_args + (nn_conf["do_mutual_check"],)
         sim = similarity_matrix(desc0, desc1)
         obj0, obj1 = self._objects(data, 0), self._objects(data, 1)
+        _check_box_descriptors(obj0, obj1, data.get("name0"), data.get("name1"))
         boxes = match_boxes(obj0, obj1, self.conf)
         source = np.zeros(n0, np.uint8)
         m0 = torch.full((n0,), -1, dtype=torch.long)
@@ -246,6 +249,24 @@ class OGuL(BaseModel):
             frac = float(np.mean(err[inside] < c["nn_check_radius"]))
             veto[h] = frac < c["nn_check_min_fraction"]
         return veto
+
+
+def _check_box_descriptors(obj0: dict, obj1: dict, name0, name1) -> None:
+    """Refuse box descriptors of different dimensions, naming the pair.
+
+    (NaN/Inf boxes are refused where a store is read, ``utils.io.read_objects``.)
+    """
+    from ..utils.io import InputError
+
+    d = []
+    for obj in (obj0, obj1):
+        desc = np.asarray(obj.get("box_descriptors", np.zeros((0, 0))))
+        d.append(desc.shape[0] if desc.ndim == 2 and desc.shape[-1] else None)
+    if d[0] is not None and d[1] is not None and d[0] != d[1]:
+        raise InputError(
+            f"Pair ({name0}, {name1}): box descriptors of dimension {d[0]} and {d[1]} "
+            "cannot be compared (objects of two descriptor confs?)"
+        )
 
 
 def _subset_boxes(boxes, keep: np.ndarray):

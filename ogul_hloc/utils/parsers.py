@@ -47,7 +47,13 @@ def parse_retrieval(path: str | Path) -> dict[str, list[str]]:
 
 
 def write_pairs(path: str | Path, pairs: list[tuple[str, str]]) -> Path:
-    """Write a pairs file."""
+    """Write a pairs file; names that a pairs file cannot hold (whitespace, empty) are refused."""
+    bad = sorted({n for pair in pairs for n in pair if not n or any(c.isspace() for c in n)})
+    if bad:
+        raise ParseError(
+            f"Cannot write {path}: {len(bad)} image names are empty or hold whitespace, which "
+            f"a pairs file splits on: {bad[:5]}"
+        )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
