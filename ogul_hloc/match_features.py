@@ -124,8 +124,10 @@ def _subset(feats: dict, ok: np.ndarray) -> dict:
 
 def _to_store_indices(m0, s0, diag, idx0, idx1, n0, fills):
     """matches0 / scores / per-keypoint diagnostics of subsets mapped back to store indices."""
-    if idx1 is not None:
-        m0 = np.where(m0 >= 0, idx1[np.clip(m0, 0, max(len(idx1) - 1, 0))], -1).astype(np.int32)
+    if idx1 is not None and len(idx1) == 0:
+        m0 = np.full_like(m0, -1)
+    elif idx1 is not None:
+        m0 = np.where(m0 >= 0, idx1[np.clip(m0, 0, len(idx1) - 1)], -1).astype(np.int32)
     if idx0 is None:
         return m0, s0, diag
     full_m, full_s = -np.ones(n0, np.int32), np.zeros(n0, np.float32)

@@ -514,13 +514,17 @@ def read_objects(path: str | Path, name: str) -> dict[str, np.ndarray]:
             f"Image '{name}' in {path}: {m} boxes but box_descriptors has shape "
             f"{out['box_descriptors'].shape}"
         )
-    for key, axis in (("boxes", (1, 2)), ("box_descriptors", 0), ("vps", 1)):
+    for key, axis, what in (
+        ("boxes", (1, 2), "boxes with NaN/Inf corners"),
+        ("box_descriptors", 0, "boxes with NaN/Inf descriptors"),
+        ("vps", 1, "vanishing points with NaN/Inf"),
+    ):
         arr = np.asarray(out[key], np.float64)
         if arr.size and not np.isfinite(arr).all():
             n_bad = int((~np.isfinite(arr).all(axis)).sum())
             raise StoreError(
-                f"Image '{name}' in {path}: {n_bad} {'VPs' if key == 'vps' else 'boxes'} with "
-                f"NaN/Inf {key.replace('_', ' ')} (ogul detect never writes them; re-run it)"
+                f"Image '{name}' in {path}: {n_bad} {what} (ogul detect never writes them; "
+                "re-run it on this image)"
             )
     return out
 

@@ -52,7 +52,10 @@ _FILE_HEAD = struct.Struct("<8sII")  # magic, header length, crc32(header)
 DEFAULT_COMMIT_BYTES = 64 << 20
 DEFAULT_COMMIT_FRACTION = 1.0
 COMMIT_BYTES_ENV = "OGUL_STORE_COMMIT_BYTES"
+COMMIT_FRACTION_ENV = "OGUL_STORE_COMMIT_FRACTION"
+# how long a second writer waits for the lock before it is refused
 DEFAULT_WAIT_S = 10.0
+WAIT_ENV = "OGUL_STORE_WAIT_S"
 
 
 class StoreError(ValueError):
@@ -552,9 +555,9 @@ class StoreWriter:
         fingerprint: Mapping[str, Any] | None = None,
         overwrite: bool = False,
         *,
-        wait_s: float = DEFAULT_WAIT_S,
+        wait_s: float | None = None,
         commit_bytes: int | None = None,
-        commit_fraction: float = DEFAULT_COMMIT_FRACTION,
+        commit_fraction: float | None = None,
     ):
         if kind is not None and kind not in KINDS:
             raise ValueError(f"Unknown store kind {kind!r}; expected one of {KINDS}")
@@ -565,7 +568,12 @@ class StoreWriter:
         env = os.environ.get(COMMIT_BYTES_ENV)
         default = int(env) if env else DEFAULT_COMMIT_BYTES
         self.commit_bytes = default if commit_bytes is None else int(commit_bytes)
+        if commit_fraction is None:
+            env = os.environ.get(COMMIT_FRACTION_ENV)
+            commit_fraction = float(env) if env else DEFAULT_COMMIT_FRACTION
         self.commit_fraction = commit_fraction
+        if wait_s is None:
+            wait_s = float(os.environ.get(WAIT_ENV) or DEFAULT_WAIT_S)
         self._lock = _Lock(self.path, wait_s)
         self.meta: dict = {}
         self._done: set[str] | None = None
