@@ -222,3 +222,24 @@ def test_writer_api_fingerprint_and_overwrite(tmp_path):
     with store.StoreWriter(path, "features", {"conf": {"n": 2}}, overwrite=True) as w:
         assert w.done() == set() and w.store_id != sid
     assert io.names_in_store(path) == set()
+
+
+def test_nan_keypoints_left_unmatched_in_store_indices_with_ogul(tmp_path):
+    from ogul_hloc import match_features
+
+    a = faults._feats(40, seed=0)
+    a["keypoints"][:3] = np.nan
+    b = faults._feats(40, seed=0)  # the same descriptors: every finite keypoint matches
+    feats = faults._h5(tmp_path / "f.h5", {"a.png": a, "b.png": b})
+    objects = faults._objects_store(tmp_path, lambda f: None)
+    conf = match_features.merge_confs(match_features.confs["ogul"], {})
+    conf["model"]["objects"] = str(objects)
+    pairs = faults._pairs(tmp_path / "p.txt", [("a.png", "b.png")])
+    mp = match_features.main(conf, pairs, feats, matches=tmp_path / "m.h5")
+    with io.StoreReader(mp) as r:
+        g = r["a.png/b.png"]
+        m0, source = g["matches0"][()], g["ogul_match_source"][()]
+        hom = g["ogul_match_homography"][()]
+    assert len(m0) == len(source) == len(hom) == 40
+    assert (m0[:3] == -1).all() and (source[:3] == 0).all() and (hom[:3] == -1).all()
+    np.testing.assert_array_equal(m0[3:], np.arange(3, 40))  # store indices, not subset ones

@@ -265,3 +265,29 @@ def test_nn_ratio_and_mutual_semantics():
     # blockwise evaluation gives the same answer as one block
     m3, _ = nn_match(d0, d1, ratio_threshold=0.8, block=3)
     assert torch.equal(m3, m)
+
+
+def test_truncated_images_are_refused_and_valid_ones_read(tmp_path):
+    import cv2
+
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8), (5, 5), 2)
+    base = cv2.imencode(".jpg", img)[1].tobytes()
+    prog = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1])[1].tobytes()
+    # an APP1 segment holding an end-of-image marker (like an EXIF thumbnail) before the scan
+    app1 = b"\xff\xe1" + (2 + 6).to_bytes(2, "big") + b"\xff\xd8\x00\x00\xff\xd9"
+    thumb = base[:2] + app1 + base[2:]
+    ok = {"base.jpg": base, "prog.jpg": prog, "thumb.jpg": thumb, "trailer.jpg": base + b"MP4"}
+    for name, data in ok.items():
+        (tmp_path / name).write_bytes(data)
+        assert io.read_image(tmp_path / name).shape == (60, 80, 3), name
+    cut = {
+        "base.jpg": base[: len(base) // 2],
+        "prog.jpg": prog[: len(prog) - 10],
+        "thumb.jpg": thumb[: len(thumb) - 2],
+        "png.png": cv2.imencode(".png", img)[1].tobytes()[:-30],
+    }
+    for name, data in cut.items():
+        (tmp_path / f"cut-{name}").write_bytes(data)
+        with pytest.raises(io.InputError, match=f"cut-{name}"):
+            io.read_image(tmp_path / f"cut-{name}")

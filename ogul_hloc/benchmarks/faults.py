@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import copy
+import functools
 import json
 import os
 import random
@@ -34,7 +35,7 @@ import cv2
 import h5py
 import numpy as np
 
-from ..utils.io import StoreReader
+from ..utils.io import StoreReader, StoreWriter
 from ..utils.store import COMMIT_BYTES_ENV, COMMIT_FRACTION_ENV, WAIT_ENV, journal_path, lock_path
 
 STAGES = ("extract", "detect", "match")
@@ -175,7 +176,10 @@ def serve(ogul_main: Callable[[list[str]], int]) -> None:
         req = json.loads(line)
         pid = os.fork()
         if pid == 0:
-            _child(req["argv"], req["log"], req["env"])
+            try:
+                _child(req["argv"], req["log"], req["env"])
+            finally:
+                os._exit(1)  # a child never returns to this loop
         sys.stdout.write(f"{pid}\n")
         sys.stdout.flush()
 
@@ -622,331 +626,362 @@ def _case_dirs(work: Path, name: str) -> Path:
     return d
 
 
-def bad_input_cases(city_image: Path) -> dict[str, Callable[[Path], dict]]:
+CASES: dict[str, Callable[[Path, Path], dict]] = {}
+
+
+def _case(fn: Callable[[Path, Path], dict]) -> Callable[[Path, Path], dict]:
+    """Register a bad-input case under its name ('_case_a_b' -> 'a-b')."""
+    CASES[fn.__name__.removeprefix("_case_").replace("_", "-")] = fn
+    return fn
+
+
+def bad_input_cases(city_image: Path | None) -> dict[str, Callable[[Path], dict]]:
     """Each case: a function of a fresh folder returning ``{"argv": [...], "expect": [...]}``.
 
-    Nothing is read or written before a case runs.
-
-    ``expect``: strings the one-line error must hold (status 2), or ``"ok"`` with a
-    ``check`` function for documented handling (status 0).
+    Nothing is read or written before a case runs. ``expect``: strings the one-line error must
+    hold (status 2), or ``"ok"`` with a ``check`` function for documented handling (status 0).
+    ``city_image``: an image the cases copy.
     """
-    cases: dict[str, Callable[[Path], dict]] = {}
+    return {name: functools.partial(fn, image=city_image) for name, fn in CASES.items()}
 
-    def case(fn: Callable[[Path], dict]) -> Callable[[Path], dict]:
-        cases[fn.__name__.removeprefix("case_").replace("_", "-")] = fn
-        return fn
 
-    @case
-    def case_truncated_jpeg(d: Path) -> dict:
-        images = _image_dir(d, ["good.png"], city_image)
-        jpeg = cv2.imencode(".jpg", cv2.imread(str(city_image)))[1].tobytes()
-        (images / "cut.jpg").write_bytes(jpeg[: len(jpeg) // 2])
-        out = d / "f.h5"
-        return {
-            "argv": ["extract", "--images", str(images), "--out", str(out)],
-            "expect": ["cut.jpg", "truncated"],
-            "check": lambda: _names(out) == {"good.png"},
-        }
+@_case
+def _case_truncated_jpeg(d: Path, image: Path) -> dict:
+    images = _image_dir(d, ["good.png"], image)
+    jpeg = cv2.imencode(".jpg", cv2.imread(str(image)))[1].tobytes()
+    (images / "cut.jpg").write_bytes(jpeg[: len(jpeg) // 2])
+    out = d / "f.h5"
+    return {
+        "argv": ["extract", "--images", str(images), "--out", str(out)],
+        "expect": ["cut.jpg", "truncated"],
+        "check": lambda: _names(out) == {"good.png"},
+    }
 
-    @case
-    def case_corrupt_png(d: Path) -> dict:
-        images = _image_dir(d, ["good.png"], city_image)
-        (images / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
-        return {
-            "argv": ["extract", "--images", str(images), "--out", str(d / "f.h5")],
-            "expect": ["broken.png"],
-        }
 
-    @case
-    def case_name_with_space(d: Path) -> dict:
-        images = _image_dir(d, ["a b.png", "c.png"], city_image)
-        return {
-            "argv": ["extract", "--images", str(images), "--out", str(d / "f.h5")],
-            "expect": ["'a b.png'", "whitespace"],
-            "check": lambda: not (d / "f.h5").exists(),
-        }
+@_case
+def _case_corrupt_png(d: Path, image: Path) -> dict:
+    images = _image_dir(d, ["good.png"], image)
+    (images / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+    return {
+        "argv": ["extract", "--images", str(images), "--out", str(d / "f.h5")],
+        "expect": ["broken.png"],
+    }
 
-    @case
-    def case_dotdot_name(d: Path) -> dict:
-        images = _image_dir(d, ["a.png"], city_image)
-        shutil.copyfile(city_image, d / "outside.png")
-        (d / "list.txt").write_text("a.png\n../outside.png\n")
-        argv = ["extract", "--images", str(images), "--image-list", str(d / "list.txt")]
-        return {"argv": argv + ["--out", str(d / "f.h5")], "expect": ["../outside.png", ".."]}
 
-    @case
-    def case_absolute_name(d: Path) -> dict:
-        images = _image_dir(d, ["a.png"], city_image)
-        (d / "list.txt").write_text(f"{(images / 'a.png').resolve()}\n")
-        argv = ["extract", "--images", str(images), "--image-list", str(d / "list.txt")]
-        return {"argv": argv + ["--out", str(d / "f.h5")], "expect": ["absolute"]}
+@_case
+def _case_name_with_space(d: Path, image: Path) -> dict:
+    images = _image_dir(d, ["a b.png", "c.png"], image)
+    return {
+        "argv": ["extract", "--images", str(images), "--out", str(d / "f.h5")],
+        "expect": ["'a b.png'", "whitespace"],
+        "check": lambda: not (d / "f.h5").exists(),
+    }
 
-    @case
-    def case_pairs_of_names_with_space(d: Path) -> dict:
-        feats = _h5(d / "f.h5", {"a b.png": _feats(5), "c.png": _feats(5)})
-        out = d / "pairs.txt"
-        return {
-            "argv": ["pairs-exhaustive", "--output", str(out), "--features", str(feats)],
-            "expect": ["a b.png", "whitespace"],
-            "check": lambda: not out.exists(),
-        }
 
-    @case
-    def case_keypoint_descriptor_count(d: Path) -> dict:
-        bad = _feats(10)
-        bad["descriptors"] = bad["descriptors"][:, :7]
-        feats = _h5(d / "f.h5", {"a.png": _feats(10, seed=1), "b.png": bad})
-        return _match_case(d, feats, [("a.png", "b.png")], ["b.png", "10 keypoints", "7 desc"])
+@_case
+def _case_dotdot_name(d: Path, image: Path) -> dict:
+    images = _image_dir(d, ["a.png"], image)
+    shutil.copyfile(image, d / "outside.png")
+    (d / "list.txt").write_text("a.png\n../outside.png\n")
+    argv = ["extract", "--images", str(images), "--image-list", str(d / "list.txt")]
+    return {"argv": argv + ["--out", str(d / "f.h5")], "expect": ["../outside.png", ".."]}
 
-    @case
-    def case_nan_keypoints(d: Path) -> dict:
-        bad = _feats(30, seed=1)
-        bad["keypoints"][:4] = np.nan
-        feats = _h5(d / "f.h5", {"a.png": bad, "b.png": _feats(30, seed=1)})
-        out = d / "m.h5"
 
-        def check() -> bool:
-            m0 = _stored(out, "a.png/b.png", "matches0")
-            return bool((m0[:4] == -1).all() and (m0[4:] >= 0).sum() > 20)
+@_case
+def _case_absolute_name(d: Path, image: Path) -> dict:
+    images = _image_dir(d, ["a.png"], image)
+    (d / "list.txt").write_text(f"{(images / 'a.png').resolve()}\n")
+    argv = ["extract", "--images", str(images), "--image-list", str(d / "list.txt")]
+    return {"argv": argv + ["--out", str(d / "f.h5")], "expect": ["absolute"]}
 
-        return {**_match_case(d, feats, [("a.png", "b.png")], "ok"), "check": check}
 
-    @case
-    def case_nan_descriptors(d: Path) -> dict:
-        bad = _feats(30, seed=2)
-        bad["descriptors"][:] = np.nan
-        feats = _h5(d / "f.h5", {"a.png": _feats(30), "b.png": bad})
-        out = d / "m.h5"
-        return {
-            **_match_case(d, feats, [("a.png", "b.png")], "ok"),
-            "check": lambda: bool((_stored(out, "a.png/b.png", "matches0") == -1).all()),
-        }
+@_case
+def _case_pairs_of_names_with_space(d: Path, image: Path) -> dict:
+    feats = _h5(d / "f.h5", {"a b.png": _feats(5), "c.png": _feats(5)})
+    out = d / "pairs.txt"
+    return {
+        "argv": ["pairs-exhaustive", "--output", str(out), "--features", str(feats)],
+        "expect": ["a b.png", "whitespace"],
+        "check": lambda: not out.exists(),
+    }
 
-    @case
-    def case_descriptor_dimension(d: Path) -> dict:
-        feats = _h5(d / "f.h5", {"a.png": _feats(10, 16), "b.png": _feats(10, 32)})
-        return _match_case(d, feats, [("a.png", "b.png")], ["(a.png, b.png)", "16", "32"])
 
-    def box_case(d: Path, mutate: Callable[[dict], None], expect) -> dict:
-        feats = _h5(d / "f.h5", {"a.png": _feats(40), "b.png": _feats(40, seed=3)})
-        objects = _objects_store(d, mutate)
-        return _match_case(d, feats, [("a.png", "b.png")], expect, "ogul", objects)
+@_case
+def _case_keypoint_descriptor_count(d: Path, image: Path) -> dict:
+    bad = _feats(10)
+    bad["descriptors"] = bad["descriptors"][:, :7]
+    feats = _h5(d / "f.h5", {"a.png": _feats(10, seed=1), "b.png": bad})
+    return _match_case(d, feats, [("a.png", "b.png")], ["b.png", "10 keypoints", "7 desc"])
 
-    def set_dataset(name: str, key: str, fn: Callable[[np.ndarray], np.ndarray]):
-        def mutate(f):
-            value = fn(f[name][key][()])
-            del f[name][key]
-            f[name].create_dataset(key, data=value)
 
-        return mutate
+@_case
+def _case_nan_keypoints(d: Path, image: Path) -> dict:
+    bad = _feats(30, seed=1)
+    bad["keypoints"][:4] = np.nan
+    feats = _h5(d / "f.h5", {"a.png": bad, "b.png": _feats(30, seed=1)})
+    out = d / "m.h5"
 
-    @case
-    def case_nan_box_descriptors(d: Path) -> dict:
-        return box_case(
-            d, set_dataset("b.png", "box_descriptors", lambda v: v * np.nan), ["b.png", "NaN/Inf"]
-        )
+    def check() -> bool:
+        m0 = _stored(out, "a.png/b.png", "matches0")
+        return bool((m0[:4] == -1).all() and (m0[4:] >= 0).sum() > 20)
 
-    @case
-    def case_inf_boxes(d: Path) -> dict:
-        mutate = set_dataset("a.png", "boxes", lambda v: np.where(v > 50, np.inf, v))
-        return box_case(d, mutate, ["a.png", "NaN/Inf"])
+    return {**_match_case(d, feats, [("a.png", "b.png")], "ok"), "check": check}
 
-    @case
-    def case_box_descriptor_dimension(d: Path) -> dict:
-        return box_case(
-            d,
-            set_dataset("b.png", "box_descriptors", lambda v: np.tile(v, (2, 1))),
-            ["(a.png, b.png)", "8", "16"],
-        )
 
-    @case
-    def case_pair_key_collision(d: Path) -> dict:
-        feats = _h5(
-            d / "f.h5",
-            {"x/y.png": _feats(9), "x-y.png": _feats(9, seed=1), "z.png": _feats(9, seed=2)},
-        )
-        pairs = [("x/y.png", "z.png"), ("x-y.png", "z.png")]
-        return _match_case(
-            d,
-            feats,
-            pairs,
-            ["x/y.png", "x-y.png", "same hloc key"],
-            check=lambda: not (d / "m.h5").exists() or _names(d / "m.h5") == set(),
-        )
+@_case
+def _case_nan_descriptors(d: Path, image: Path) -> dict:
+    bad = _feats(30, seed=2)
+    bad["descriptors"][:] = np.nan
+    feats = _h5(d / "f.h5", {"a.png": _feats(30), "b.png": bad})
+    out = d / "m.h5"
+    return {
+        **_match_case(d, feats, [("a.png", "b.png")], "ok"),
+        "check": lambda: bool((_stored(out, "a.png/b.png", "matches0") == -1).all()),
+    }
 
-    @case
-    def case_pair_key_collision_with_stored(d: Path) -> dict:
-        from ..match_features import confs, main
 
-        feats = _h5(
-            d / "f.h5",
-            {"x/y.png": _feats(9), "x-y.png": _feats(9, seed=1), "z.png": _feats(9, seed=2)},
-        )
-        main(
-            confs["NN-mutual"],
-            _pairs(d / "p0.txt", [("x/y.png", "z.png")]),
-            feats,
-            matches=d / "m.h5",
-        )
-        return _match_case(d, feats, [("x-y.png", "z.png")], ["x-y.png", "x/y.png", "hloc key"])
+@_case
+def _case_descriptor_dimension(d: Path, image: Path) -> dict:
+    feats = _h5(d / "f.h5", {"a.png": _feats(10, 16), "b.png": _feats(10, 32)})
+    return _match_case(d, feats, [("a.png", "b.png")], ["(a.png, b.png)", "16", "32"])
 
-    @case
-    def case_resume_with_another_extract_conf(d: Path) -> dict:
-        from ..extract_features import confs, main
 
-        images = _image_dir(d, ["a.png", "b.png"], city_image)
-        main(confs["sift"], images, image_list=["a.png"], feature_path=d / "f.h5")
-        argv = ["extract", "--images", str(images), "--out", str(d / "f.h5"), "--conf", "sift-8k"]
-        return {
-            "argv": argv,
-            "expect": ["f.h5", "max_num_features"],
-            "check": lambda: _names(d / "f.h5") == {"a.png"},
-        }
+def _box_case(d: Path, mutate: Callable[[Any], None], expect: Any) -> dict:
+    feats = _h5(d / "f.h5", {"a.png": _feats(40), "b.png": _feats(40, seed=3)})
+    objects = _objects_store(d, mutate)
+    return _match_case(d, feats, [("a.png", "b.png")], expect, "ogul", objects)
 
-    @case
-    def case_resume_with_another_detect_conf(d: Path) -> dict:
-        from ..detect_objects import confs, main
 
-        images = _image_dir(d, ["a.png", "b.png"], city_image)
-        c = copy.deepcopy(confs["mser-raw"])
-        main(c, images, image_list=["a.png"], objects_path=d / "o.h5")
-        argv = ["detect", "--images", str(images), "--out", str(d / "o.h5")]
-        return {"argv": argv + ["--conf", "windownet-raw"], "expect": ["o.h5", "conf.detector"]}
+def _set_dataset(name: str, key: str, fn: Callable[[np.ndarray], np.ndarray]) -> Callable:
+    def mutate(f):
+        value = fn(f[name][key][()])
+        del f[name][key]
+        f[name].create_dataset(key, data=value)
 
-    @case
-    def case_resume_with_another_features_store(d: Path) -> dict:
-        from ..match_features import confs, main
-        from ..utils.io import write_group
+    return mutate
 
-        feats = d / "f.h5"
-        for name, seed in (("a.png", 0), ("b.png", 1), ("c.png", 2)):
-            write_group(feats, name, _feats(20, seed=seed))
-        main(
-            confs["NN-mutual"],
-            _pairs(d / "p0.txt", [("a.png", "b.png")]),
-            feats,
-            matches=d / "m.h5",
-        )
-        feats.unlink()  # the same names in a new store
-        for name, seed in (("a.png", 5), ("b.png", 6), ("c.png", 7)):
-            write_group(feats, name, _feats(20, seed=seed))
-        return _match_case(
-            d, feats, [("a.png", "b.png"), ("a.png", "c.png")], ["m.h5", "inputs.features"]
-        )
 
-    @case
-    def case_overwrite_replaces_whole_store(d: Path) -> dict:
-        from ..match_features import confs, main
+@_case
+def _case_nan_box_descriptors(d: Path, image: Path) -> dict:
+    return _box_case(
+        d, _set_dataset("b.png", "box_descriptors", lambda v: v * np.nan), ["b.png", "NaN/Inf"]
+    )
 
-        feats = _h5(d / "f.h5", {n: _feats(20, seed=i) for i, n in enumerate("abc")})
-        main(
-            confs["NN-mutual"],
-            _pairs(d / "p0.txt", [("a", "b"), ("a", "c")]),
-            feats,
-            matches=d / "m.h5",
-        )
-        case = _match_case(d, feats, [("b", "c")], "ok", "NN-ratio")
-        case["argv"].append("--overwrite")
-        case["check"] = lambda: _names(d / "m.h5") == {"b/c"}
-        return case
 
-    @case
-    def case_store_without_fingerprint(d: Path) -> dict:
-        feats = _h5(d / "f.h5", {"a.png": _feats(10), "b.png": _feats(10, seed=1)})
-        _h5(d / "m.h5", {"a.png/b.png": {"matches0": -np.ones(10, np.int32)}})
-        return _match_case(d, feats, [("a.png", "b.png")], ["m.h5", "no store fingerprint"])
+@_case
+def _case_inf_boxes(d: Path, image: Path) -> dict:
+    mutate = _set_dataset("a.png", "boxes", lambda v: np.where(v > 50, np.inf, v))
+    return _box_case(d, mutate, ["a.png", "NaN/Inf"])
 
-    @case
-    def case_missing_features_file(d: Path) -> dict:
-        return _match_case(d, d / "nope.h5", [("a.png", "b.png")], ["nope.h5", "does not exist"])
 
-    @case
-    def case_corrupt_store(d: Path) -> dict:
-        (d / "f.h5").write_bytes(b"not an hdf5 file at all")
-        return _match_case(d, d / "f.h5", [("a.png", "b.png")], ["f.h5", "Not an HDF5"])
+@_case
+def _case_box_descriptor_dimension(d: Path, image: Path) -> dict:
+    return _box_case(
+        d,
+        _set_dataset("b.png", "box_descriptors", lambda v: np.tile(v, (2, 1))),
+        ["(a.png, b.png)", "8", "16"],
+    )
 
-    @case
-    def case_truncated_store(d: Path) -> dict:
-        feats = _h5(d / "f.h5", {"a.png": _feats(500), "b.png": _feats(500, seed=1)})
-        raw = feats.read_bytes()
-        feats.write_bytes(raw[: len(raw) // 2])
-        return _match_case(d, feats, [("a.png", "b.png")], ["f.h5"])
 
-    @case
-    def case_output_equals_features(d: Path) -> dict:
-        feats = _h5(d / "f.h5", {"a.png": _feats(10), "b.png": _feats(10, seed=1)})
-        before = feats.read_bytes()
-        case = _match_case(d, feats, [("a.png", "b.png")], ["f.h5", "also the input"])
-        case["argv"][case["argv"].index("--out") + 1] = str(feats)
-        case["check"] = lambda: feats.read_bytes() == before
-        return case
+@_case
+def _case_pair_key_collision(d: Path, image: Path) -> dict:
+    feats = _h5(
+        d / "f.h5",
+        {"x/y.png": _feats(9), "x-y.png": _feats(9, seed=1), "z.png": _feats(9, seed=2)},
+    )
+    pairs = [("x/y.png", "z.png"), ("x-y.png", "z.png")]
+    return _match_case(
+        d,
+        feats,
+        pairs,
+        ["x/y.png", "x-y.png", "same hloc key"],
+        check=lambda: not (d / "m.h5").exists() or _names(d / "m.h5") == set(),
+    )
 
-    @case
-    def case_extract_into_a_matches_store(d: Path) -> dict:
-        from ..match_features import confs, main
 
-        feats = _h5(d / "f.h5", {"a.png": _feats(10), "b.png": _feats(10, seed=1)})
-        main(
-            confs["NN-mutual"],
-            _pairs(d / "p0.txt", [("a.png", "b.png")]),
-            feats,
-            matches=d / "m.h5",
-        )
-        images = _image_dir(d, ["a.png"], city_image)
-        return {
-            "argv": ["extract", "--images", str(images), "--out", str(d / "m.h5")],
-            "expect": ["m.h5", "matches store"],
-        }
+@_case
+def _case_pair_key_collision_with_stored(d: Path, image: Path) -> dict:
+    from ..match_features import confs, main
 
-    @case
-    def case_triangulate_into_reference(d: Path) -> dict:
-        ref = d / "ref"
-        ref.mkdir()
-        (ref / "cameras.bin").write_bytes(b"reference model")
-        feats = _h5(d / "f.h5", {"a.png": _feats(10)})
-        args = [
-            "triangulate",
-            "--sfm-dir",
-            str(ref),
-            "--reference",
-            str(ref),
-            "--images",
-            str(d),
-            "--pairs",
-            str(_pairs(d / "p.txt", [])),
-            "--features",
-            str(feats),
-            "--matches",
-            str(feats),
-        ]
-        return {
-            "argv": args,
-            "expect": ["--reference", "another output"],
-            "check": lambda: sorted(p.name for p in ref.iterdir()) == ["cameras.bin"],
-        }
+    feats = _h5(
+        d / "f.h5",
+        {"x/y.png": _feats(9), "x-y.png": _feats(9, seed=1), "z.png": _feats(9, seed=2)},
+    )
+    main(
+        confs["NN-mutual"],
+        _pairs(d / "p0.txt", [("x/y.png", "z.png")]),
+        feats,
+        matches=d / "m.h5",
+    )
+    return _match_case(d, feats, [("x-y.png", "z.png")], ["x-y.png", "x/y.png", "hloc key"])
 
-    @case
-    def case_localize_results_over_queries(d: Path) -> dict:
-        q = d / "queries.txt"
-        q.write_text("a.png PINHOLE 100 100 50 50 50 50\n")
-        args = [
-            "localize",
-            "--reference-sfm",
-            str(d),
-            "--queries",
-            str(q),
-            "--retrieval",
-            str(_pairs(d / "p.txt", [])),
-            "--features",
-            str(d / "f.h5"),
-            "--matches",
-            str(d / "m.h5"),
-            "--results",
-            str(q),
-        ]
-        return {"argv": args, "expect": ["queries.txt", "also the input"]}
 
-    return cases
+@_case
+def _case_resume_with_another_extract_conf(d: Path, image: Path) -> dict:
+    from ..extract_features import confs, main
+
+    images = _image_dir(d, ["a.png", "b.png"], image)
+    main(confs["sift"], images, image_list=["a.png"], feature_path=d / "f.h5")
+    argv = ["extract", "--images", str(images), "--out", str(d / "f.h5"), "--conf", "sift-8k"]
+    return {
+        "argv": argv,
+        "expect": ["f.h5", "max_num_features"],
+        "check": lambda: _names(d / "f.h5") == {"a.png"},
+    }
+
+
+@_case
+def _case_resume_with_another_detect_conf(d: Path, image: Path) -> dict:
+    from ..detect_objects import confs, main
+
+    images = _image_dir(d, ["a.png", "b.png"], image)
+    c = copy.deepcopy(confs["mser-raw"])
+    main(c, images, image_list=["a.png"], objects_path=d / "o.h5")
+    argv = ["detect", "--images", str(images), "--out", str(d / "o.h5")]
+    return {"argv": argv + ["--conf", "windownet-raw"], "expect": ["o.h5", "conf.detector"]}
+
+
+@_case
+def _case_resume_with_another_features_store(d: Path, image: Path) -> dict:
+    from ..match_features import confs, main
+    from ..utils.io import write_group
+
+    feats = d / "f.h5"
+    for name, seed in (("a.png", 0), ("b.png", 1), ("c.png", 2)):
+        write_group(feats, name, _feats(20, seed=seed))
+    main(
+        confs["NN-mutual"],
+        _pairs(d / "p0.txt", [("a.png", "b.png")]),
+        feats,
+        matches=d / "m.h5",
+    )
+    feats.unlink()  # the same names in a new store
+    for name, seed in (("a.png", 5), ("b.png", 6), ("c.png", 7)):
+        write_group(feats, name, _feats(20, seed=seed))
+    return _match_case(
+        d, feats, [("a.png", "b.png"), ("a.png", "c.png")], ["m.h5", "inputs.features"]
+    )
+
+
+@_case
+def _case_overwrite_replaces_whole_store(d: Path, image: Path) -> dict:
+    from ..match_features import confs, main
+
+    feats = _h5(d / "f.h5", {n: _feats(20, seed=i) for i, n in enumerate("abc")})
+    main(
+        confs["NN-mutual"],
+        _pairs(d / "p0.txt", [("a", "b"), ("a", "c")]),
+        feats,
+        matches=d / "m.h5",
+    )
+    case = _match_case(d, feats, [("b", "c")], "ok", "NN-ratio")
+    case["argv"].append("--overwrite")
+    case["check"] = lambda: _names(d / "m.h5") == {"b/c"}
+    return case
+
+
+@_case
+def _case_store_without_fingerprint(d: Path, image: Path) -> dict:
+    feats = _h5(d / "f.h5", {"a.png": _feats(10), "b.png": _feats(10, seed=1)})
+    _h5(d / "m.h5", {"a.png/b.png": {"matches0": -np.ones(10, np.int32)}})
+    return _match_case(d, feats, [("a.png", "b.png")], ["m.h5", "no store fingerprint"])
+
+
+@_case
+def _case_missing_features_file(d: Path, image: Path) -> dict:
+    return _match_case(d, d / "nope.h5", [("a.png", "b.png")], ["nope.h5", "does not exist"])
+
+
+@_case
+def _case_corrupt_store(d: Path, image: Path) -> dict:
+    (d / "f.h5").write_bytes(b"not an hdf5 file at all")
+    return _match_case(d, d / "f.h5", [("a.png", "b.png")], ["f.h5", "Not an HDF5"])
+
+
+@_case
+def _case_truncated_store(d: Path, image: Path) -> dict:
+    feats = _h5(d / "f.h5", {"a.png": _feats(500), "b.png": _feats(500, seed=1)})
+    raw = feats.read_bytes()
+    feats.write_bytes(raw[: len(raw) // 2])
+    return _match_case(d, feats, [("a.png", "b.png")], ["f.h5"])
+
+
+@_case
+def _case_output_equals_features(d: Path, image: Path) -> dict:
+    feats = _h5(d / "f.h5", {"a.png": _feats(10), "b.png": _feats(10, seed=1)})
+    before = feats.read_bytes()
+    case = _match_case(d, feats, [("a.png", "b.png")], ["f.h5", "also the input"])
+    case["argv"][case["argv"].index("--out") + 1] = str(feats)
+    case["check"] = lambda: feats.read_bytes() == before
+    return case
+
+
+@_case
+def _case_extract_into_a_matches_store(d: Path, image: Path) -> dict:
+    from ..match_features import confs, main
+
+    feats = _h5(d / "f.h5", {"a.png": _feats(10), "b.png": _feats(10, seed=1)})
+    main(
+        confs["NN-mutual"],
+        _pairs(d / "p0.txt", [("a.png", "b.png")]),
+        feats,
+        matches=d / "m.h5",
+    )
+    images = _image_dir(d, ["a.png"], image)
+    return {
+        "argv": ["extract", "--images", str(images), "--out", str(d / "m.h5")],
+        "expect": ["m.h5", "matches store"],
+    }
+
+
+@_case
+def _case_triangulate_into_reference(d: Path, image: Path) -> dict:
+    ref = d / "ref"
+    ref.mkdir()
+    (ref / "cameras.bin").write_bytes(b"reference model")
+    feats = _h5(d / "f.h5", {"a.png": _feats(10)})
+    args = [
+        "triangulate",
+        "--sfm-dir",
+        str(ref),
+        "--reference",
+        str(ref),
+        "--images",
+        str(d),
+        "--pairs",
+        str(_pairs(d / "p.txt", [])),
+        "--features",
+        str(feats),
+        "--matches",
+        str(feats),
+    ]
+    return {
+        "argv": args,
+        "expect": ["--reference", "another output"],
+        "check": lambda: sorted(p.name for p in ref.iterdir()) == ["cameras.bin"],
+    }
+
+
+@_case
+def _case_localize_results_over_queries(d: Path, image: Path) -> dict:
+    q = d / "queries.txt"
+    q.write_text("a.png PINHOLE 100 100 50 50 50 50\n")
+    args = [
+        "localize",
+        "--reference-sfm",
+        str(d),
+        "--queries",
+        str(q),
+        "--retrieval",
+        str(_pairs(d / "p.txt", [])),
+        "--features",
+        str(d / "f.h5"),
+        "--matches",
+        str(d / "m.h5"),
+        "--results",
+        str(q),
+    ]
+    return {"argv": args, "expect": ["queries.txt", "also the input"]}
 
 
 def _names(path: Path) -> set[str]:
@@ -989,6 +1024,42 @@ def run_bad_input(name: str, fn: Callable[[Path], dict], work: Path, runner: Run
 
 
 # --------------------------------------------------------------------------------------------
+# Ingest rate of one writer
+# --------------------------------------------------------------------------------------------
+
+
+def ingest(work: Path, n: int = 5000, batch: int = 100, repeats: int = 2) -> dict:
+    """Items/s of one StoreWriter for small match groups (4096 matches) written back to back.
+
+    ``write`` / ``write_many`` (the journal: what a driver pays per result) and the commit
+    into HDF5 at the end are timed apart; the best of ``repeats`` runs each.
+    """
+    items = [synthetic_item(i) for i in range(n)]
+    out: dict[str, Any] = {"items": n, "batch": batch}
+    for label, size in (("write", 1), (f"write_many({batch})", batch)):
+        best = None
+        for _ in range(repeats):
+            path = work / "ingest.h5"
+            for p in work.glob(f"{path.name}*"):
+                p.unlink()
+            t0 = time.perf_counter()
+            with StoreWriter(path, "matches", {"conf": "ingest"}, commit_bytes=1 << 40) as w:
+                for i in range(0, n, size):
+                    if size == 1:
+                        w.write(*items[i])
+                    else:
+                        w.write_many(items[i : i + size])
+                t1 = time.perf_counter()
+            t2 = time.perf_counter()
+            run = {"ingest_items_per_s": n / (t1 - t0), "commit_items_per_s": n / (t2 - t1)}
+            run["end_to_end_items_per_s"] = n / (t2 - t0)
+            if best is None or run["end_to_end_items_per_s"] > best["end_to_end_items_per_s"]:
+                best = run
+        out[label] = {k: round(v) for k, v in best.items()}
+    return out
+
+
+# --------------------------------------------------------------------------------------------
 # The benchmark
 # --------------------------------------------------------------------------------------------
 
@@ -996,7 +1067,7 @@ def run_bad_input(name: str, fn: Callable[[Path], dict], work: Path, runner: Run
 def run(work: Path, kills: int, seed: int = 0, mode: str = "fork", store_kills: int = 30) -> dict:
     """Kills spread over extract / detect / match (and the commit-heavy writer), a polling
     reader, two writers, and every bad input."""
-    work = Path(work)
+    work = Path(work).resolve()  # children run in another folder
     work.mkdir(parents=True, exist_ok=True)
     with Runner(mode) as runner:
         return _run(runner, work, kills, seed, store_kills)
@@ -1019,6 +1090,7 @@ def _run(runner: Runner, work: Path, kills: int, seed: int, store_kills: int) ->
     city_image = inputs["city"] / "images" / "db" / "0000.png"
     cases = [run_bad_input(n, fn, work, runner) for n, fn in bad_input_cases(city_image).items()]
     result["bad_inputs"] = cases
+    result["ingest"] = ingest(work)
     st = [r for k, r in result["stages"].items() if k in STAGES]
     store = result["stages"].get("store", {})
     result["summary"] = {
@@ -1070,6 +1142,15 @@ def print_table(result: dict) -> None:
             f"{c['case']:38} {c['status']!s:>6} {'yes' if c['ok'] else 'NO':>3}  "
             f"{c['message'][:150]}"
         )
+    ing = result.get("ingest")
+    if ing:
+        print(f"\none writer, {ing['items']} match groups of 4096 matches (items/s):")
+        for label in ("write", f"write_many({ing['batch']})"):
+            r = ing[label]
+            print(
+                f"  {label:16} journal {r['ingest_items_per_s']:7d}  commit "
+                f"{r['commit_items_per_s']:6d}  end to end {r['end_to_end_items_per_s']:6d}"
+            )
     print("\n" + json.dumps(result["summary"], indent=1))
 
 

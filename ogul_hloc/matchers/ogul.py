@@ -117,8 +117,7 @@ class OGuL(BaseModel):
         nn_args = (nn_conf["ratio_threshold"], nn_conf["distance_threshold"])
         nn_args = nn_args + (nn_conf["do_mutual_check"],)
         sim = similarity_matrix(desc0, desc1)
-        obj0, obj1 = self._objects(data, 0), self._objects(data, 1)
-        _check_box_descriptors(obj0, obj1, data.get("name0"), data.get("name1"))
+        obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
         boxes = match_boxes(obj0, obj1, self.conf)
         source = np.zeros(n0, np.uint8)
         m0 = torch.full((n0,), -1, dtype=torch.long)
@@ -249,6 +248,12 @@ class OGuL(BaseModel):
             frac = float(np.mean(err[inside] < c["nn_check_radius"]))
             veto[h] = frac < c["nn_check_min_fraction"]
         return veto
+
+
+def _checked_pair(obj0: dict, obj1: dict, data: dict) -> tuple[dict, dict]:
+    """The objects of both images, after ``_check_box_descriptors``."""
+    _check_box_descriptors(obj0, obj1, data.get("name0"), data.get("name1"))
+    return obj0, obj1
 
 
 def _check_box_descriptors(obj0: dict, obj1: dict, name0, name1) -> None:

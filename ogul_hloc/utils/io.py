@@ -534,6 +534,30 @@ def json_attr(value: Any) -> str:
     return json.dumps(value, sort_keys=True, default=str)
 
 
+def _finite_objects(name, quads, scores, sources, descriptors, box_vps, box_plane, vps, kinds):
+    """Drop boxes and VPs holding NaN/Inf (warnings count them; box VP ids follow the VPs)."""
+    m = len(quads)
+    ok = np.isfinite(quads).all((1, 2)) & np.isfinite(scores) & np.isfinite(descriptors).all(0)
+    if not ok.all():
+        logger.warning(
+            "Objects of '%s': dropped %d of %d boxes with NaN/Inf corners, score or descriptor",
+            name,
+            int((~ok).sum()),
+            m,
+        )
+        quads, scores, sources = quads[ok], scores[ok], sources[ok]
+        descriptors, box_vps, box_plane = descriptors[:, ok], box_vps[ok], box_plane[ok]
+    vp_ok = np.isfinite(vps).all(1)
+    if not vp_ok.all():
+        logger.warning("Objects of '%s': dropped %d VPs with NaN/Inf", name, int((~vp_ok).sum()))
+        remap = -np.ones(len(vps) + 1, np.int16)
+        remap[np.nonzero(vp_ok)[0]] = np.arange(int(vp_ok.sum()))
+        box_vps = np.where(box_vps >= 0, remap[np.clip(box_vps, 0, len(vps))], -1)
+        box_plane = np.where(box_plane >= 0, remap[np.clip(box_plane, 0, len(vps))], -1)
+        vps, kinds = vps[vp_ok], kinds[vp_ok]
+    return quads, scores, sources, descriptors, box_vps, box_plane, vps, kinds
+
+
 def objects_item(
     name: str,
     quads: np.ndarray,
@@ -585,24 +609,9 @@ def objects_item(
     if m and (sources > 3).any():
         raise InputError(f"Objects of '{name}': box_source must be in 0..3 (O, OA, R, RA)")
     box_vps, box_plane = box_vps.astype(np.int16), box_plane.astype(np.int16)
-    ok = np.isfinite(quads).all((1, 2)) & np.isfinite(scores) & np.isfinite(descriptors).all(0)
-    if not ok.all():
-        logger.warning(
-            "Objects of '%s': dropped %d of %d boxes with NaN/Inf corners, score or descriptor",
-            name,
-            int((~ok).sum()),
-            m,
-        )
-        quads, scores, sources = quads[ok], scores[ok], sources[ok]
-        descriptors, box_vps, box_plane = descriptors[:, ok], box_vps[ok], box_plane[ok]
-    vp_ok = np.isfinite(vps).all(1)
-    if not vp_ok.all():
-        logger.warning("Objects of '%s': dropped %d VPs with NaN/Inf", name, int((~vp_ok).sum()))
-        remap = -np.ones(len(vps) + 1, np.int16)
-        remap[np.nonzero(vp_ok)[0]] = np.arange(int(vp_ok.sum()))
-        box_vps = np.where(box_vps >= 0, remap[np.clip(box_vps, 0, len(vps))], -1)
-        box_plane = np.where(box_plane >= 0, remap[np.clip(box_plane, 0, len(vps))], -1)
-        vps, vp_kinds = vps[vp_ok], vp_kinds[vp_ok]
+    quads, scores, sources, descriptors, box_vps, box_plane, vps, vp_kinds = _finite_objects(
+        name, quads, scores, sources, descriptors, box_vps, box_plane, vps, vp_kinds
+    )
     data = {
         "boxes": quads,
         "box_scores": scores,

@@ -358,13 +358,13 @@ class StoreReader:
             return -1
 
     def _open_main(self) -> None:
-        if not self.path.exists():
-            raise StoreError(f"HDF5 store does not exist: {self.path}")
-        if not h5py.is_hdf5(str(self.path)):
-            raise StoreError(f"Not an HDF5 file (corrupt or foreign): {self.path}")
         try:
             self.h5 = h5py.File(str(self.path), "r", locking=False)
         except OSError as e:
+            if not self.path.exists():
+                raise StoreError(f"HDF5 store does not exist: {self.path}") from None
+            if not h5py.is_hdf5(str(self.path)):
+                raise StoreError(f"Not an HDF5 file (corrupt or foreign): {self.path}") from None
             raise StoreError(f"Cannot open HDF5 store {self.path}: {e}") from e
         raw = self.h5.attrs.get(STORE_ATTR)
         self.meta = json.loads(raw) if raw is not None else None
