@@ -103,6 +103,10 @@ def test_two_writers(runner, inputs, work, match_reference):
     assert refused["second_message"].count("\n") == 0
     assert r["wait_120s"]["statuses"] == [0, 0]  # waited, then found nothing left to do
     assert not refused["final_differs"] and not r["wait_120s"]["final_differs"]
+    held = r["lock_held_wait_0s"]
+    assert held["statuses"] == [2, 0] and not held["written_while_locked"]
+    assert "being written by another process" in held["second_message"]
+    assert not held["final_differs"]
 
 
 @pytest.fixture(scope="module")
@@ -243,3 +247,16 @@ def test_nan_keypoints_left_unmatched_in_store_indices_with_ogul(tmp_path):
     assert len(m0) == len(source) == len(hom) == 40
     assert (m0[:3] == -1).all() and (source[:3] == 0).all() and (hom[:3] == -1).all()
     np.testing.assert_array_equal(m0[3:], np.arange(3, 40))  # store indices, not subset ones
+
+
+def test_done_counts_pending_and_committed_items(tmp_path):
+    path = tmp_path / "m.h5"
+    items = _items(4)
+    with store.StoreWriter(path, "matches", {"c": 1}) as w:
+        w.write(*items[0])
+    with store.StoreWriter(path, "matches", {"c": 1}, commit_bytes=1 << 40) as w:
+        w.write(*items[1])  # pending in the journal when done() first lists the store
+        assert w.done() == {items[0][0], items[1][0]}
+        assert items[1][0] in w
+        w.write_many(items[2:])
+        assert w.done() == {it[0] for it in items}

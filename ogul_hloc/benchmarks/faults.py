@@ -555,7 +555,35 @@ def two_writers(runner: Runner, inputs: dict, work: Path, reference: dict) -> di
             "second_message": msg[-1] if msg else "",
             "final_differs": bool(final),
         }
+    out["lock_held_wait_0s"] = _writer_while_locked(runner, inputs, work, reference)
     return out
+
+
+def _writer_while_locked(runner: Runner, inputs: dict, work: Path, reference: dict) -> dict:
+    """A match run while this process holds the store's lock (the other writer, however fast
+    the child starts): refused at once, nothing written; then a run completes it."""
+    from ..utils.store import _Lock
+
+    store = work / "locked.h5"
+    for p in work.glob(f"{store.name}*"):
+        p.unlink()
+    argv = stage_argv("match", inputs, store)
+    lock = _Lock(store, 0.0)
+    lock.acquire()
+    try:
+        rc = runner.start(argv, work / "locked.log", {WAIT_ENV: "0"}).wait()
+    finally:
+        lock.release()
+    msg = (work / "locked.log").read_text().strip().splitlines()
+    written = store.exists()
+    rc2 = runner.start(argv, work / "locked-2.log").wait()
+    final = item_differences(store_items(store), reference["items"], True)
+    return {
+        "statuses": [rc, rc2],
+        "second_message": msg[-1] if msg else "",
+        "written_while_locked": written,
+        "final_differs": bool(final),
+    }
 
 
 # --------------------------------------------------------------------------------------------

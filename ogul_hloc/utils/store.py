@@ -576,7 +576,8 @@ class StoreWriter:
             wait_s = float(os.environ.get(WAIT_ENV) or DEFAULT_WAIT_S)
         self._lock = _Lock(self.path, wait_s)
         self.meta: dict = {}
-        self._done: set[str] | None = None
+        self._listed: set[str] | None = None  # names in the main file, listed once
+        self._written: set[str] = set()  # names written by this writer
         self._jfd: int | None = None
         self._pending = 0
         self._main_size = 0
@@ -638,7 +639,7 @@ class StoreWriter:
         self._replace_main(None, [])
         with contextlib.suppress(FileNotFoundError):
             os.unlink(journal_path(self.path))
-        self._done = set()
+        self._listed = set()
 
     def _open_existing(self) -> None:
         meta = read_meta(self.path)
@@ -687,10 +688,10 @@ class StoreWriter:
 
     def done(self) -> set[str]:
         """Names of the complete items in the store (committed or written by this writer)."""
-        if self._done is None:
+        if self._listed is None:
             with h5py.File(str(self.path), "r", locking=False) as f:
-                self._done = _leaf_names(f)
-        return set(self._done)
+                self._listed = _leaf_names(f)
+        return self._listed | self._written
 
     def __contains__(self, name: str) -> bool:
         return name in self.done()
@@ -730,8 +731,7 @@ class StoreWriter:
             n = os.write(self._jfd, view)
             view = view[n:]
         self._pending += len(record)
-        if self._done is not None:
-            self._done.update(name for name, _, _ in items)
+        self._written.update(name for name, _, _ in items)
         if self._pending >= max(self.commit_bytes, self.commit_fraction * self._main_size):
             self.commit()
 
