@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from . import logger
 from .utils.colmap_output import colmap_output
-from .utils.io import StoreError, get_keypoints, get_matches
+from .utils.io import StoreError, check_output_path, get_keypoints, get_matches
 from .utils.parsers import parse_image_list, parse_retrieval, rigid_to_qt, write_poses
 
 
@@ -189,6 +189,13 @@ def main(
     ``RESULTS_logs.pkl`` holds hloc's logs: top-level ``features``, ``matches``,
     ``retrieval`` (paths) and ``loc`` = {query: ``query_log(...)``}.
     """
+    inputs = {"--queries": queries, "--retrieval": retrieval, "--features": features}
+    inputs.update({"--matches": matches, "--features-ref": features_ref})
+    if not isinstance(reference_sfm, pycolmap.Reconstruction):
+        inputs["--reference-sfm"] = reference_sfm
+        if not Path(reference_sfm).is_dir():
+            raise FileNotFoundError(f"Reference model does not exist: {reference_sfm}")
+    check_output_path(results, inputs)
     rec = (
         reference_sfm
         if isinstance(reference_sfm, pycolmap.Reconstruction)

@@ -84,19 +84,12 @@ def _select(
 def _file_kind(path: Path) -> str:
     """'global' for global_descriptor stores, 'local' for features stores."""
     with open_h5(path) as f:
-        found: list[str] = []
-
-        def visit(name: str, obj: Any) -> Any:
-            leaf = name.rsplit("/", 1)[-1]
-            if leaf in ("global_descriptor", "descriptors"):
-                found.append("global" if leaf == "global_descriptor" else "local")
-                return True
-            return None
-
-        f.visititems(visit)
-    if not found:
-        raise StoreError(f"{path} holds neither 'descriptors' nor 'global_descriptor' datasets")
-    return found[0]
+        for name in sorted(f.names()):
+            if "global_descriptor" in f[name]:
+                return "global"
+            if "descriptors" in f[name]:
+                return "local"
+    raise StoreError(f"{path} holds neither 'descriptors' nor 'global_descriptor' datasets")
 
 
 def read_sift(paths: list[Path], name: str) -> tuple[np.ndarray, np.ndarray]:

@@ -99,15 +99,19 @@ def test_colmap_output_restores_and_verbose_shows():
     assert pycolmap.logging.minloglevel == before
 
 
-def test_cli_resumes_every_stage(sacre, monkeypatch):
-    """`ogul reconstruct --images --outputs` on finished outputs recomputes nothing."""
+def test_cli_resumes_every_stage(sacre, monkeypatch, tmp_path):
+    """`ogul reconstruct --images --outputs` on finished outputs recomputes nothing (its
+    --conf names the fixture's features: another conf would be refused, not reused)."""
 
     def fail(*args, **kwargs):
         raise AssertionError("a finished stage was run again")
 
+    conf = tmp_path / "light.json"
+    conf.write_text(json.dumps({"features": LIGHT_SIFT}))
     monkeypatch.setattr(extract_features, "build_extractor", fail)
     monkeypatch.setattr(pycolmap, "incremental_mapping", fail)
-    rec = reconstruction.cli(["--images", str(sacre["images"]), "--outputs", str(sacre["out"])])
+    args = ["--images", str(sacre["images"]), "--outputs", str(sacre["out"]), "--conf", str(conf)]
+    rec = reconstruction.cli(args)
     assert rec.num_reg_images() == sacre["rec"].num_reg_images()
     assert rec.num_points3D() == sacre["rec"].num_points3D()
 

@@ -103,6 +103,8 @@ class OGuL(BaseModel):
         **REFINE_DEFAULTS,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
+    # per-keypoint diagnostics of image 0 and their value for a keypoint left out of matching
+    keypoint_diagnostics = {"match_source": SOURCE_NONE, "match_homography": -1}
 
     def _init(self, conf: dict) -> None:
         if not conf["additional_matches"] and (conf["keep_confident_nn"] or conf["keep_mutual_nn"]):
@@ -136,7 +138,7 @@ class OGuL(BaseModel):
         nn_args = (nn_conf["ratio_threshold"], nn_conf["distance_threshold"])
         nn_args = nn_args + (nn_conf["do_mutual_check"],)
         sim = similarity_matrix(desc0, desc1)
-        obj0, obj1 = self._objects(data, 0), self._objects(data, 1)
+        obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
         boxes = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
         cand = boxes  # every box homography, before any check (diagnostics)
         status = np.zeros(len(cand), np.uint8)
@@ -344,6 +346,30 @@ class OGuL(BaseModel):
             frac = float(np.mean(err[inside] < c["nn_check_radius"]))
             veto[h] = frac < c["nn_check_min_fraction"]
         return veto
+
+
+def _checked_pair(obj0: dict, obj1: dict, data: dict) -> tuple[dict, dict]:
+    """The objects of both images, after ``_check_box_descriptors``."""
+    _check_box_descriptors(obj0, obj1, data.get("name0"), data.get("name1"))
+    return obj0, obj1
+
+
+def _check_box_descriptors(obj0: dict, obj1: dict, name0, name1) -> None:
+    """Refuse box descriptors of different dimensions, naming the pair.
+
+    (NaN/Inf boxes are refused where a store is read, ``utils.io.read_objects``.)
+    """
+    from ..utils.io import InputError
+
+    d = []
+    for obj in (obj0, obj1):
+        desc = np.asarray(obj.get("box_descriptors", np.zeros((0, 0))))
+        d.append(desc.shape[0] if desc.ndim == 2 and desc.shape[-1] else None)
+    if d[0] is not None and d[1] is not None and d[0] != d[1]:
+        raise InputError(
+            f"Pair ({name0}, {name1}): box descriptors of dimension {d[0]} and {d[1]} "
+            "cannot be compared (objects of two descriptor confs?)"
+        )
 
 
 def _subset_boxes(boxes, keep: np.ndarray):
