@@ -30,6 +30,7 @@ BENCHMARKS = (
     "geometry",
     "guided",
     "faults",
+    "scale",
 )
 # errors of the user's input: bad or missing files, refused resumes, locked stores
 USER_ERRORS = (ValueError, OSError)
@@ -77,12 +78,18 @@ def _run(argv: list[str]) -> int:
     )
     p.add_argument("--num-loc", type=int, default=10, help="retrieved database images per query")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
+    p.add_argument("--workers", type=int, default=None, help="Ray workers of extract/detect/match")
+    p.add_argument("--ray-address", default=None, help="none: a local Ray; auto: the cluster's")
     a = p.parse_args(argv)
     if (a.dataset is None) == (a.images is None or a.queries is None):
         p.error("give --dataset, or both --images and --queries")
     conf = load_conf(a.conf)
     if a.weights_dir is not None:
         conf["weights_dir"] = str(a.weights_dir)
+    if a.workers is not None:
+        conf["workers"] = a.workers
+    if a.ray_address is not None:
+        conf["ray_address"] = a.ray_address
     if a.dataset is not None:
         pipeline.run(conf, a.dataset, a.outputs)
     else:

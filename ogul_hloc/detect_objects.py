@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
+import functools
 import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -20,7 +22,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from . import logger
+from . import logger, parallel
 from .detection.descriptors import DenseBackbone, describe_boxes, get_backbone
 from .detection.detector import detect, get_detector
 from .detection.external import read_detections
@@ -157,10 +159,15 @@ def fuse_boxes(
 
 
 class ObjectPipeline:
-    """Detector + geometry + descriptor for one conf; ``process(image)`` → store datasets."""
+    """Detector + geometry + descriptor for one conf; ``process(image)`` → store datasets.
+
+    The conf's ``device`` (None: CUDA when available) places WindowNet and the ALIKED / D2-Net
+    backbones; it is not part of the store's fingerprint.
+    """
 
     def __init__(self, conf: Mapping[str, Any], need_detector: bool = True):
         self.conf = copy.deepcopy(dict(conf))
+        self.device = self.conf.get("device")
         self.det_conf = dict(self.conf.get("detector", {}))
         self.geo_conf = {**_GEOMETRY, **self.conf.get("geometry", {})}
         self.desc_conf = {**_DESCRIPTOR_DEFAULTS, **self.conf.get("descriptor", {})}
@@ -172,7 +179,10 @@ class ObjectPipeline:
         self.detector = None
         if need_detector:
             options = dict(self.det_conf.get("options", {}))
-            self.detector = get_detector(self.det_conf.get("name", "windownet"), **options)
+            name = self.det_conf.get("name", "windownet")
+            if name == "windownet":
+                options.setdefault("device", self.device)
+            self.detector = get_detector(name, **options)
         self.backbone = self._make_backbone()
 
     def _make_backbone(self) -> DenseBackbone:
@@ -183,6 +193,7 @@ class ObjectPipeline:
         if d["backbone"] != "raw":
             kwargs.pop("n_bins", None)
             kwargs.pop("sigmas", None)
+            kwargs["device"] = self.device
         return get_backbone(d["backbone"], d.get("weights"), **kwargs)
 
     @property
@@ -429,11 +440,15 @@ def run_pipeline(
     objects_path: Path,
     overwrite: bool = False,
     detections: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    opts: parallel.RayOptions | None = None,
+    worker_conf: Mapping[str, Any] | None = None,
 ) -> Path:
     """Process and store the named images, skipping those already in the store (resumable).
 
     Resuming a store written with other settings is refused (``overwrite``: the whole
-    store); unreadable images are skipped and named in an error at the end.
+    store); unreadable images are skipped and named in an error at the end. ``opts``: run on
+    Ray workers (detector path only; they build their pipelines from ``worker_conf``, default
+    ``pipeline.conf``), this process writing the store.
     """
     attrs = pipeline.attrs()
     bad: list[str] = []
@@ -442,7 +457,11 @@ def run_pipeline(
         todo = [n for n in names if n not in done]
         if len(todo) < len(names):
             logger.info("Skipping %d images already in %s", len(names) - len(todo), objects_path)
-        for name in tqdm(todo, desc="objects", disable=len(todo) < 2):
+        serial = todo
+        if opts is not None and detections is None and todo:
+            wconf = pipeline.conf if worker_conf is None else worker_conf
+            bad, serial = _detect_parallel(wconf, attrs, image_dir, todo, w, opts), []
+        for name in tqdm(serial, desc="objects", disable=len(serial) < 2):
             try:
                 image = io.read_image(image_dir / name)
             except io.InputError as e:
@@ -455,19 +474,7 @@ def run_pipeline(
                     name, (np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
                 )
             out = pipeline.process(image, boxes, scores, name=name)
-            data, clean = io.objects_item(
-                name,
-                out["boxes"],
-                out["box_scores"],
-                out["box_source"],
-                out["box_descriptors"],
-                out["vps"],
-                out["vp_kinds"],
-                out["box_vps"],
-                out["box_plane"],
-                attrs,
-            )
-            w.write(name, data, clean)
+            w.write(*_objects_item(name, out, attrs))
         total = len(w.done())
     if bad:
         raise io.InputError(
@@ -478,6 +485,68 @@ def run_pipeline(
     return objects_path
 
 
+def _objects_item(name: str, out: dict, attrs: dict) -> tuple[str, dict, dict]:
+    """The store item (name, datasets, attrs) of one image's ``ObjectPipeline.process`` output."""
+    data, clean = io.objects_item(
+        name,
+        out["boxes"],
+        out["box_scores"],
+        out["box_source"],
+        out["box_descriptors"],
+        out["vps"],
+        out["vp_kinds"],
+        out["box_vps"],
+        out["box_plane"],
+        attrs,
+    )
+    return name, data, clean
+
+
+# images per Ray task (each takes about a second)
+DEFAULT_CHUNK_IMAGES = 1
+
+
+class DetectWorker:
+    """A Ray worker's payload: the object pipeline (detector, geometry, box descriptors),
+    built once on ``device`` (unless the conf names one); image names → store items."""
+
+    def __init__(self, conf: dict, attrs: dict, image_dir: Path, device):
+        conf = copy.deepcopy(conf)
+        if conf.get("device") is None:
+            conf["device"] = device
+        self.pipeline = ObjectPipeline(conf)
+        self.attrs, self.image_dir = attrs, image_dir
+
+    def __call__(self, names: list[str]) -> dict:
+        """{"items": [(name, datasets, attrs)], "bad": ["name (error)"]}."""
+        items, bad = [], []
+        for name in names:
+            try:
+                image = io.read_image(self.image_dir / name)
+            except io.InputError as e:
+                bad.append(f"{name} ({e})")
+                continue
+            items.append(_objects_item(name, self.pipeline.process(image, name=name), self.attrs))
+        return {"items": items, "bad": bad}
+
+
+def _detect_parallel(conf, attrs, image_dir, todo, writer, opts) -> list[str]:
+    """Detect on Ray workers; this process writes each chunk's items. The unreadable images."""
+    chunk = parallel.chunk_size_for(opts, len(todo), DEFAULT_CHUNK_IMAGES)
+    opts = dataclasses.replace(opts, chunk_size=chunk)
+    bad: list[str] = []
+
+    def write(result: dict) -> None:
+        writer.write_many(result["items"])
+        for message in result["bad"]:
+            logger.error("%s", message)
+        bad.extend(result["bad"])
+
+    factory = functools.partial(DetectWorker, conf, attrs, image_dir)
+    parallel.run_chunks(factory, todo, opts, write, desc="objects", unit="img")
+    return bad
+
+
 def main(
     conf: Mapping[str, Any],
     image_dir: str | Path,
@@ -485,8 +554,16 @@ def main(
     image_list: str | Path | Iterable[str] | None = None,
     objects_path: str | Path | None = None,
     overwrite: bool = False,
+    workers: int = 0,
+    ray_address: str | None = None,
+    ray: dict | None = None,
 ) -> Path:
-    """Run the object-store stage on a folder of images; returns the path of objects.h5."""
+    """Run the object-store stage on a folder of images; returns the path of objects.h5.
+
+    ``workers`` N >= 1 runs it on N Ray actors (``ray_address``, ``ray``: see
+    ``match_features.main``); this process writes the store.
+    """
+    opts = parallel.ray_options(workers, ray_address, ray)
     image_dir = Path(image_dir)
     if objects_path is None:
         if export_dir is None:
@@ -498,8 +575,11 @@ def main(
     logger.info(
         "Detecting objects in %d images with conf:\n%s", len(names), json.dumps(conf, default=str)
     )
-    pipeline = ObjectPipeline(conf)
-    return run_pipeline(pipeline, image_dir, names, objects_path, overwrite=overwrite)
+    # the driver of a Ray run needs the pipeline for its settings only: it stays on the CPU
+    pipeline = ObjectPipeline(conf if opts is None else {**conf, "device": "cpu"})
+    return run_pipeline(
+        pipeline, image_dir, names, objects_path, overwrite=overwrite, opts=opts, worker_conf=conf
+    )
 
 
 def import_detections(
@@ -573,10 +653,14 @@ def cli(argv: list[str] | None = None) -> Path:
         help="import external detections (COCO JSON or text) instead of detecting",
     )
     parser.add_argument("--overwrite", action="store_true")
+    parser.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cuda if any)")
+    parallel.add_cli_options(parser)
     args = parser.parse_args(argv)
     conf = copy.deepcopy(confs[args.conf])
     if args.weights is not None:
         conf["descriptor"]["weights"] = str(args.weights)
+    if args.device is not None:
+        conf["device"] = args.device
     if args.objects_path is None and args.export_dir is None:
         parser.error("give --out OBJECTS.h5 (or --export_dir)")
     if args.detections is not None:
@@ -590,6 +674,7 @@ def cli(argv: list[str] | None = None) -> Path:
         args.image_list,
         args.objects_path,
         args.overwrite,
+        **parallel.cli_kwargs(args),
     )
 
 

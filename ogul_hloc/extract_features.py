@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
+import functools
 from pathlib import Path
 
 import cv2
@@ -10,7 +13,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger
+from . import logger, parallel
 from .utils.base_model import dynamic_load, merge_confs
 from .utils.colmap_output import colmap_output
 from .utils.io import (
@@ -74,8 +77,8 @@ def build_extractor(conf: dict):
     return dynamic_load("ogul_hloc.extractors", name)(model_conf)
 
 
-# where the weights lie does not change the features
-_CONF_IGNORED = ("weights",)
+# where the weights lie and where the model runs do not change the features
+_CONF_IGNORED = ("weights", "device")
 
 
 def features_fingerprint(conf: dict, as_half: bool) -> dict:
@@ -127,13 +130,18 @@ def main(
     feature_path: str | Path | None = None,
     overwrite: bool = False,
     verbose: bool = False,
+    workers: int = 0,
+    ray_address: str | None = None,
+    ray: dict | None = None,
 ) -> Path:
     """Extract features of every image (or of image_list) into feature_path; resumable.
 
     Resuming a store written with another conf is refused (``overwrite=True`` replaces the
     whole store). Unreadable images are skipped and named in an error at the end.
-    COLMAP's own log lines (pycolmap SIFT) are shown only when ``verbose``.
+    COLMAP's own log lines (pycolmap SIFT) are shown only when ``verbose``. ``workers`` N >= 1
+    extracts on N Ray actors (``ray_address``, ``ray``: see ``match_features.main``).
     """
+    opts = parallel.ray_options(workers, ray_address, ray)
     conf = merge_confs({"preprocessing": {"grayscale": False, "resize_max": None}}, conf)
     image_dir = Path(image_dir)
     if feature_path is None:
@@ -157,20 +165,23 @@ def main(
             len(todo),
             feature_path,
         )
-        with colmap_output(verbose):
-            model = build_extractor(conf)
-        pre = conf["preprocessing"]
-        for name in tqdm(todo, desc="extract", unit="img"):
-            try:
-                image, size, scale = load_image_tensor(
-                    image_dir / name, pre["grayscale"], pre["resize_max"]
-                )
-            except InputError as e:
-                logger.error("%s", e)
-                bad.append(f"{name} ({e})")
-                continue
-            pred = finish_prediction(name, model({"image": image}), size, scale, as_half)
-            store.write(name, pred)
+        if opts is not None:
+            bad = _extract_parallel(conf, image_dir, todo, as_half, verbose, store, opts)
+        else:
+            with colmap_output(verbose):
+                model = build_extractor(conf)
+            pre = conf["preprocessing"]
+            for name in tqdm(todo, desc="extract", unit="img"):
+                try:
+                    image, size, scale = load_image_tensor(
+                        image_dir / name, pre["grayscale"], pre["resize_max"]
+                    )
+                except InputError as e:
+                    logger.error("%s", e)
+                    bad.append(f"{name} ({e})")
+                    continue
+                pred = finish_prediction(name, model({"image": image}), size, scale, as_half)
+                store.write(name, pred)
     if bad:
         raise InputError(
             f"{len(bad)} of {len(todo)} images could not be read and have no features in "
@@ -178,6 +189,55 @@ def main(
         )
     logger.info("Finished extraction into %s", feature_path)
     return feature_path
+
+
+# images per Ray task
+DEFAULT_CHUNK_IMAGES = 4
+
+
+class ExtractWorker:
+    """A Ray worker's payload: the extractor, built once on ``device`` (unless the conf names
+    one); a chunk of image names → their store items, and the unreadable images."""
+
+    def __init__(self, conf: dict, image_dir: Path, as_half: bool, verbose: bool, device):
+        conf = copy.deepcopy(conf)
+        if conf["model"].get("device") is None:
+            conf["model"]["device"] = device
+        with colmap_output(verbose):
+            self.model = build_extractor(conf)
+        self.pre, self.image_dir, self.as_half = conf["preprocessing"], image_dir, as_half
+
+    def __call__(self, names: list[str]) -> dict:
+        """{"items": [(name, prediction, None)], "bad": ["name (error)"]}."""
+        items, bad = [], []
+        for name in names:
+            try:
+                image, size, scale = load_image_tensor(
+                    self.image_dir / name, self.pre["grayscale"], self.pre["resize_max"]
+                )
+            except InputError as e:
+                bad.append(f"{name} ({e})")
+                continue
+            pred = finish_prediction(name, self.model({"image": image}), size, scale, self.as_half)
+            items.append((name, pred, None))
+        return {"items": items, "bad": bad}
+
+
+def _extract_parallel(conf, image_dir, todo, as_half, verbose, store, opts) -> list[str]:
+    """Extract on Ray workers; this process writes each chunk's items. The unreadable images."""
+    chunk = parallel.chunk_size_for(opts, len(todo), DEFAULT_CHUNK_IMAGES)
+    opts = dataclasses.replace(opts, chunk_size=chunk)
+    bad: list[str] = []
+
+    def write(result: dict) -> None:
+        store.write_many(result["items"])
+        for message in result["bad"]:
+            logger.error("%s", message)
+        bad.extend(result["bad"])
+
+    factory = functools.partial(ExtractWorker, conf, image_dir, as_half, verbose)
+    parallel.run_chunks(factory, todo, opts, write, desc="extract", unit="img")
+    return bad
 
 
 def _as_path(value) -> Path | None:
@@ -193,14 +253,19 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--weights", type=Path, default=None, help="ALIKED weights file or folder")
     p.add_argument("--image-list", type=Path, default=None)
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cuda if any)")
+    parallel.add_cli_options(p)
     args = p.parse_args(argv)
     conf = merge_confs(confs[args.conf], {})
     if args.weights is not None:
         conf["model"]["weights"] = str(args.weights)
+    if args.device is not None:
+        conf["model"]["device"] = args.device
     return main(
         conf,
         args.images,
         feature_path=args.out,
         image_list=args.image_list,
         overwrite=args.overwrite,
+        **parallel.cli_kwargs(args),
     )

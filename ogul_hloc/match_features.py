@@ -3,15 +3,19 @@
 from __future__ import annotations
 
 import argparse
+import copy
+import dataclasses
+import functools
 import json
 from collections import OrderedDict
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
-from . import logger
+from . import logger, parallel
 from .utils.base_model import dynamic_load, merge_confs
 from .utils.io import (
     InputError,
@@ -53,40 +57,94 @@ confs = {
 }
 
 
-class FeatureCache:
-    """A small LRU cache of per-image feature dicts read from features files.
+def _nbytes(value: Any) -> int:
+    """Bytes held by a cached value (numpy arrays in dicts and tuples)."""
+    if isinstance(value, np.ndarray):
+        return value.nbytes
+    if isinstance(value, dict):
+        return sum(_nbytes(v) for v in value.values())
+    if isinstance(value, (tuple, list)):
+        return sum(_nbytes(v) for v in value)
+    return 0
 
-    Keypoints whose coordinates or descriptor are NaN/Inf are left unmatched: ``get`` returns
-    the finite ones and their indices in the store, with one warning per image that counts them.
+
+class ByteLRU:
+    """An LRU mapping bounded by its number of entries and by the bytes of their arrays.
+
+    A value larger than ``max_bytes`` on its own is not kept.
     """
 
-    def __init__(self, size: int = 64):
-        self.size = size
-        self.items: OrderedDict[tuple[str, str], tuple[dict, np.ndarray | None, int]] = (
-            OrderedDict()
-        )
+    def __init__(self, size: int, max_bytes: int | None):
+        self.size, self.max_bytes = size, max_bytes
+        self.data: OrderedDict[Any, Any] = OrderedDict()
+        self.sizes: dict[Any, int] = {}
+        self.nbytes = 0
+
+    def __contains__(self, key: Any) -> bool:
+        return key in self.data
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def get(self, key: Any) -> Any:
+        """The value of key (now the most recently used)."""
+        self.data.move_to_end(key)
+        return self.data[key]
+
+    def put(self, key: Any, value: Any) -> None:
+        """Insert value, then drop the least recently used entries beyond the bounds."""
+        n = _nbytes(value)
+        if self.max_bytes is not None and n > self.max_bytes:
+            return
+        if key in self.data:
+            self.nbytes -= self.sizes[key]
+        self.data[key], self.sizes[key] = value, n
+        self.data.move_to_end(key)
+        self.nbytes += n
+        while len(self.data) > self.size or (
+            self.max_bytes is not None and self.nbytes > self.max_bytes
+        ):
+            old, _ = self.data.popitem(last=False)
+            self.nbytes -= self.sizes.pop(old)
+
+
+# per-process (per-worker) bound of each view of the feature cache
+DEFAULT_CACHE_BYTES = 256 << 20
+
+
+class FeatureCache:
+    """An LRU cache of per-image feature dicts read from features files, bounded in bytes.
+
+    Each view (``get``: as stored, ``get_finite``: finite keypoints) keeps at most ``size``
+    images and ``max_bytes`` bytes of arrays, the least recently used going first. Keypoints
+    whose coordinates or descriptor are NaN/Inf are left unmatched: ``get_finite`` returns the
+    finite ones and their indices in the store, with one warning per image that counts them.
+    ``reads`` counts the images read from the stores (cache misses).
+    """
+
+    def __init__(self, size: int = 64, max_bytes: int | None = DEFAULT_CACHE_BYTES):
+        self.items = ByteLRU(size, max_bytes)
+        self.raw = ByteLRU(size, max_bytes)
         self.warned: set[tuple[str, str]] = set()
-        self.raw: OrderedDict[tuple[str, str], dict] = OrderedDict()
+        self.reads = 0
 
     def get(self, path: Path, name: str) -> dict:
         """Features of one image (cached), all keypoints included."""
         key = (str(path), name)
         if key in self.raw:
-            self.raw.move_to_end(key)
-            return self.raw[key]
+            return self.raw.get(key)
         feats = read_features(path, name)
-        self.raw[key] = feats
-        if len(self.raw) > self.size:
-            self.raw.popitem(last=False)
+        self.reads += 1
+        self.raw.put(key, feats)
         return feats
 
     def get_finite(self, path: Path, name: str) -> tuple[dict, np.ndarray | None, int]:
         """(finite features, their store indices or None when all are finite, N in the store)."""
         key = (str(path), name)
         if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
+            return self.items.get(key)
         feats = read_features(path, name)
+        self.reads += 1
         n = len(feats["keypoints"])
         ok = finite_keypoints(feats)
         idx = None
@@ -103,10 +161,9 @@ class FeatureCache:
                     n - len(idx),
                     n,
                 )
-        self.items[key] = (feats, idx, n)
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
-        return self.items[key]
+        value = (feats, idx, n)
+        self.items.put(key, value)
+        return value
 
 
 _PER_KEYPOINT = ("keypoints", "scores", "scales", "oris")
@@ -163,8 +220,9 @@ def make_data(feats0: dict, feats1: dict, name0: str, name1: str) -> dict:
     return data
 
 
-# where a store lives does not change the matches (its identity is in the inputs)
-_CONF_IGNORED = ("objects",)
+# where a store lives does not change the matches (its identity is in the inputs), nor where
+# the matcher runs
+_CONF_IGNORED = ("objects", "device")
 
 
 def conf_fingerprint(model_conf: dict) -> str:
@@ -292,12 +350,19 @@ def main(
     matches: str | Path | None = None,
     features_ref: str | Path | None = None,
     overwrite: bool = False,
+    workers: int = 0,
+    ray_address: str | None = None,
+    ray: dict | None = None,
 ) -> Path:
     """Match every pair of a pairs file and write matches0/matching_scores0 per pair.
 
     Resuming a matches file written with another matcher conf or other input stores is
     refused, naming the differing keys; ``overwrite=True`` replaces the whole store.
+    ``workers`` N >= 1 matches on N Ray actors (``ray_address``: None starts a local Ray,
+    ``auto`` joins a cluster; ``ray``: more ``parallel.RayOptions``); this process still
+    writes the one store, item for item as the single-process path.
     """
+    opts = parallel.ray_options(workers, ray_address, ray)
     pairs = Path(pairs)
     if isinstance(features, Path) or Path(str(features)).suffix == ".h5":
         features_q = Path(features)
@@ -326,12 +391,70 @@ def main(
             logger.info("Skipping matching: all pairs are in %s", matches)
             return matches
         logger.info("Matching %d pairs with %s into %s", len(todo), conf["model"]["name"], matches)
-        cache = FeatureCache()
-        for a, b in tqdm(todo, desc="match", unit="pair"):
-            m0, s0, extra = match_pair(model, cache, features_q, features_r, a, b)
-            store.write(*matches_item(a, b, m0, s0, extra))
+        if opts is not None:
+            del model  # each worker builds its own
+            _match_parallel(conf, todo, features_q, features_r, store, opts)
+        else:
+            cache = FeatureCache()
+            for a, b in tqdm(todo, desc="match", unit="pair"):
+                m0, s0, extra = match_pair(model, cache, features_q, features_r, a, b)
+                store.write(*matches_item(a, b, m0, s0, extra))
     logger.info("Finished matching into %s", matches)
     return matches
+
+
+# pairs per Ray task (see ogul_hloc/benchmarks/scale.py's chunk-size measurement)
+DEFAULT_CHUNK_PAIRS = 16
+
+
+class MatchWorker:
+    """A Ray worker's payload: the matcher, built once on ``device`` (unless the conf names
+    one), and a feature cache bounded in bytes; a chunk of pairs → their store items."""
+
+    def __init__(self, conf: dict, features_q: Path, features_r: Path, cache_bytes: int, device):
+        conf = copy.deepcopy(conf)
+        if conf["model"].get("device") is None:
+            conf["model"]["device"] = device
+        self.model = build_matcher(conf)
+        self.cache = FeatureCache(max_bytes=cache_bytes)
+        self.features_q, self.features_r = features_q, features_r
+
+    def __call__(self, pairs: list[tuple[str, str]]) -> dict:
+        """Store items of the pairs (pair key, datasets, names), and the cache counters."""
+        items = []
+        for a, b in pairs:
+            m0, s0, extra = match_pair(
+                self.model, self.cache, self.features_q, self.features_r, a, b
+            )
+            items.append(matches_item(a, b, m0, s0, extra))
+        stats = {"feature_reads": self.cache.reads, "cache_bytes": self.cache.items.nbytes}
+        return {"items": items, "bad": [], "stats": stats}
+
+
+def schedule_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Pairs grouped by their first image (in order of first appearance), so that a worker's
+    chunks reuse the images it has cached."""
+    first: dict[str, int] = {}
+    for a, _ in pairs:
+        first.setdefault(a, len(first))
+    return sorted(pairs, key=lambda p: first[p[0]])
+
+
+def _match_parallel(conf, todo, features_q, features_r, store, opts) -> dict:
+    """Match the pairs on Ray workers; this process writes each chunk's items."""
+    chunk = parallel.chunk_size_for(opts, len(todo), DEFAULT_CHUNK_PAIRS)
+    opts = dataclasses.replace(opts, chunk_size=chunk)
+    factory = functools.partial(
+        MatchWorker, conf, features_q, features_r, int(opts.cache_mb * (1 << 20))
+    )
+    return parallel.run_chunks(
+        factory,
+        schedule_pairs(todo),
+        opts,
+        lambda result: store.write_many(result["items"]),
+        desc="match",
+        unit="pair",
+    )
 
 
 def match_from_paths(
@@ -364,12 +487,16 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--objects", type=Path, default=None, help="object store (ogul)")
     p.add_argument("--images", type=Path, default=None, help="image root: evidence (ogul)")
     p.add_argument("--overwrite", action="store_true")
+    p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cuda if any)")
+    parallel.add_cli_options(p)
     args = p.parse_args(argv)
     conf = merge_confs(confs[args.conf], {})
     if args.objects is not None:
         conf["model"]["objects"] = str(args.objects)
     if args.images is not None:
         conf["model"]["images"] = str(args.images)
+    if args.device is not None:
+        conf["model"]["device"] = args.device
     return main(
         conf,
         args.pairs,
@@ -377,4 +504,5 @@ def cli(argv: list[str] | None = None) -> Path:
         matches=args.out,
         features_ref=args.features_ref,
         overwrite=args.overwrite,
+        **parallel.cli_kwargs(args),
     )

@@ -19,6 +19,7 @@ from . import (
     logger,
     match_features,
     pairs_from_poses,
+    parallel,
     triangulation,
 )
 from .config import load_conf, resolve_stage_conf
@@ -51,6 +52,12 @@ default_pipeline_conf: dict[str, Any] = {
     "triangulation": {"max_error": 4.0},
     "localization": {"ransac_thresh": 12.0},
     "night_key": "night",
+    # Ray: extract, detect and match on `workers` actors (0: this process alone) of the cluster
+    # at `ray_address` (None: a local Ray started for the run; "auto": the running cluster);
+    # `ray`: more options of ogul_hloc.parallel.RayOptions (gpus_per_worker, chunk_size, ...)
+    "workers": 0,
+    "ray_address": None,
+    "ray": {},
 }
 
 
@@ -185,8 +192,19 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
     ``queries_with_intrinsics.txt`` and optionally ``gt_poses.txt``.
     """
     conf = resolve(conf)
-    dataset, outputs = Path(dataset), Path(outputs)
+    with parallel.maybe_session(ray_kwargs(conf)):
+        return _run(conf, Path(dataset), Path(outputs))
+
+
+def ray_kwargs(conf: dict) -> dict:
+    """The workers / ray_address / ray arguments of the stages, from a resolved config."""
+    return {"workers": conf["workers"], "ray_address": conf["ray_address"], "ray": conf["ray"]}
+
+
+def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
+    """``run`` on a resolved config (inside the run's Ray session when it has workers)."""
     outputs.mkdir(parents=True, exist_ok=True)
+    ray = ray_kwargs(conf)
     images = dataset / "images"
     reference = pycolmap.Reconstruction(str(dataset / "sfm_reference"))
     queries_file = dataset / "queries_with_intrinsics.txt"
@@ -196,13 +214,13 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
     fconf, mconf, oconf = conf["features"], conf["matcher"], conf["objects"]
     with timer("extract"):
         features = extract_features.main(
-            fconf, images, image_list=names, feature_path=outputs / f"{fconf['output']}.h5"
+            fconf, images, image_list=names, feature_path=outputs / f"{fconf['output']}.h5", **ray
         )
     tag = f"{fconf['output']}_{mconf['output']}"
     if oconf is not None:
         out = outputs / f"{oconf.get('output', 'objects')}.h5"
         with timer("objects"):
-            objects = detect_objects.main(oconf, images, image_list=names, objects_path=out)
+            objects = detect_objects.main(oconf, images, image_list=names, objects_path=out, **ray)
         mconf["model"]["objects"] = str(objects)
         if mconf["model"]["name"] == "ogul":  # image evidence of the homographies
             mconf["model"].setdefault("images", str(images))
@@ -213,7 +231,7 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
     qtag = tag + ("_retrieval" if retrieval_recall is not None else "")  # other query pairs
     with timer("match_db"):
         sfm_matches = match_features.main(
-            mconf, sfm_pairs, features, matches=outputs / f"{tag}_db.h5"
+            mconf, sfm_pairs, features, matches=outputs / f"{tag}_db.h5", **ray
         )
     with timer("triangulate"):
         sfm = triangulation.main(
@@ -227,7 +245,7 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
         )
     with timer("match_query"):
         loc_matches = match_features.main(
-            mconf, loc_pairs, features, matches=outputs / f"{qtag}_query.h5"
+            mconf, loc_pairs, features, matches=outputs / f"{qtag}_query.h5", **ray
         )
     with timer("localize"):
         results = localize_sfm.main(
@@ -309,10 +327,28 @@ def run_photos(
     needs them), localizes the queries with intrinsics from EXIF (or inferred) and writes
     OUT/poses.txt, OUT/localization.json and OUT/model_with_queries.png. Every stage resumes.
     """
+    conf = resolve(conf)
+    with parallel.maybe_session(ray_kwargs(conf)):
+        return _run_photos(
+            conf,
+            images,
+            queries,
+            outputs,
+            num_sfm_matched,
+            num_loc_matched,
+            exhaustive_below,
+            verbose,
+        )
+
+
+def _run_photos(
+    conf, images, queries, outputs, num_sfm_matched, num_loc_matched, exhaustive_below, verbose
+) -> dict[str, dict]:
+    """``run_photos`` on a resolved config (inside the run's Ray session when it has workers)."""
     from . import pairs_from_retrieval, reconstruction
     from .viz_localization import plot_model_with_queries
 
-    conf = resolve(conf)
+    ray = ray_kwargs(conf)
     images, queries, outputs = Path(images), Path(queries), Path(outputs)
     for d, what in ((images, "images"), (queries, "queries")):
         if not d.is_dir():
@@ -333,7 +369,7 @@ def run_photos(
     if sfm is None:
         raise RuntimeError(f"No model could be reconstructed from the photos in {images}")
     feats = extract_features.main(
-        fconf, root, image_list=db + qs, feature_path=outputs / f"{fconf['output']}.h5"
+        fconf, root, image_list=db + qs, feature_path=outputs / f"{fconf['output']}.h5", **ray
     )
     loc_pairs = pairs_from_retrieval.main(
         feats,
@@ -346,12 +382,14 @@ def run_photos(
     tag = f"{fconf['output']}_{mconf['output']}"
     if oconf is not None:
         out = outputs / f"{oconf.get('output', 'objects')}.h5"
-        objects = detect_objects.main(oconf, root, image_list=db + qs, objects_path=out)
+        objects = detect_objects.main(oconf, root, image_list=db + qs, objects_path=out, **ray)
         mconf["model"]["objects"] = str(objects)
         if mconf["model"]["name"] == "ogul":  # image evidence of the homographies
             mconf["model"].setdefault("images", str(root))
         tag += f"_{oconf.get('output', 'objects')}"
-    loc_matches = match_features.main(mconf, loc_pairs, feats, matches=outputs / f"{tag}_query.h5")
+    loc_matches = match_features.main(
+        mconf, loc_pairs, feats, matches=outputs / f"{tag}_query.h5", **ray
+    )
     results = localize_sfm.main(
         sfm,
         query_intrinsics(root, qs, outputs / "queries_with_intrinsics.txt"),

@@ -108,3 +108,20 @@ def test_upward_imports_are_caught():
     assert violations("ogul_hloc.geometry.lines", "from .quads import polygon_area\n") == []
     assert violations("ogul_hloc.demo", "from .synth import City\nfrom . import pipeline\n") == []
     assert violations("ogul_hloc.utils.io", "from ..ogul import guided\n")
+
+
+def test_ray_is_imported_by_the_engine_only():
+    """Ray lives in ``ogul_hloc/parallel.py``; the algorithm layers and the stages never
+    import it (the stages hand their workers to the engine), so nothing needs Ray but
+    ``--workers``."""
+    users = []
+    for path in sorted(PACKAGE.rglob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [a.name for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                names = [node.module or ""]
+            if any(n == "ray" or n.startswith("ray.") for n in names):
+                users.append(path.relative_to(PACKAGE).as_posix())
+    assert set(users) == {"parallel.py"}, users

@@ -115,9 +115,9 @@ def test_guided_matching_beats_nn_by_night(night_pair):
     out = OGuL({"additional_matches": False})(data)
     m0 = out["matches0"][0].numpy()
     rec_g, prec_g = recall_precision(m0, s["gt"])
-    rec_nn, _ = recall_precision(NearestNeighbor()(data)["matches0"][0].numpy(), s["gt"])
+    rec_nn, _ = recall_precision(NearestNeighbor()(data)["matches0"][0].cpu().numpy(), s["gt"])
     rec_nr, _ = recall_precision(
-        NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].numpy(), s["gt"]
+        NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].cpu().numpy(), s["gt"]
     )
     assert rec_g > 0.8 and prec_g > 0.7
     assert rec_g > 2 * rec_nn and rec_g > 10 * rec_nr
@@ -142,7 +142,7 @@ def test_additional_matches_only_on_unused_features(night_pair):
 def test_keep_mutual_nn_keeps_every_mutual_match_and_guided_fills_in(night_pair):
     s = night_pair
     data = _data(s)
-    nn = NearestNeighbor()(data)["matches0"][0].numpy()
+    nn = NearestNeighbor()(data)["matches0"][0].cpu().numpy()
     has_nn = nn >= 0
     out = OGuL({"keep_mutual_nn": True})(data)
     m0 = out["matches0"][0].numpy()
@@ -380,7 +380,7 @@ def test_guided_matching_on_synthetic_city_night(city):
     out = OGuL({"K": 1, "additional_matches": False})(data)
     assert len(out["diagnostics"]["homographies"]) >= 1
     true_guided = n_true(out["matches0"][0].numpy())
-    true_nn = n_true(NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].numpy())
+    true_nn = n_true(NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].cpu().numpy())
     assert true_guided >= 5 and true_guided >= 3 * max(true_nn, 1)
 
 

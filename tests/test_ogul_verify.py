@@ -144,7 +144,7 @@ def test_ecc_refinement_reduces_the_error_of_a_perturbed_homography(facade_pair)
 def test_unverified_homography_never_replaces_an_nn_match():
     s = make_facade_pair(1, grid=(3, 4), n_points=1500, n_clutter=1000, desc_noise1=3.0)
     data = matcher_data(s)
-    nn = NearestNeighbor()(data)["matches0"][0].numpy()
+    nn = NearestNeighbor()(data)["matches0"][0].cpu().numpy()
     has_nn = nn >= 0
     for preset in ({}, {"keep_mutual_nn": True, "unverified": "drop"}):
         # nothing can pass: every box homography is unverified

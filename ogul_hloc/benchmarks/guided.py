@@ -47,13 +47,13 @@ def synth() -> None:
             data = _data(s)
             for k, c in confs.items():
                 if c is None:
-                    m0 = NearestNeighbor()(data)["matches0"][0].numpy()
+                    m0 = NearestNeighbor()(data)["matches0"][0].cpu().numpy()
                     res[k].append(recall_precision(m0, s["gt"]) + (np.nan,))
                     continue
                 out = OGuL({**c, "additional_matches": False})(data)
                 hs = out["diagnostics"]["homographies"]
                 e = corner_error(hs[0], s["H"], s["facade_pts0"]) if len(hs) else np.nan
-                res[k].append(recall_precision(out["matches0"][0].numpy(), s["gt"]) + (e,))
+                res[k].append(recall_precision(out["matches0"][0].cpu().numpy(), s["gt"]) + (e,))
         print(f"corner noise {cn} px, image-1 descriptor noise {dn}:")
         for k, v in res.items():
             v = np.array(v)
@@ -133,7 +133,7 @@ def wglbs(root: Path, seeds: int = 3, corner_noise: float = 3.0, whole_image: bo
         H_or, _ = cv2.findHomography(gt[:, :2], gt[:, 2:], cv2.RANSAC, 15.0)
         data = {"descriptors0": torch.from_numpy(desc0)[None]}
         data["descriptors1"] = torch.from_numpy(desc1)[None]
-        m_nn = NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].numpy()
+        m_nn = NearestNeighbor({"ratio_threshold": 0.9})(data)["matches0"][0].cpu().numpy()
         res["NN mutual ratio .9"].append(_epi_recall(m_nn, kp0, kp1, gt))
         for seed in range(seeds):
             H_box, q0 = _two_box_homography(gt, H_or, 0.04 * max(w0, h0), corner_noise, seed)

@@ -124,7 +124,7 @@ def match_pair(model, cache, feats: Path, a: str, b: str):
     t = time.perf_counter()
     pred = model(data)
     dt = time.perf_counter() - t
-    m0 = pred["matches0"][0].numpy()
+    m0 = pred["matches0"][0].cpu().numpy()
     idx = np.where(m0 > -1)[0]
     return f0["keypoints"][idx], f1["keypoints"][m0[idx]], dt, pred.get("diagnostics") or {}
 

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 
 from .. import logger
 from ..geometry.quads import quad_areas
+from ..utils.device import resolve_device
 from ..utils.image import as_rgb, resize_max
 from ..utils.weights import WEIGHTS_DIR_ENV, load_aliked, weights_file
 
@@ -188,7 +189,10 @@ def _weights_or_error(backbone: str, weights: str | Path | None, filename: str) 
 
 
 class AlikedBackbone(DenseBackbone):
-    """kornia ALIKED's L2-normalised dense feature map (128-d for n16/n32, 64 for t16)."""
+    """kornia ALIKED's L2-normalised dense feature map (128-d for n16/n32, 64 for t16).
+
+    Runs on ``device`` (None: CUDA when available); the map stays there for the pooling.
+    """
 
     name = "aliked"
 
@@ -197,11 +201,13 @@ class AlikedBackbone(DenseBackbone):
         weights: str | Path | None = None,
         model_name: str = "aliked-n16",
         resize_max: int | None = 640,
+        device: str | None = None,
     ):
         super().__init__(resize_max)
         self.model_name = model_name
         self.weights = weights_file("aliked", f"{model_name}.pth", weights)
-        self.net = load_aliked(model_name, self.weights)
+        self.device = resolve_device(device)
+        self.net = load_aliked(model_name, self.weights).to(self.device)
         self.dim = int(self.net.conv1.out_channels * 4)
 
     def settings(self) -> dict:
@@ -210,7 +216,7 @@ class AlikedBackbone(DenseBackbone):
         return {**super().settings(), "model_name": self.model_name, "weights": source}
 
     def _dense(self, image: np.ndarray) -> torch.Tensor:
-        x = torch.from_numpy(image).permute(2, 0, 1)[None].float() / 255.0
+        x = torch.from_numpy(image).permute(2, 0, 1)[None].float().to(self.device) / 255.0
         fmap, _ = self.net.extract_dense_map(x)
         return fmap
 
@@ -262,20 +268,27 @@ def load_d2net_state(path: str | Path) -> dict:
 
 
 class D2NetBackbone(DenseBackbone):
-    """D2-Net (VGG16 to conv4_3, caffe preprocessing) 512-d dense map at 1/4 resolution."""
+    """D2-Net (VGG16 to conv4_3, caffe preprocessing) 512-d dense map at 1/4 resolution, on
+    ``device`` (None: CUDA when available)."""
 
     name = "d2net"
     dim = 512
 
-    def __init__(self, weights: str | Path | None = None, resize_max: int | None = 640):
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        resize_max: int | None = 640,
+        device: str | None = None,
+    ):
         super().__init__(resize_max)
+        self.device = resolve_device(device)
         self.weights = _weights_or_error("d2net", weights, "d2_tf.pth")
         self.net = D2NetModel()
         try:
             self.net.load_state_dict(load_d2net_state(self.weights), strict=True)
         except Exception as e:
             raise RuntimeError(f"Cannot load D2-Net weights from {self.weights}: {e}") from e
-        self.net.eval()
+        self.net.eval().to(self.device)
 
     def settings(self) -> dict:
         """JSON-serialisable settings stored in the object store attrs."""
@@ -284,7 +297,7 @@ class D2NetBackbone(DenseBackbone):
     def _dense(self, image: np.ndarray) -> torch.Tensor:
         bgr = image[..., ::-1].astype(np.float32) - np.array([103.939, 116.779, 123.68], np.float32)
         x = torch.from_numpy(np.ascontiguousarray(bgr)).permute(2, 0, 1)[None]
-        return self.net(x)
+        return self.net(x.to(self.device))
 
 
 class RawBackbone(DenseBackbone):
@@ -343,6 +356,7 @@ def _cached_backbone(name: str, weights: str | None, kwargs: tuple) -> DenseBack
     if name == "raw":
         if weights is not None:
             logger.warning("Backbone 'raw' takes no weights; ignoring %s", weights)
+        kw.pop("device", None)  # numpy maps: nothing to place
         return RawBackbone(**kw)
     raise ValueError(f"Unknown box-descriptor backbone '{name}'; expected one of {BACKBONES}")
 

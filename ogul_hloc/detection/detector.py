@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .. import logger
+from ..utils.device import resolve_device
 from ..utils.image import as_rgb, resize_to, unscale_boxes
 from .model import build_model, decode, fuse_batchnorm
 from .mser import MserDetector
@@ -60,7 +61,8 @@ def mirror_output(out: torch.Tensor) -> torch.Tensor:
 
 
 class WindowDetector:
-    """The learned WindowNet detector (CenterNet-style, stride 4)."""
+    """The learned WindowNet detector (CenterNet-style, stride 4), on ``device`` (None: CUDA
+    when available); the decoded boxes come back to the CPU."""
 
     name = "windownet"
 
@@ -71,8 +73,10 @@ class WindowDetector:
         base_size: int | None = 512,
         meta: dict | None = None,
         flip_scales: tuple[float, ...] = (),
+        device: str | torch.device | None = None,
     ):
-        self.model = model.eval()
+        self.device = resolve_device(device)
+        self.model = model.eval().to(self.device)
         self.score_threshold = float(score_threshold)
         self.base_size = base_size
         self.meta = meta or {}
@@ -81,7 +85,11 @@ class WindowDetector:
 
     @classmethod
     def from_file(
-        cls, path: Path | str, base_size: int | None = 512, flip_scales: tuple | None = None
+        cls,
+        path: Path | str,
+        base_size: int | None = 512,
+        flip_scales: tuple | None = None,
+        device: str | torch.device | None = None,
     ) -> WindowDetector:
         """Load a checkpoint written by `ogul_hloc.detection.train` (flip_scales None: its own)."""
         path = Path(path)
@@ -103,7 +111,8 @@ class WindowDetector:
             thr = thresholds[mode]
         elif tuple(flip_scales) != tuple(ckpt.get("flip_scales", ())):
             logger.warning(f"{path}: no threshold calibrated for {mode}; using {thr:.3f}")
-        return cls(fuse_batchnorm(model.eval()), thr, base_size, ckpt.get("meta", {}), flip_scales)
+        model = fuse_batchnorm(model.eval())
+        return cls(model, thr, base_size, ckpt.get("meta", {}), flip_scales, device)
 
     @torch.no_grad()
     def detect_single(
@@ -121,11 +130,12 @@ class WindowDetector:
         fx, fy = iw / w, ih / h
         ph, pw = -ih % 32, -iw % 32
         x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
-        x = torch.nn.functional.pad(x, (0, pw, 0, ph))
+        x = torch.nn.functional.pad(x, (0, pw, 0, ph)).to(self.device)
         out = self.model(x[None])[0]
         if scale in self.flip_scales:
             out = (out + mirror_output(self.model(x.flip(-1)[None])[0])) / 2
         boxes, scores = decode(out, score_threshold=min_score, topk=1000)
+        boxes, scores = boxes.cpu(), scores.cpu()
         boxes = unscale_boxes(boxes.numpy(), fx, fy)
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, w - 0.5)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, h - 0.5)
@@ -166,23 +176,27 @@ def detect(
 
 
 @lru_cache(maxsize=4)
-def _load_cached(path: str, base_size: int | None, flip_scales: tuple | None) -> WindowDetector:
-    return WindowDetector.from_file(path, base_size, flip_scales)
+def _load_cached(
+    path: str, base_size: int | None, flip_scales: tuple | None, device: str
+) -> WindowDetector:
+    return WindowDetector.from_file(path, base_size, flip_scales, device)
 
 
 def load_window_detector(
     path: Path | str | None = None,
     base_size: int | None = 512,
     flip_scales: list[float] | tuple[float, ...] | None = None,
+    device: str | torch.device | None = None,
 ):
     """Load WindowNet (default: the committed `ogul_hloc/weights/windownet.pt`), cached.
 
     ``flip_scales``: scales at which the mirrored image is also run and the outputs averaged
-    (None: the checkpoint's setting, chosen on the validation split).
+    (None: the checkpoint's setting, chosen on the validation split). ``device``: where it
+    runs (None: CUDA when available).
     """
     p = Path(path) if path is not None else WEIGHTS_PATH
     flips = None if flip_scales is None else tuple(float(f) for f in flip_scales)
-    det = _load_cached(str(p.resolve()), base_size, flips)
+    det = _load_cached(str(p.resolve()), base_size, flips, str(resolve_device(device)))
     logger.debug("window detector %s, threshold %.3f", p, det.score_threshold)
     return det
 

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from ..utils.base_model import BaseModel
+from ..utils.device import resolve_device
 from ..utils.weights import load_aliked
 
 
 class ALIKEDExtractor(BaseModel):
-    """kornia ALIKED: keypoints, scores and 128-d descriptors."""
+    """kornia ALIKED: keypoints, scores and 128-d descriptors, on ``device`` (None: CUDA when
+    available; the outputs stay there until the features are stored)."""
 
     default_conf = {
         "model_name": "aliked-n16",
@@ -15,6 +17,7 @@ class ALIKEDExtractor(BaseModel):
         "detection_threshold": 0.2,
         "nms_radius": 2,
         "weights": None,  # .pth file or folder; None: $OGUL_WEIGHTS_DIR/aliked or download
+        "device": None,
     }
     required_inputs = ["image"]
 
@@ -26,9 +29,11 @@ class ALIKEDExtractor(BaseModel):
             detection_threshold=conf["detection_threshold"],
             nms_radius=conf["nms_radius"],
         )
+        self.device = resolve_device(conf["device"])
+        self.net = self.net.to(self.device)
 
     def _forward(self, data: dict) -> dict:
-        image = data["image"]
+        image = data["image"].to(self.device)
         if image.shape[1] == 1:
             image = image.repeat(1, 3, 1, 1)
         feats = self.net(image)[0]

@@ -84,6 +84,8 @@ class OGuL(BaseModel):
         "nn": {"ratio_threshold": None, "distance_threshold": None, "do_mutual_check": True},
         # add the ``diagnostics`` arrays to the output
         "return_diagnostics": True,
+        # where the descriptor similarity runs (None: CUDA when available); the rest is CPU
+        "device": None,
         # appearance check (beyond the paper): drop a homography when at least nn_check_min_matches
         # confident NN matches (mutual, ratio nn_check_ratio) lie in its support and fewer than
         # nn_check_min_fraction of them agree with it within nn_check_radius px (a facade grid
@@ -137,7 +139,7 @@ class OGuL(BaseModel):
         nn_conf = self.conf["nn"]
         nn_args = (nn_conf["ratio_threshold"], nn_conf["distance_threshold"])
         nn_args = nn_args + (nn_conf["do_mutual_check"],)
-        sim = similarity_matrix(desc0, desc1)
+        sim = similarity_matrix(desc0, desc1, self.conf["device"]).cpu()
         obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
         boxes = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
         cand = boxes  # every box homography, before any check (diagnostics)

@@ -11,6 +11,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .. import logger
 from ..geometry.quads import polygon_area
+from ..utils.device import resolve_device
 from ..utils.nn import normalize_descriptors, select_matches
 from .homography import homography_ok, project
 
@@ -47,8 +48,17 @@ GUIDED_DEFAULTS = {
 }
 
 
-def similarity_matrix(desc0: torch.Tensor, desc1: torch.Tensor) -> torch.Tensor:
-    """Cosine similarity (N0, N1) of D×N descriptors, computed exactly as ``nn_match`` does."""
+def similarity_matrix(
+    desc0: torch.Tensor, desc1: torch.Tensor, device: str | torch.device | None = "keep"
+) -> torch.Tensor:
+    """Cosine similarity (N0, N1) of D×N descriptors, computed exactly as ``nn_match`` does.
+
+    ``device``: where to compute it and return it ("keep": where the descriptors lie; None:
+    CUDA when available).
+    """
+    if device != "keep":
+        dev = resolve_device(device)
+        desc0, desc1 = desc0.to(dev), desc1.to(dev)
     return normalize_descriptors(desc0).t() @ normalize_descriptors(desc1)
 
 

@@ -9,7 +9,9 @@ def find_nn(sim: torch.Tensor, ratio_thresh: float | None, distance_thresh: floa
     """Best match per row of a similarity matrix, with optional ratio and distance tests."""
     n0, n1 = sim.shape
     if n0 == 0 or n1 == 0:
-        return -torch.ones(n0, dtype=torch.long), torch.zeros(n0)
+        return -torch.ones(n0, dtype=torch.long, device=sim.device), torch.zeros(
+            n0, device=sim.device
+        )
     k = 2 if (ratio_thresh is not None and n1 >= 2) else 1
     sim_nn, ind_nn = sim.topk(k, dim=-1, largest=True)
     return select_matches(sim_nn, ind_nn, ratio_thresh, distance_thresh)
@@ -22,7 +24,7 @@ def normalize_descriptors(desc: torch.Tensor) -> torch.Tensor:
 
 def mutual_check(m0: torch.Tensor, m1: torch.Tensor) -> torch.Tensor:
     """Keep matches of m0 whose reverse match points back."""
-    inds0 = torch.arange(m0.shape[-1])
+    inds0 = torch.arange(m0.shape[-1], device=m0.device)
     valid = m0 > -1
     back = torch.where(valid, m1.gather(-1, m0.clamp(min=0)), torch.full_like(m0, -1))
     return torch.where(valid & (back == inds0), m0, torch.full_like(m0, -1))
@@ -33,12 +35,13 @@ def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
     n0, n1 = d0.shape[1], d1.shape[1]
     k = min(2, n1)
     kc = min(2, n0)
-    row_s = torch.empty(n0, k)
-    row_i = torch.empty(n0, k, dtype=torch.long)
     if n0 <= block:
         return top2(d0.t() @ d1)
-    col_s = torch.full((kc, n1), -float("inf"))
-    col_i = torch.zeros((kc, n1), dtype=torch.long)
+    dev = d0.device
+    row_s = torch.empty(n0, k, device=dev)
+    row_i = torch.empty(n0, k, dtype=torch.long, device=dev)
+    col_s = torch.full((kc, n1), -float("inf"), device=dev)
+    col_i = torch.zeros((kc, n1), dtype=torch.long, device=dev)
     for start in range(0, n0, block):
         sim = d0[:, start : start + block].t() @ d1
         s, i = sim.topk(k, dim=1)
@@ -72,7 +75,7 @@ def select_matches(sim_nn, ind_nn, ratio_thresh, distance_thresh):
     """Matches and scores from each row's top-1/top-2 (N, k) similarities and indices."""
     n = sim_nn.shape[0]
     dist_nn = (2 * (1 - sim_nn)).clamp(min=0).sqrt()
-    mask = torch.ones(n, dtype=torch.bool)
+    mask = torch.ones(n, dtype=torch.bool, device=sim_nn.device)
     if ratio_thresh is not None and sim_nn.shape[1] == 2:
         mask &= dist_nn[:, 0] <= ratio_thresh * dist_nn[:, 1]
     if distance_thresh is not None:
@@ -89,15 +92,18 @@ def nn_match(
     distance_threshold: float | None = None,
     do_mutual_check: bool = True,
     block: int | None = None,
+    device: str | torch.device | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Match D×N0 to D×N1 descriptors (L2-normalised here); returns matches0 and scores (N0,).
 
-    Works in row blocks, so memory stays bounded for tens of thousands of keypoints.
+    Runs on ``device`` (None: where desc0 lies) and returns tensors there. Works in row
+    blocks, so memory stays bounded for tens of thousands of keypoints.
     """
+    dev = desc0.device if device is None else torch.device(device)
     n0, n1 = desc0.shape[1], desc1.shape[1]
     if n0 == 0 or n1 == 0:
-        return -torch.ones(n0, dtype=torch.long), torch.zeros(n0)
-    desc0, desc1 = normalize_descriptors(desc0), normalize_descriptors(desc1)
+        return -torch.ones(n0, dtype=torch.long, device=dev), torch.zeros(n0, device=dev)
+    desc0, desc1 = normalize_descriptors(desc0.to(dev)), normalize_descriptors(desc1.to(dev))
     if block is None:  # keep each similarity block under ~256 MB
         block = max(256, (1 << 26) // max(n1, 1))
     row_s, row_i, col_s, col_i = _blockwise_top2(desc0, desc1, block)
