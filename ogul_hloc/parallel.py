@@ -157,7 +157,7 @@ def ray_session(opts: RayOptions) -> Iterator[Any]:
     and is shut down at the end; a joined cluster is left running.
     """
     ray = _import_ray()
-    if opts.address is not None:
+    if opts.address not in (None, "local"):
         _check_address(opts.address)
     if ray.is_initialized():
         yield ray
@@ -167,7 +167,7 @@ def ray_session(opts: RayOptions) -> Iterator[Any]:
         "logging_level": logging.WARNING,
         "log_to_driver": True,
     }
-    if opts.address is None:
+    if opts.address in (None, "local"):
         cpus = max(os.cpu_count() or 1, opts.workers * opts.threads_per_worker)
         kwargs.update(address="local", num_cpus=cpus, include_dashboard=False)
         if opts.object_store_mb:
@@ -307,14 +307,19 @@ def start_workers(ray: Any, factory: WorkerFactory, opts: RayOptions) -> tuple[l
     )
     device = "cuda" if gpus > 0 else "cpu"
     actors = [cls.remote(factory, opts.threads_per_worker, device) for _ in range(opts.workers)]
-    infos = [_get(ray, a.setup.remote()) for a in actors]
-    for info in infos:
-        if info["code"] != code_id():
-            raise WorkerCodeMismatch(
-                f"Ray worker pid {info['pid']} on {info['host']} imports ogul_hloc from "
-                f"{info['package']}, whose code differs from the driver's ({PACKAGE_ROOT}): "
-                "install the same ogul-hloc on every node, or share this checkout"
-            )
+    try:
+        infos = [_get(ray, a.setup.remote()) for a in actors]
+        for info in infos:
+            if info["code"] != code_id():
+                raise WorkerCodeMismatch(
+                    f"Ray worker pid {info['pid']} on {info['host']} imports ogul_hloc from "
+                    f"{info['package']}, whose code differs from the driver's ({PACKAGE_ROOT}): "
+                    "install the same ogul-hloc on every node, or share this checkout"
+                )
+    except BaseException:
+        for a in actors:
+            ray.kill(a, no_restart=True)
+        raise
     logger.info(
         "%d Ray workers ready on %s (device %s)",
         len(actors),

@@ -276,18 +276,19 @@ def measure_driver(work: Path, refs: dict, n_items: int, chunks: list[int], work
     """Ingest ceilings per item shape and chunk size, and the shard merge rate."""
     out = work / "ingest"
     out.mkdir(exist_ok=True)
-    shapes = {  # (store kind, a store holding real items of that shape, items to write)
-        "matches-ogul": ("matches", refs.get("match"), n_items),
-        "matches-nn": ("matches", refs.get("match-nn"), n_items),
-        "objects": ("objects", refs.get("detect"), n_items // 2),
-        "features": ("features", refs.get("extract"), max(n_items // 20, 50)),
+    pair_chunks = chunks or [match_features.DEFAULT_CHUNK_PAIRS]
+    shapes = {  # (store kind, a store holding real items of that shape, items, chunk sizes)
+        "matches-ogul": ("matches", refs.get("match"), n_items, pair_chunks),
+        "matches-nn": ("matches", refs.get("match-nn"), n_items, pair_chunks),
+        "objects": ("objects", refs.get("detect"), n_items // 2, [1, 16]),
+        "features": ("features", refs.get("extract"), max(n_items // 20, 50), [4, 16]),
     }
     res: dict[str, Any] = {"ingest": {}, "shard_merge": {}}
-    for shape, (kind, template, n) in shapes.items():
+    for shape, (kind, template, n, shape_chunks) in shapes.items():
         if template is None:
             continue
         rates = {}
-        for c in chunks or [match_features.DEFAULT_CHUNK_PAIRS]:
+        for c in shape_chunks:
             opts = parallel.RayOptions(workers=workers, chunk_size=c)
             rates[c] = measure_ingest(kind, template, n, opts, out / f"ingest-{shape}.h5")
             logger.info("Driver ingest %s, chunk %d: %.0f items/s", shape, c, rates[c])
