@@ -49,10 +49,15 @@ confs = {
     "adalam": {"output": "matches-adalam", "model": {"name": "adalam"}},
     "ogul": {"output": "matches-ogul", "model": {"name": "ogul"}},
     # learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
-    # homographies fill in (an unverified one adds nothing)
+    # homographies fill in (an unverified one adds nothing); without a homography: mutual NN
     "ogul-aliked": {
         "output": "matches-ogul-aliked",
-        "model": {"name": "ogul", "keep_mutual_nn": True, "unverified": "drop"},
+        "model": {
+            "name": "ogul",
+            "keep_mutual_nn": True,
+            "unverified": "drop",
+            "fallback_ratio_threshold": None,
+        },
     },
 }
 

@@ -46,6 +46,8 @@ METHODS: dict[str, dict[str, Any]] = {
     "sift+ogul-noadd": _matcher_ablation("noadd", additional_matches=False),
     "sift+ogul-nocheck": _matcher_ablation("nocheck", nn_check=False),
     "sift+ogul-refine": _matcher_ablation("refine", refine_guided=True),
+    # without a homography: plain mutual NN (no ratio test), as before the fallback rule
+    "sift+ogul-mutualfb": _matcher_ablation("mutualfb", fallback_ratio_threshold=None),
     # the paper's order: no appearance check, guided matches first, NN only on the rest
     "sift+ogul-paper": _matcher_ablation("paper", nn_check=False, keep_confident_nn=False),
     # box detectors and descriptors

@@ -181,8 +181,12 @@ def test_refinement_on_guided_matches_pays_with_noisy_boxes():
 
 
 @pytest.mark.parametrize("n_boxes", [0, 1])
-@pytest.mark.parametrize("ratio", [None, 0.9])
-def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio):
+@pytest.mark.parametrize(
+    "ratio, fallback, expected",
+    [(None, None, None), (0.9, None, 0.9), (None, 0.95, 0.95), (0.8, 0.95, 0.95)],
+)
+def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback, expected):
+    """Without a homography OGuL is NN, with the fallback ratio test when one is set."""
     s = night_pair
     data = _data(s)
     objs = {
@@ -191,8 +195,8 @@ def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio):
     }
     objs.update({k: s["objects0"][k] for k in ("vps", "vp_kinds")})
     data["objects0"] = objs
-    out = OGuL({"nn": {"ratio_threshold": ratio}})(data)
-    ref = NearestNeighbor({"ratio_threshold": ratio})(data)
+    out = OGuL({"nn": {"ratio_threshold": ratio}, "fallback_ratio_threshold": fallback})(data)
+    ref = NearestNeighbor({"ratio_threshold": expected})(data)
     assert torch.equal(out["matches0"], ref["matches0"])
     assert torch.equal(out["matching_scores0"], ref["matching_scores0"])
     assert (out["diagnostics"]["match_source"] == 2 * (ref["matches0"][0].numpy() >= 0)).all()

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from ogul_hloc import match_features
 from ogul_hloc.geometry.quads import is_valid_quad
 from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
 from ogul_hloc.matchers.ogul import OGuL
@@ -146,7 +147,8 @@ def test_unverified_homography_never_replaces_an_nn_match():
     data = matcher_data(s)
     nn = NearestNeighbor()(data)["matches0"][0].cpu().numpy()
     has_nn = nn >= 0
-    for preset in ({}, {"keep_mutual_nn": True, "unverified": "drop"}):
+    aliked = {k: v for k, v in match_features.confs["ogul-aliked"]["model"].items() if k != "name"}
+    for preset in ({}, aliked):
         # nothing can pass: every box homography is unverified
         out = OGuL({**preset, "verify_min_score": 1e9})(data)
         d = out["diagnostics"]

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
 
@@ -82,6 +84,9 @@ class OGuL(BaseModel):
         # with no homography (e.g. < 2 boxes in an image) return plain NN matches
         "fallback_nn": True,
         "nn": {"ratio_threshold": None, "distance_threshold": None, "do_mutual_check": True},
+        # ratio test of those NN matches on a pair where no homography is kept (None: the
+        # ``nn`` conf's); there SIFT's plain mutual NN matches are mostly ambiguous ones
+        "fallback_ratio_threshold": 0.95,
         # add the ``diagnostics`` arrays to the output
         "return_diagnostics": True,
         # where the descriptor similarity runs (None: CUDA when available); the rest is CPU
@@ -135,101 +140,114 @@ class OGuL(BaseModel):
         kp1 = torch.as_tensor(data["keypoints1"])[0].double().cpu().numpy()
         desc0 = torch.as_tensor(data["descriptors0"])[0]
         desc1 = torch.as_tensor(data["descriptors1"])[0]
-        n0, n1 = len(kp0), len(kp1)
-        nn_conf = self.conf["nn"]
-        nn_args = (nn_conf["ratio_threshold"], nn_conf["distance_threshold"])
-        nn_args = nn_args + (nn_conf["do_mutual_check"],)
         sim = similarity_matrix(desc0, desc1, self.conf["device"]).cpu()
         obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
-        boxes = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
-        cand = boxes  # every box homography, before any check (diagnostics)
-        status = np.zeros(len(cand), np.uint8)
-        kept_ids = np.arange(len(cand))
+        cand = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
+        chk = self._check_candidates(data, cand, obj0, obj1, kp0, kp1, sim)
+        st = _PairMatches.empty(len(kp0), chk["boxes"].homographies)
         r_cand = np.full(len(cand), np.nan)
-        source = np.zeros(n0, np.uint8)
-        m0 = torch.full((n0,), -1, dtype=torch.long)
-        s0 = torch.zeros(n0)
-        g = {"homography": np.full(n0, -1, np.int64), "homographies": boxes.homographies}
-        g["refined"] = np.zeros(len(boxes), np.uint8)
-        hulls = []
-        for h in range(len(boxes)):
-            b0, _ = boxes.boxes_of(h)
-            hulls.append(convex_hull(obj0["boxes"][b0].reshape(-1, 2)))
-        vetoed = np.zeros(len(boxes), bool)
+        if len(chk["boxes"]):
+            r_cand[chk["kept_ids"]] = self._guided_pass(data, st, chk, kp0, kp1, sim)
+        boxes = chk["boxes"]
+        if self.conf["additional_matches"] or (len(boxes) == 0 and self.conf["fallback_nn"]):
+            self._nn_pass(st, sim, len(kp1), chk["top"], len(boxes))
+        logger.debug(
+            f"OGuL {data.get('name0')} - {data.get('name1')}: {len(boxes)} homographies, "
+            f"{int((st.source == 1).sum())} guided + {int((st.source == 2).sum())} additional "
+            "matches"
+        )
+        out = {"matches0": st.m0[None], "matching_scores0": st.s0[None]}
+        if self.conf["return_diagnostics"]:
+            out["diagnostics"] = _diagnostics(cand, chk, st, r_cand)
+        return out
+
+    def _keeps_nn(self) -> bool:
+        """Whether NN matches are kept before guided matching."""
+        keep = self.conf["keep_confident_nn"] or self.conf["keep_mutual_nn"]
+        return bool(keep and self.conf["additional_matches"])
+
+    def _check_candidates(self, data, cand, obj0, obj1, kp0, kp1, sim) -> dict:
+        """Verify, veto and drop the candidate homographies; what guided matching needs."""
+        n0, n1 = len(kp0), len(kp1)
+        hulls = [
+            convex_hull(obj0["boxes"][cand.boxes_of(h)[0]].reshape(-1, 2)) for h in range(len(cand))
+        ]
+        status = np.zeros(len(cand), np.uint8)
+        vetoed = np.zeros(len(cand), bool)
         conf_nn = mut_nn = top = None
-        keep_nn = self.conf["keep_confident_nn"] or self.conf["keep_mutual_nn"]
-        keep_nn = keep_nn and self.conf["additional_matches"]
-        ver = self._verify(data, boxes, hulls, obj1, kp0, kp1, sim)
-        if len(boxes) and (self.conf["nn_check"] or keep_nn or not ver["verified"].all()):
+        ver = self._verify(data, cand, hulls, obj1, kp0, kp1, sim)
+        if len(cand) and (self.conf["nn_check"] or self._keeps_nn() or not ver["verified"].all()):
             # top-8: the NN pass on the remaining features reuses it for most rows / columns
             top = topk_rows_cols(sim, 8) if n0 and n1 else None
             conf_nn, mut_nn = self._full_nn(top, n0)
-        if len(boxes) and self.conf["nn_check"]:
-            vetoed = self._appearance_veto(kp0, kp1, conf_nn, boxes.homographies, hulls)
+        if len(cand) and self.conf["nn_check"]:
+            vetoed = self._appearance_veto(kp0, kp1, conf_nn, cand.homographies, hulls)
         drop = vetoed | (~ver["verified"] & (self.conf["unverified"] == "drop"))
         status[~ver["verified"]] = STATUS_UNVERIFIED
         status[drop & ~vetoed] = STATUS_REJECTED
         status[vetoed] = STATUS_VETOED
-        if drop.any():
-            keep = np.nonzero(~drop)[0]
-            kept_ids = kept_ids[keep]
-            boxes = _subset_boxes(boxes, keep)
-            hulls = [hulls[i] for i in keep]
-            g["homographies"] = boxes.homographies
-            g["refined"] = np.zeros(len(boxes), np.uint8)
-        if len(boxes):
-            pre0 = pre1 = None
-            if keep_nn:
-                conf_nn = self._with_consistent_mutual(kp0, kp1, conf_nn, mut_nn, boxes, hulls)
-                keep = conf_nn >= 0
-                m0[torch.from_numpy(keep)] = torch.from_numpy(conf_nn[keep])
-                rows = torch.from_numpy(np.nonzero(keep)[0])
-                s0[rows] = (sim[rows, torch.from_numpy(conf_nn[keep])] + 1) / 2
-                source[keep] = SOURCE_ADDITIONAL
-                pre0, pre1 = keep, np.zeros(n1, bool)
-                pre1[conf_nn[keep]] = True
-            trusted = ver["verified"][kept_ids]
-            Hs, radius, refined = self._refine(data, boxes.homographies, hulls, trusted)
-            if self.conf["grow_refined"]:  # a refined homography holds beyond its boxes
-                g_ = self.conf["grow_refined"]
-                hulls = [dilated_polygon(h, g_, 0.0) if r else h for h, r in zip(hulls, refined)]
-            g = guided_with_trust(
-                kp0, kp1, sim.numpy(), Hs, hulls, self.conf, trusted, pre0, pre1, mut_nn, radius
+        keep = np.nonzero(~drop)[0]
+        boxes = _subset_boxes(cand, keep) if drop.any() else cand
+        return {
+            "boxes": boxes,
+            "hulls": [hulls[i] for i in keep],
+            "kept_ids": keep,
+            "status": status,
+            "vetoed": vetoed,
+            "score": ver["score"],
+            "trusted": ver["verified"][keep],
+            "top": top,
+            "conf_nn": conf_nn,
+            "mut_nn": mut_nn,
+        }
+
+    def _guided_pass(self, data, st: _PairMatches, chk: dict, kp0, kp1, sim) -> np.ndarray:
+        """Kept NN matches, then guided matches of the kept homographies; their radii."""
+        boxes, hulls, trusted = chk["boxes"], chk["hulls"], chk["trusted"]
+        n1 = len(kp1)
+        pre0 = pre1 = None
+        if self._keeps_nn():
+            conf_nn = self._with_consistent_mutual(
+                kp0, kp1, chk["conf_nn"], chk["mut_nn"], boxes, hulls
             )
-            g["refined"] = np.maximum(g["refined"], refined)
-            r_cand[kept_ids] = radius
-            gm = (g["matches0"] >= 0) & (source == 0)
-            m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
-            s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])
-            source[gm] = SOURCE_GUIDED
-        if self.conf["additional_matches"] or (len(boxes) == 0 and self.conf["fallback_nn"]):
-            used0 = source > 0
-            used1 = np.zeros(n1, bool)
-            used1[m0[m0 >= 0].numpy()] = True
-            a0, a_s = nn_on_remaining(sim, used0, used1, *nn_args, top=top)
-            add = (a0 >= 0) & (m0 < 0)
-            m0[add] = a0[add]
-            s0[add] = a_s[add]
-            source[add.numpy()] = SOURCE_ADDITIONAL
-        logger.debug(
-            f"OGuL {data.get('name0')} - {data.get('name1')}: {len(boxes)} homographies, "
-            f"{int((source == 1).sum())} guided + {int((source == 2).sum())} additional matches"
+            keep = conf_nn >= 0
+            rows = torch.from_numpy(np.nonzero(keep)[0])
+            st.m0[rows] = torch.from_numpy(conf_nn[keep])
+            st.s0[rows] = (sim[rows, torch.from_numpy(conf_nn[keep])] + 1) / 2
+            st.source[keep] = SOURCE_ADDITIONAL
+            pre0, pre1 = keep, np.zeros(n1, bool)
+            pre1[conf_nn[keep]] = True
+        Hs, radius, refined = self._refine(data, boxes.homographies, hulls, trusted)
+        if self.conf["grow_refined"]:  # a refined homography holds beyond its boxes
+            g_ = self.conf["grow_refined"]
+            hulls = [dilated_polygon(h, g_, 0.0) if r else h for h, r in zip(hulls, refined)]
+        g = guided_with_trust(
+            kp0, kp1, sim.numpy(), Hs, hulls, self.conf, trusted, pre0, pre1, chk["mut_nn"], radius
         )
-        out = {"matches0": m0[None], "matching_scores0": s0[None]}
-        if self.conf["return_diagnostics"]:
-            out["diagnostics"] = {
-                "homographies": np.asarray(g["homographies"], np.float64).reshape(-1, 3, 3),
-                "box_homographies": boxes.homographies.reshape(-1, 3, 3),
-                "box_pairs": boxes.box_pairs.reshape(-1, 3).astype(np.int64),
-                "homography_support": boxes.support.astype(np.int64),
-                "homography_vp": boxes.vp_used.astype(np.uint8),
-                "homography_refined": np.asarray(g["refined"], np.uint8),
-                "match_source": source,
-                "match_homography": np.asarray(g["homography"], np.int64),
-                "num_vetoed": np.array(int(vetoed.sum()), np.int64),
-                **candidate_diagnostics(cand, status, kept_ids, g, ver["score"], r_cand),
-            }
-        return out
+        g["refined"] = np.maximum(g["refined"], refined)
+        gm = (g["matches0"] >= 0) & (st.source == 0)
+        st.m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
+        st.s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])
+        st.source[gm] = SOURCE_GUIDED
+        st.g = g
+        return radius
+
+    def _nn_pass(self, st: _PairMatches, sim, n1: int, top, n_kept: int) -> None:
+        """NN matches among the features that guided matching left unmatched."""
+        c = self.conf["nn"]
+        ratio = c["ratio_threshold"]
+        if n_kept == 0 and self.conf["fallback_ratio_threshold"] is not None:
+            ratio = self.conf["fallback_ratio_threshold"]
+        used0 = st.source > 0
+        used1 = np.zeros(n1, bool)
+        used1[st.m0[st.m0 >= 0].numpy()] = True
+        a0, a_s = nn_on_remaining(
+            sim, used0, used1, ratio, c["distance_threshold"], c["do_mutual_check"], top=top
+        )
+        add = (a0 >= 0) & (st.m0 < 0)
+        st.m0[add] = a0[add]
+        st.s0[add] = a_s[add]
+        st.source[add.numpy()] = SOURCE_ADDITIONAL
 
     def _evidence(self, data: dict):
         """Image evidence of both images (None, None without ``images`` or when unreadable)."""
@@ -389,3 +407,39 @@ def _subset_boxes(boxes, keep: np.ndarray):
         support=boxes.support[keep],
         vp_used=boxes.vp_used[keep],
     )
+
+
+@dataclass
+class _PairMatches:
+    """The matches of one pair as they are built: image-0 matches, scores, source, guided info."""
+
+    m0: torch.Tensor
+    s0: torch.Tensor
+    source: np.ndarray
+    g: dict
+
+    @classmethod
+    def empty(cls, n0: int, homographies: np.ndarray) -> _PairMatches:
+        """No match yet; no guided match of any of ``homographies``."""
+        g = {"homography": np.full(n0, -1, np.int64), "homographies": homographies}
+        g["refined"] = np.zeros(len(homographies), np.uint8)
+        return cls(
+            torch.full((n0,), -1, dtype=torch.long), torch.zeros(n0), np.zeros(n0, np.uint8), g
+        )
+
+
+def _diagnostics(cand, chk: dict, st: _PairMatches, r_cand: np.ndarray) -> dict:
+    """The ``diagnostics`` arrays of a pair (see the OGuL docstring)."""
+    boxes, g = chk["boxes"], st.g
+    return {
+        "homographies": np.asarray(g["homographies"], np.float64).reshape(-1, 3, 3),
+        "box_homographies": boxes.homographies.reshape(-1, 3, 3),
+        "box_pairs": boxes.box_pairs.reshape(-1, 3).astype(np.int64),
+        "homography_support": boxes.support.astype(np.int64),
+        "homography_vp": boxes.vp_used.astype(np.uint8),
+        "homography_refined": np.asarray(g["refined"], np.uint8),
+        "match_source": st.source,
+        "match_homography": np.asarray(g["homography"], np.int64),
+        "num_vetoed": np.array(int(chk["vetoed"].sum()), np.int64),
+        **candidate_diagnostics(cand, chk["status"], chk["kept_ids"], g, chk["score"], r_cand),
+    }

@@ -130,6 +130,48 @@ def _greedy_one_to_one(
     return keep
 
 
+def _project_quads(H: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Quads (M,4,2) by every homography (N,3,3): (N*M,4,2) corners, (N*M,) all in front."""
+    nh, m = len(H), len(quads)
+    # all corners by all homographies, elementwise (faster than a batched 3x3 matmul)
+    x, y = quads[:, :, 0].reshape(1, -1), quads[:, :, 1].reshape(1, -1)
+    Hf = np.asarray(H, np.float64).reshape(nh, 9)
+    w = Hf[:, 6:7] * x + Hf[:, 7:8] * y + Hf[:, 8:9]
+    safe = np.where(np.abs(w) < 1e-12, 1e-12, w)
+    proj = np.stack(
+        [
+            (Hf[:, 0:1] * x + Hf[:, 1:2] * y + Hf[:, 2:3]) / safe,
+            (Hf[:, 3:4] * x + Hf[:, 4:5] * y + Hf[:, 5:6]) / safe,
+        ],
+        -1,
+    ).reshape(nh * m, 4, 2)
+    return proj, (w.reshape(nh * m, 4) > 0).all(1)
+
+
+def _overlap_candidates(
+    pq: np.ndarray,
+    quads1: np.ndarray,
+    idx1: np.ndarray,
+    valid1: np.ndarray,
+    max_neighbors: int,
+    index1: BoxIndex | None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """(projected box, detected box) index pairs that may overlap: see ``score_hypotheses``."""
+    if index1 is not None:
+        # the boxes under the centre and under the points halfway to the corners
+        c = pq.mean(1, keepdims=True)
+        probe = np.concatenate([c, 0.5 * (c + pq)], 1)  # (P, 5, 2)
+        j = index1.lookup(probe.reshape(-1, 2)).reshape(len(pq), -1)
+        j = np.where(valid1[np.maximum(j, 0)] & (j >= 0), j, -1)
+        j = np.sort(j, axis=1)
+        j[:, 1:][j[:, 1:] == j[:, :-1]] = -1  # each box once per projection
+        r, col = np.nonzero(j >= 0)
+        return r, j[r, col]
+    k = min(max_neighbors, len(idx1))
+    _, nb = cKDTree(quads1[idx1].mean(1)).query(pq.mean(1), k=k)
+    return np.repeat(np.arange(len(pq)), k), idx1[nb.reshape(-1)]
+
+
 def score_hypotheses(
     H: np.ndarray,
     quads0: np.ndarray,
@@ -162,19 +204,7 @@ def score_hypotheses(
     m0 = len(sel0)
     if m0 == 0:
         return empty
-    # all corners by all homographies, elementwise (faster than a batched 3x3 matmul)
-    x, y = quads0[sel0, :, 0].reshape(1, -1), quads0[sel0, :, 1].reshape(1, -1)
-    Hf = np.asarray(H, np.float64).reshape(nh, 9)
-    w = Hf[:, 6:7] * x + Hf[:, 7:8] * y + Hf[:, 8:9]
-    safe = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    proj = np.stack(
-        [
-            (Hf[:, 0:1] * x + Hf[:, 1:2] * y + Hf[:, 2:3]) / safe,
-            (Hf[:, 3:4] * x + Hf[:, 4:5] * y + Hf[:, 5:6]) / safe,
-        ],
-        -1,
-    ).reshape(nh * m0, 4, 2)
-    ok = (w.reshape(nh * m0, 4) > 0).all(1)
+    proj, ok = _project_quads(H, quads0[sel0])
     flat = np.nonzero(ok)[0]
     # projected boxes that miss the bounds of every detected box cannot overlap one
     box1 = quads_to_boxes(quads1)
@@ -188,21 +218,7 @@ def score_hypotheses(
     if len(flat) == 0:
         return empty
     pq = proj[flat]
-    if index1 is not None:
-        # the boxes under the centre and under the points halfway to the corners
-        c = pq.mean(1, keepdims=True)
-        probe = np.concatenate([c, 0.5 * (c + pq)], 1)  # (P, 5, 2)
-        j = index1.lookup(probe.reshape(-1, 2)).reshape(len(pq), -1)
-        j = np.where(valid1[np.maximum(j, 0)] & (j >= 0), j, -1)
-        j = np.sort(j, axis=1)
-        j[:, 1:][j[:, 1:] == j[:, :-1]] = -1  # each box once per projection
-        r, col = np.nonzero(j >= 0)
-        j = j[r, col]
-    else:
-        k = min(max_neighbors, len(idx1))
-        _, nb = cKDTree(quads1[idx1].mean(1)).query(pq.mean(1), k=k)
-        r = np.repeat(np.arange(len(flat)), k)
-        j = idx1[nb.reshape(-1)]
+    r, j = _overlap_candidates(pq, quads1, idx1, valid1, max_neighbors, index1)
     area0, area1 = polygon_area(pq), polygon_area(quads1)
     keep = may_exceed_iou(b0[r], box1[j], area0[r], area1[j], iou_threshold)
     r, j = r[keep], j[keep]
@@ -392,6 +408,62 @@ def _local_optimization(
     return out
 
 
+def _plausible_hypotheses(q0, q1, d0, d1, valid0, valid1, conf) -> tuple[np.ndarray, np.ndarray]:
+    """Box-pair hypotheses of valid boxes whose homography is plausible: (pairs, H)."""
+    pairs, H, ok = box_hypotheses(q0, q1, d0, d1, conf["K"])
+    ok &= valid0[pairs[:, 0]] & valid1[pairs[:, 1]]
+    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
+    if ok.any():
+        ok[ok] &= homography_ok(H[ok], q0[pairs[ok, 0]], **lim)
+    return pairs[ok], H[ok]
+
+
+def _round_candidates(lazy, alive_h, used0, used1, conf) -> tuple[np.ndarray, np.ndarray, tuple]:
+    """One greedy round: the top alive hypotheses by one-to-one support, their kept IoU pairs.
+
+    Returns (ranked hypotheses, kept pair indices, (hyp, i0, i1, iou)); none ranked when no
+    hypothesis reaches ``min_support``.
+    """
+    n_lo, (nh, m0, m1) = conf["lo_candidates"], (len(alive_h), len(used0), len(used1))
+    if lazy.sub is not None:  # the most promising alive hypotheses, on all boxes
+        est = lazy.estimate(alive_h, used0, used1)
+        n_full = max(4 * int(n_lo), lazy.budget // max(m0, 1))
+        top = np.argsort(-est, kind="stable")[:n_full]
+        lazy.ensure(top[est[top] >= max(conf["min_support"] - 1, 1)])
+    hyp, i0, i1, iou = lazy.pairs()
+    live = alive_h[hyp] & ~used0[i0] & ~used1[i1]
+    idx = np.nonzero(live)[0]
+    keep = idx[_greedy_one_to_one(hyp[idx], i0[idx], i1[idx], iou[idx], nh, m0, m1)]
+    support = np.bincount(hyp[keep], minlength=nh)
+    quality = np.bincount(hyp[keep], weights=iou[keep], minlength=nh)
+    support[~alive_h] = 0
+    ranked = np.lexsort((-quality, -support))[: max(1, int(n_lo))]
+    ranked = ranked[support[ranked] >= conf["min_support"]]
+    return ranked, keep, (hyp, i0, i1, iou)
+
+
+def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank):
+    """The winning hypothesis of a greedy round and its box pairs after local optimisation.
+
+    The top hypotheses are locally optimised; the largest refined support wins (a facade grid
+    shifted by one window scores almost as well as the truth before it), or the best evidence
+    ``rank`` when given, support breaking ties.
+    """
+    hyp, i0, i1, iou = scored
+    cands = []
+    for cand in ranked:
+        sel = keep[hyp[keep] == cand]
+        cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
+    los = _local_optimization(cands, q0, q1, free0, free1, conf, index1)
+    key = [(len(lo[0]), lo[2]) for lo in los]
+    if rank is not None and len(los) > 1:  # evidence first, box support breaks ties
+        score = np.asarray(rank([lo[0] for lo in los], [lo[1] for lo in los]), np.float64)
+        key = [(sc, *k) for sc, k in zip(np.nan_to_num(score, nan=-np.inf), key)]
+    i_best = max(range(len(los)), key=lambda i: key[i])  # the first on ties
+    b0, b1, _ = los[i_best]
+    return int(ranked[i_best]), (b0, b1)
+
+
 def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=None) -> BoxMatches:
     """Greedy object matching of the paper (Sec. 3.2) with a VP-constrained refit per homography.
 
@@ -410,57 +482,26 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=N
     d0, d1 = d0.reshape(-1, m0), d1.reshape(-1, m1)
     valid0, valid1 = is_valid_quad(q0), is_valid_quad(q1)
     q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
-    pairs, H, ok = box_hypotheses(q0, q1, d0, d1, conf["K"])
-    ok &= valid0[pairs[:, 0]] & valid1[pairs[:, 1]]
-    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
-    if ok.any():
-        ok[ok] &= homography_ok(H[ok], q0[pairs[ok, 0]], **lim)
-    pairs, H = pairs[ok], H[ok]
-    nh = len(H)
+    pairs, H = _plausible_hypotheses(q0, q1, d0, d1, valid0, valid1, conf)
     index1 = BoxIndex(q1, valid1)
     lazy = _LazyScores(H, pairs, q0, q1, valid0, valid1, conf, index1)
-    n_lo = conf["lo_candidates"]
-    logger.debug(f"Box matching: {m0}x{m1} boxes, {nh} hypotheses")
+    logger.debug(f"Box matching: {m0}x{m1} boxes, {len(H)} hypotheses")
     used0, used1 = np.zeros(m0, bool), np.zeros(m1, bool)
-    alive_h = np.ones(nh, bool)
-    out_H, out_hyp, out_pairs, out_support, out_vp = [], [], [], [], []
+    alive_h = np.ones(len(H), bool)
+    out_H, out_hyp, out_pairs, out_vp = [], [], [], []
     while alive_h.any() and len(out_H) < conf["max_homographies"]:
-        if lazy.sub is not None:  # the most promising alive hypotheses, on all boxes
-            est = lazy.estimate(alive_h, used0, used1)
-            n_full = max(4 * int(n_lo), lazy.budget // max(m0, 1))
-            top = np.argsort(-est, kind="stable")[:n_full]
-            lazy.ensure(top[est[top] >= max(conf["min_support"] - 1, 1)])
-        hyp, i0, i1, iou = lazy.pairs()
-        live = alive_h[hyp] & ~used0[i0] & ~used1[i1]
-        idx = np.nonzero(live)[0]
-        keep = idx[_greedy_one_to_one(hyp[idx], i0[idx], i1[idx], iou[idx], nh, m0, m1)]
-        support = np.bincount(hyp[keep], minlength=nh)
-        quality = np.bincount(hyp[keep], weights=iou[keep], minlength=nh)
-        support[~alive_h] = 0
-        ranked = np.lexsort((-quality, -support))[: max(1, int(n_lo))]
-        ranked = ranked[support[ranked] >= conf["min_support"]]
+        ranked, keep, scored = _round_candidates(lazy, alive_h, used0, used1, conf)
         if len(ranked) == 0:
             break
-        # local optimisation of the top hypotheses; the largest refined support wins
-        # (a facade grid shifted by one window scores almost as well as the truth before it)
-        cands = []
-        for cand in ranked:
-            sel = keep[hyp[keep] == cand]
-            cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
-        los = _local_optimization(cands, q0, q1, valid0 & ~used0, valid1 & ~used1, conf, index1)
-        key = [(len(lo[0]), lo[2]) for lo in los]
-        if rank is not None and len(los) > 1:  # evidence first, box support breaks ties
-            score = np.asarray(rank([lo[0] for lo in los], [lo[1] for lo in los]), np.float64)
-            key = [(sc, *k) for sc, k in zip(np.nan_to_num(score, nan=-np.inf), key)]
-        i_best = max(range(len(los)), key=lambda i: key[i])  # the first on ties
-        best, (b0, b1, _) = int(ranked[i_best]), los[i_best]
+        free0, free1 = valid0 & ~used0, valid1 & ~used1
+        best, (b0, b1) = _best_of_round(
+            ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank
+        )
         vp0, vp1 = _vp_pairs(b0, b1, objects0, objects1)
         H_fit, vp_used = refit_homography(H[best], q0[b0], q1[b1], vp0, vp1, conf)
-        h_id = len(out_H)
+        out_pairs.append(np.stack([b0, b1, np.full(len(b0), len(out_H))], 1))
         out_H.append(H_fit)
         out_hyp.append(H[best])
-        out_pairs.append(np.stack([b0, b1, np.full(len(b0), h_id)], 1))
-        out_support.append(len(b0))
         out_vp.append(vp_used)
         used0[b0] = True
         used1[b1] = True
@@ -472,6 +513,6 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=N
         homographies=np.stack(out_H),
         hypotheses=np.stack(out_hyp),
         box_pairs=np.concatenate(out_pairs).astype(np.int64),
-        support=np.array(out_support, np.int64),
+        support=np.array([len(bp) for bp in out_pairs], np.int64),
         vp_used=np.array(out_vp, np.uint8),
     )
