@@ -52,10 +52,11 @@ def _demo(argv: list[str]) -> int:
     p.add_argument(
         "--pairs", default="poses", choices=("poses", "retrieval"), help="how queries are paired"
     )
+    p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     a = p.parse_args(argv)
     seeds = [int(x) for x in a.seeds.split(",") if x] if a.seeds else None
     methods = [m for m in a.methods.split(",") if m]
-    demo.main(a.out, methods, a.city, a.weights_dir, seeds, a.pairs)
+    demo.main(a.out, methods, a.city, a.weights_dir, seeds, a.pairs, a.verbose)
     return 0
 
 
@@ -90,6 +91,7 @@ def _run(argv: list[str]) -> int:
         conf["workers"] = a.workers
     if a.ray_address is not None:
         conf["ray_address"] = a.ray_address
+    conf["verbose"] = a.verbose or conf.get("verbose", False)
     if a.dataset is not None:
         pipeline.run(conf, a.dataset, a.outputs)
     else:

@@ -23,6 +23,7 @@ def run_city(
     city_conf: dict,
     weights_dir: str | Path | None = None,
     pairs: str = "poses",
+    verbose: bool = False,
 ) -> dict[str, dict]:
     """Generate (or reuse) one city under out/city and run each method; method -> summary.
 
@@ -39,6 +40,7 @@ def run_city(
     for method in methods:
         conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
         conf["pairs"] = {"query": pairs}
+        conf["verbose"] = verbose
         logger.info("=== %s ===", method)
         summaries[method] = pipeline.run(conf, city_dir, out / "outputs")
     return summaries
@@ -108,26 +110,30 @@ def main(
     weights_dir: str | Path | None = None,
     seeds: list[int] | tuple[int, ...] | None = None,
     pairs: str = "poses",
+    verbose: bool = False,
 ) -> dict:
     """Generate (or reuse) the city under out/city and run each method; write results.json.
 
     With ``seeds``, one city per seed (out/seed{N}/, the city conf's seed replaced) and the
     mean / spread over seeds in out/results.json ("seeds") and out/results.txt. ``pairs``:
     "poses" (query pairs from the ground-truth poses) or "retrieval" (vocabulary tree; the
-    retrieval recall is reported beside the table).
+    retrieval recall is reported beside the table). ``verbose``: COLMAP's own log lines.
     """
     from .synth import CITY_CONFS
 
     out = Path(out)
     city_conf = copy.deepcopy(CITY_CONFS[city]) if isinstance(city, str) else dict(city)
     if not seeds:
-        results = _results(summaries := run_city(out, methods, city_conf, weights_dir, pairs))
+        results = _results(
+            summaries := run_city(out, methods, city_conf, weights_dir, pairs, verbose)
+        )
         table = format_city_table(summaries)
     else:
         per_seed, tables = {}, []
         for seed in seeds:
             sub = out / f"seed{seed}"
-            per_seed[seed] = run_city(sub, methods, {**city_conf, "seed": seed}, weights_dir, pairs)
+            city_s = {**city_conf, "seed": seed}
+            per_seed[seed] = run_city(sub, methods, city_s, weights_dir, pairs, verbose)
             (sub / "results.json").write_text(json.dumps(_results(per_seed[seed]), indent=2))
             tables.append(f"seed {seed}\n" + format_city_table(per_seed[seed]))
         stats = seed_statistics(per_seed)

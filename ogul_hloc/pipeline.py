@@ -52,6 +52,8 @@ default_pipeline_conf: dict[str, Any] = {
     "triangulation": {"max_error": 4.0},
     "localization": {"ransac_thresh": 12.0},
     "night_key": "night",
+    # show COLMAP's own log lines (pycolmap SIFT, triangulation, localization); off: quiet
+    "verbose": False,
     # Ray: extract, detect and match on `workers` actors (0: this process alone) of the cluster
     # at `ray_address` (None: a local Ray started for the run; "auto": the running cluster);
     # `ray`: more options of ogul_hloc.parallel.RayOptions (gpus_per_worker, chunk_size, ...)
@@ -148,7 +150,11 @@ def _retrieval_pairs(
         sift = extract_features.confs["sift"]
         db = sorted(im.name for im in reference.images.values())
         features = extract_features.main(
-            sift, images, image_list=db + queries, feature_path=outputs / f"{sift['output']}.h5"
+            sift,
+            images,
+            image_list=db + queries,
+            feature_path=outputs / f"{sift['output']}.h5",
+            verbose=conf["verbose"],
         )
     n = max(pc["retrieval_num"], pc["query_num_matched"])
     top = pairs_from_retrieval.main(
@@ -214,7 +220,12 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
     fconf, mconf, oconf = conf["features"], conf["matcher"], conf["objects"]
     with timer("extract"):
         features = extract_features.main(
-            fconf, images, image_list=names, feature_path=outputs / f"{fconf['output']}.h5", **ray
+            fconf,
+            images,
+            image_list=names,
+            feature_path=outputs / f"{fconf['output']}.h5",
+            verbose=conf["verbose"],
+            **ray,
         )
     tag = f"{fconf['output']}_{mconf['output']}"
     if oconf is not None:
@@ -242,6 +253,7 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
             features,
             sfm_matches,
             max_error=conf["triangulation"]["max_error"],
+            verbose=conf["verbose"],
         )
     with timer("match_query"):
         loc_matches = match_features.main(
@@ -256,6 +268,7 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
             loc_matches,
             outputs / f"results_{qtag}.txt",
             ransac_thresh=conf["localization"]["ransac_thresh"],
+            config={"verbose": conf["verbose"]},
         )
     summary: dict[str, Any] = {"name": conf["name"], "results": str(results)}
     summary["timings"] = timer.timings
@@ -328,6 +341,7 @@ def run_photos(
     OUT/poses.txt, OUT/localization.json and OUT/model_with_queries.png. Every stage resumes.
     """
     conf = resolve(conf)
+    verbose = verbose or conf["verbose"]
     with parallel.maybe_session(ray_kwargs(conf)):
         return _run_photos(
             conf,
@@ -369,7 +383,12 @@ def _run_photos(
     if sfm is None:
         raise RuntimeError(f"No model could be reconstructed from the photos in {images}")
     feats = extract_features.main(
-        fconf, root, image_list=db + qs, feature_path=outputs / f"{fconf['output']}.h5", **ray
+        fconf,
+        root,
+        image_list=db + qs,
+        feature_path=outputs / f"{fconf['output']}.h5",
+        verbose=verbose,
+        **ray,
     )
     loc_pairs = pairs_from_retrieval.main(
         feats,
@@ -399,7 +418,10 @@ def _run_photos(
         outputs / f"results_{tag}.txt",
         ransac_thresh=conf["localization"]["ransac_thresh"],
         # intrinsics from EXIF or a guess: refine the focal length and distortion with the pose
-        config={"refinement": {"refine_focal_length": True, "refine_extra_params": True}},
+        config={
+            "refinement": {"refine_focal_length": True, "refine_extra_params": True},
+            "verbose": verbose,
+        },
     )
     report = _write_photo_results(results, outputs)
     fig = plot_model_with_queries(sfm, results, path=outputs / "model_with_queries.png")

@@ -162,6 +162,34 @@ def test_nn_pipeline_from_config_dict(city_dir, sift_features, tmp_path):
     assert (out / "sfm_feats-sift_matches-NN-mutual" / "images.bin").exists()
 
 
+def test_verbose_reaches_every_colmap_stage(city_dir, sift_features, tmp_path, monkeypatch):
+    """conf verbose: triangulation and localization let COLMAP's log through; default quiet."""
+    from ogul_hloc import localize_sfm, triangulation
+    from ogul_hloc.utils import colmap_output as co
+
+    seen: list[tuple[str, bool]] = []
+    for mod in (triangulation, localize_sfm):
+
+        def spy(verbose, _name=mod.__name__):
+            seen.append((_name.rsplit(".", 1)[-1], bool(verbose)))
+            return co.colmap_output(verbose)
+
+        monkeypatch.setattr(mod, "colmap_output", spy)
+    work, _, _ = sift_features
+    for verbose in (False, True):
+        out = tmp_path / f"outputs-{verbose}"
+        out.mkdir()
+        (out / "feats-sift.h5").symlink_to(work / "feats-sift.h5")
+        conf = {"features": "sift", "matcher": "NN-mutual", "verbose": verbose}
+        if not verbose:
+            conf.pop("verbose")  # the default
+        pipeline.run(conf, city_dir, out)
+        stages = {name for name, v in seen if v == verbose}
+        assert stages == {"triangulation", "localize_sfm"}, seen
+        assert all(v == verbose for _, v in seen), seen
+        seen.clear()
+
+
 def test_pipeline_with_retrieved_query_pairs(city_dir, sift_features, tmp_path):
     """pairs.query = retrieval: queries paired by the vocabulary tree, its recall against the
     pose-based pairs reported, and the queries still localized by day."""
