@@ -125,3 +125,73 @@ def test_ray_is_imported_by_the_engine_only():
             if any(n == "ray" or n.startswith("ray.") for n in names):
                 users.append(path.relative_to(PACKAGE).as_posix())
     assert set(users) == {"parallel.py"}, users
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the ogul_hloc modules it imports (at any depth); a package is its __init__."""
+    graph: dict[str, set[str]] = {}
+    for path in sorted(PACKAGE.rglob("*.py")):
+        rel = path.relative_to(PACKAGE.parent).with_suffix("")
+        is_init = rel.name == "__init__"
+        name = ".".join(rel.parts[:-1] if is_init else rel.parts)
+        package = name.split(".") if is_init else name.split(".")[:-1]
+        graph[name] = {m for m, _ in imports(path.read_text(), package)} - {name}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """Strongly connected components of more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on: set[str] = set()
+    out = []
+    for root in graph:
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on.add(root)
+        while work:
+            v, it = work[-1]
+            for w in it:
+                if w not in graph:
+                    continue
+                if w not in index:
+                    index[w] = low[w] = len(index)
+                    stack.append(w)
+                    on.add(w)
+                    work.append((w, iter(sorted(graph[w]))))
+                    break
+                if w in on:
+                    low[v] = min(low[v], index[w])
+            else:
+                work.pop()
+                if work:
+                    low[work[-1][0]] = min(low[work[-1][0]], low[v])
+                if low[v] == index[v]:
+                    comp = []
+                    while True:
+                        w = stack.pop()
+                        on.discard(w)
+                        comp.append(w)
+                        if w == v:
+                            break
+                    if len(comp) > 1:
+                        out.append(sorted(comp))
+    return out
+
+
+def test_no_import_cycles_between_modules():
+    """No two modules import each other, directly or around a loop (function-level imports
+    included), the package root aside (every module may use its logger)."""
+    graph = import_graph()
+    graph = {k: v - {"ogul_hloc"} for k, v in graph.items() if k != "ogul_hloc"}
+    assert len(graph) > 40
+    assert cycles(graph) == []
+
+
+def test_cycle_finder_finds_a_loop():
+    assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert cycles({"a": {"b"}, "b": set()}) == []
