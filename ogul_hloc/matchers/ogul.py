@@ -61,7 +61,8 @@ class OGuL(BaseModel):
     contradict is vetoed; verified ones are refined on the images (ECC) and search within
     ``r_search_refined``. Guided matches of verified homographies may replace NN matches;
     unverified ones only add matches to features NN left unmatched (``unverified``). NN
-    matching fills in the rest. Conf keys are documented where they are defined
+    matching fills in the rest (a pair with no kept homography: NN with the ratio test
+    ``fallback_ratio_threshold``). Conf keys are documented where they are defined
     (``ogul.object_matching.BOX_MATCH_DEFAULTS``, ``ogul.guided.GUIDED_DEFAULTS``,
     ``ogul.verify.VERIFY_DEFAULTS``, ``ogul.refine.REFINE_DEFAULTS``, and below).
     Diagnostics (``return_diagnostics``), stored as ``ogul_*`` datasets next to ``matches0``:
