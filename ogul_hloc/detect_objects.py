@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import functools
 import json
 from collections.abc import Iterable, Mapping
@@ -532,19 +531,8 @@ class DetectWorker:
 
 def _detect_parallel(conf, attrs, image_dir, todo, writer, opts) -> list[str]:
     """Detect on Ray workers; this process writes each chunk's items. The unreadable images."""
-    chunk = parallel.chunk_size_for(opts, len(todo), DEFAULT_CHUNK_IMAGES)
-    opts = dataclasses.replace(opts, chunk_size=chunk)
-    bad: list[str] = []
-
-    def write(result: dict) -> None:
-        writer.write_many(result["items"])
-        for message in result["bad"]:
-            logger.error("%s", message)
-        bad.extend(result["bad"])
-
     factory = functools.partial(DetectWorker, conf, attrs, image_dir)
-    parallel.run_chunks(factory, todo, opts, write, desc="objects", unit="img")
-    return bad
+    return parallel.run_image_chunks(factory, todo, opts, writer, DEFAULT_CHUNK_IMAGES, "objects")
 
 
 def main(

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import functools
 from pathlib import Path
 
@@ -225,19 +224,8 @@ class ExtractWorker:
 
 def _extract_parallel(conf, image_dir, todo, as_half, verbose, store, opts) -> list[str]:
     """Extract on Ray workers; this process writes each chunk's items. The unreadable images."""
-    chunk = parallel.chunk_size_for(opts, len(todo), DEFAULT_CHUNK_IMAGES)
-    opts = dataclasses.replace(opts, chunk_size=chunk)
-    bad: list[str] = []
-
-    def write(result: dict) -> None:
-        store.write_many(result["items"])
-        for message in result["bad"]:
-            logger.error("%s", message)
-        bad.extend(result["bad"])
-
     factory = functools.partial(ExtractWorker, conf, image_dir, as_half, verbose)
-    parallel.run_chunks(factory, todo, opts, write, desc="extract", unit="img")
-    return bad
+    return parallel.run_image_chunks(factory, todo, opts, store, DEFAULT_CHUNK_IMAGES, "extract")
 
 
 def _as_path(value) -> Path | None:

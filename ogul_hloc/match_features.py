@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import functools
 import json
 from collections import OrderedDict
@@ -447,8 +446,6 @@ def schedule_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
 
 def _match_parallel(conf, todo, features_q, features_r, store, opts) -> dict:
     """Match the pairs on Ray workers; this process writes each chunk's items."""
-    chunk = parallel.chunk_size_for(opts, len(todo), DEFAULT_CHUNK_PAIRS)
-    opts = dataclasses.replace(opts, chunk_size=chunk)
     factory = functools.partial(
         MatchWorker, conf, features_q, features_r, int(opts.cache_mb * (1 << 20))
     )
@@ -459,6 +456,7 @@ def _match_parallel(conf, todo, features_q, features_r, store, opts) -> dict:
         lambda result: store.write_many(result["items"]),
         desc="match",
         unit="pair",
+        default_chunk=DEFAULT_CHUNK_PAIRS,
     )
 
 

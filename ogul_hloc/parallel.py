@@ -347,19 +347,22 @@ def run_chunks(
     write: Callable[[dict], None],
     desc: str = "items",
     unit: str = "it",
+    default_chunk: int = 1,
 ) -> dict:
     """Run the payload of ``factory`` over items on ``opts.workers`` Ray actors.
 
+    Items go in chunks of ``opts.chunk_size``, else of ``chunk_size_for(..., default_chunk)``.
     ``write`` is called in this process with each chunk's result, as results come back.
     Returns timings and counters: ``startup_s`` (actors ready), ``wall_s``, ``restarts``
     (worker processes replaced by Ray), ``reassigned`` chunks (their worker gone for good),
     ``pids`` (per worker, the process of each chunk), the workers' ``info`` and last ``stats``.
     """
+    opts = dataclasses.replace(opts, chunk_size=chunk_size_for(opts, len(items), default_chunk))
     t0 = time.perf_counter()
     with ray_session(opts) as ray:
         actors, infos = start_workers(ray, factory, opts)
         startup = time.perf_counter() - t0
-        sched = ChunkScheduler(items, len(actors), opts.chunk_size or 1)
+        sched = ChunkScheduler(items, len(actors), opts.chunk_size)
         try:
             stats = _drive(ray, actors, sched, opts, write, desc, unit)
         finally:
@@ -378,6 +381,28 @@ def run_chunks(
             stats["reassigned"],
         )
     return stats
+
+
+def run_image_chunks(
+    factory: WorkerFactory,
+    images: Sequence[str],
+    opts: RayOptions,
+    store: Any,
+    default_chunk: int,
+    desc: str,
+) -> list[str]:
+    """``run_chunks`` for an image stage whose payload returns {"items", "bad"}: each chunk's
+    items go to ``store.write_many`` here, its unreadable images are logged; returns them."""
+    bad: list[str] = []
+
+    def write(result: dict) -> None:
+        store.write_many(result["items"])
+        for message in result["bad"]:
+            logger.error("%s", message)
+        bad.extend(result["bad"])
+
+    run_chunks(factory, images, opts, write, desc=desc, unit="img", default_chunk=default_chunk)
+    return bad
 
 
 def _drive(ray, actors, sched: ChunkScheduler, opts: RayOptions, write, desc, unit) -> dict:

@@ -256,9 +256,9 @@ def test_pipeline_runs_its_stages_on_workers(cluster, city, monkeypatch, tmp_pat
     calls = []
     real = parallel.run_chunks
 
-    def spy(factory, items, opts, write, desc="items", unit="it"):
+    def spy(factory, items, opts, write, desc="items", unit="it", **kwargs):
         calls.append((desc, opts.workers))
-        return real(factory, items, opts, write, desc, unit)
+        return real(factory, items, opts, write, desc, unit, **kwargs)
 
     monkeypatch.setattr(parallel, "run_chunks", spy)
     conf = {"features": "sift", "matcher": "NN-mutual", "workers": 2}
