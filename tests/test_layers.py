@@ -87,14 +87,22 @@ def violations(module: str, source: str) -> list[str]:
     return bad
 
 
-def test_layers_only_point_down():
-    files = sorted(PACKAGE.rglob("*.py"))
-    assert len(files) > 40
-    bad = []
-    for path in files:
+def package_modules() -> list[tuple[str, str]]:
+    """(dotted name, source) of every module of the package; a package's ``__init__`` is
+    ``PACKAGE.__init__``, so that the name's parent is the package it imports relative to."""
+    out = []
+    for path in sorted(PACKAGE.rglob("*.py")):
         rel = path.relative_to(PACKAGE.parent).with_suffix("")
-        parts = list(rel.parts) if rel.name != "__init__" else list(rel.parts[:-1]) + ["__init__"]
-        bad += violations(".".join(parts), path.read_text())
+        out.append((".".join(rel.parts), path.read_text()))
+    return out
+
+
+def test_layers_only_point_down():
+    modules = package_modules()
+    assert len(modules) > 40
+    bad = []
+    for name, source in modules:
+        bad += violations(name, source)
     assert not bad, "\n".join(bad)
 
 
@@ -129,13 +137,11 @@ def test_ray_is_imported_by_the_engine_only():
 
 def import_graph() -> dict[str, set[str]]:
     """Module -> the ogul_hloc modules it imports (at any depth); a package is its __init__."""
-    graph: dict[str, set[str]] = {}
-    for path in sorted(PACKAGE.rglob("*.py")):
-        rel = path.relative_to(PACKAGE.parent).with_suffix("")
-        is_init = rel.name == "__init__"
-        name = ".".join(rel.parts[:-1] if is_init else rel.parts)
-        package = name.split(".") if is_init else name.split(".")[:-1]
-        graph[name] = {m for m, _ in imports(path.read_text(), package)} - {name}
+    graph = {}
+    for name, source in package_modules():
+        parts = name.split(".")
+        module = ".".join(parts[:-1]) if parts[-1] == "__init__" else name
+        graph[module] = {m for m, _ in imports(source, parts[:-1])} - {module}
     return graph
 
 
