@@ -104,6 +104,62 @@ class QueryLocalizer:
         with colmap_output(self.conf.get("verbose", False)):
             return pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
 
+    def inliers_of(self, pose, camera, kpq, q_idx, pts3d) -> np.ndarray:
+        """Which correspondences ``pose`` reprojects within the RANSAC threshold (in front)."""
+        x = pts3d @ pose.rotation.matrix().T + pose.translation
+        front = x[:, 2] > 1e-6
+        err = np.full(len(x), np.inf)
+        if front.any():
+            uv = np.asarray(camera.img_from_cam(x[front]))
+            err[front] = np.linalg.norm(uv - (kpq[q_idx[front]] + 0.5), axis=1)
+        return err < float(self.conf["ransac"]["max_error"])
+
+    def estimate_consensus(self, camera, kpq, q_idx, pts3d, db_idx, num_db) -> dict | None:
+        """PnP whose pose most retrieved images agree on; None if every PnP fails.
+
+        Candidates: the pose of all correspondences pooled (hloc's) and the pose of each
+        database image's correspondences alone. A candidate's support is the number of
+        database images with at least ``min_inliers`` correspondences it reprojects within
+        the threshold (ties: more inliers). The correspondences of the images that support
+        the best candidate are then estimated and refined together. Retrieved images of a
+        look-alike facade each give a coherent wrong pose that only that image supports,
+        while the images of the right place agree.
+        The answer's ``inlier_mask`` indexes all correspondences; ``consensus`` holds the
+        support and the candidate (-1: pooled, else the database index).
+        """
+        need = int(self.conf["min_inliers"])
+        pooled = self.estimate(camera, kpq, q_idx, pts3d)
+        cands = [(-1, pooled)] if pooled is not None else []
+        counts = np.bincount(db_idx, minlength=num_db)
+        for j in np.nonzero(counts >= need)[0]:
+            sel = db_idx == j
+            ret = self.estimate(camera, kpq, q_idx[sel], pts3d[sel])
+            if ret is not None and ret["num_inliers"] >= need:
+                cands.append((int(j), ret))
+        best = None
+        for j, ret in cands:
+            inl = self.inliers_of(ret["cam_from_world"], camera, kpq, q_idx, pts3d)
+            per_db = np.bincount(db_idx[inl], minlength=num_db)
+            score = (int((per_db >= need).sum()), int(inl.sum()))
+            if best is None or score > best[0]:
+                best = (score, j, ret, per_db)
+        if best is None:
+            return pooled
+        (support, _), j, ret, per_db = best
+        # the images that agree, localized together (as hloc localizes a covisible cluster)
+        sub = np.nonzero(np.isin(db_idx, np.nonzero(per_db >= need)[0]))[0]
+        final = self.estimate(camera, kpq, q_idx[sub], pts3d[sub]) if len(sub) >= need else None
+        mask = np.zeros(len(q_idx), bool)
+        if final is not None and final["num_inliers"] >= need:
+            mask[sub[np.asarray(final["inlier_mask"], bool).reshape(-1)]] = True
+        else:  # keep the candidate; its mask indexes its own correspondences
+            final = ret
+            own = np.arange(len(q_idx)) if j < 0 else np.nonzero(db_idx == j)[0]
+            mask[own[np.asarray(ret["inlier_mask"], bool).reshape(-1)]] = True
+        final = dict(final, inlier_mask=mask, num_inliers=int(mask.sum()))
+        final["consensus"] = {"support": support, "candidate": j, "num_candidates": len(cands)}
+        return final
+
     def localize(self, camera, kpq, q_idx, p_ids, pts3d) -> dict | None:
         """PnP on the gathered 2D-3D correspondences; None below ``min_inliers``."""
         if len(q_idx) < self.conf["min_inliers"]:
@@ -127,6 +183,7 @@ def query_log(
     success: bool,
     pose: pycolmap.Rigid3d,
     camera: pycolmap.Camera,
+    consensus: bool = False,
 ) -> dict:
     """One query's log in hloc's layout (its ``localize_sfm.pose_from_cluster``) plus ours.
 
@@ -166,6 +223,7 @@ def query_log(
             [(pid, [int(d)]) for pid, d in zip(ids, db_idx)],
         ),
         "covisibility_clustering": False,
+        "pose_consensus": bool(consensus),  # ours: PnP_ret["consensus"] says how it chose
         # ours: the summary kept from before, and each correspondence's database keypoint
         "success": bool(success),
         "num_inliers": num_inliers if success else 0,
@@ -187,7 +245,10 @@ def main(
     """Localize each query of a queries-with-intrinsics file; write 'name q t' results.
 
     ``RESULTS_logs.pkl`` holds hloc's logs: top-level ``features``, ``matches``,
-    ``retrieval`` (paths) and ``loc`` = {query: ``query_log(...)``}.
+    ``retrieval`` (paths) and ``loc`` = {query: ``query_log(...)``}. ``config``:
+    ``min_inliers``, ``refinement`` (pycolmap options), ``verbose`` and ``pose_consensus``
+    (keep the pose most retrieved images agree on, ``QueryLocalizer.estimate_consensus``;
+    off: one PnP on all correspondences pooled, as hloc without covisibility clustering).
     """
     inputs = {"--queries": queries, "--retrieval": retrieval, "--features": features}
     inputs.update({"--matches": matches, "--features-ref": features_ref})
@@ -205,6 +266,7 @@ def main(
     retrieval_dict = parse_retrieval(retrieval)
     conf = {"ransac": {"max_error": ransac_thresh}, **(config or {})}
     localizer = QueryLocalizer(rec, conf)
+    consensus = bool(conf.get("pose_consensus", False))
     logs: dict = {
         "features": Path(features),
         "matches": Path(matches),
@@ -219,7 +281,10 @@ def main(
             qname, db_names, features, matches, return_db=True
         )
         # as localizer.localize, keeping the rejected estimate's inliers for the logs
-        raw = localizer.estimate(camera, kpq, q_idx, p_xyz)
+        if consensus:
+            raw = localizer.estimate_consensus(camera, kpq, q_idx, p_xyz, db_idx, len(db_names))
+        else:
+            raw = localizer.estimate(camera, kpq, q_idx, p_xyz)
         need = localizer.conf["min_inliers"]
         success = raw is not None and len(q_idx) >= need and raw["num_inliers"] >= need
         if success:
@@ -234,7 +299,7 @@ def main(
         poses[qname] = rigid_to_qt(pose)
         db_ids = [localizer.name_to_id[n] for n in db_names]
         logs["loc"][qname] = query_log(
-            db_ids, kpq, q_idx, p_ids, db_idx, db_kp, raw, success, pose, camera
+            db_ids, kpq, q_idx, p_ids, db_idx, db_kp, raw, success, pose, camera, consensus
         )
     results = Path(results)
     write_poses(results, poses)
@@ -263,6 +328,11 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--matches", type=Path, required=True)
     p.add_argument("--results", type=Path, required=True)
     p.add_argument("--ransac-thresh", type=float, default=12.0)
+    p.add_argument(
+        "--pose-consensus",
+        action="store_true",
+        help="keep the pose most retrieved images agree on (for retrieved pairs)",
+    )
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     args = p.parse_args(argv)
     return main(
@@ -273,5 +343,5 @@ def cli(argv: list[str] | None = None) -> Path:
         args.matches,
         args.results,
         args.ransac_thresh,
-        config={"verbose": args.verbose},
+        config={"verbose": args.verbose, "pose_consensus": args.pose_consensus},
     )

@@ -313,6 +313,25 @@ def global_retrieval(
     }
 
 
+def _answers_all(output: Path, queries: list[str], db_names: list[str], k: int) -> bool:
+    """Whether a pairs file holds exactly these queries, each with k of these database images
+    (fewer where the database has fewer other images)."""
+    if not output.exists():
+        return False
+    try:
+        old = parse_retrieval(output)
+    except (OSError, ValueError):
+        return False
+    db = set(db_names)
+    if set(old) != set(queries):
+        return False
+    for q in queries:
+        want = min(k, len(db - {q}))
+        if len(old[q]) != want or not set(old[q]) <= db - {q}:
+            return False
+    return True
+
+
 def main(
     descriptors: str | Path,
     output: str | Path,
@@ -333,7 +352,11 @@ def main(
     and saved to ``index_path``, default next to ``output``) or a global-descriptor file.
     Queries: ``query_list`` / ``query_prefix`` (default all images of the file); database:
     ``db_list`` / ``db_prefix`` / the images of ``db_model`` (default all images of the file
-    or of ``db_descriptors``). An image is never paired with itself.
+    or of ``db_descriptors``). An image is never paired with itself. An existing ``output``
+    that already answers every query with ``num_matched`` of these database images is kept
+    (a resumed run, or the next method of a comparison, sees the same pairs: pycolmap's
+    vocabulary tree may order near-ties differently from one run to the next); ``overwrite``
+    retrieves again.
     """
     descriptors = Path(descriptors)
     output = Path(output)
@@ -351,6 +374,9 @@ def main(
     db_names = _select(all_db, db_prefix, db_list, "database", db_source)
     if not db_names:
         raise ValueError("No database images to retrieve from")
+    if not overwrite and _answers_all(output, queries, db_names, num_matched):
+        logger.info("Skipping retrieval: all %d queries are in %s", len(queries), output)
+        return output
     kind = _file_kind(descriptors)
     if kind == "global":
         retrieved = global_retrieval(descriptors, queries, db_names, num_matched, db_descriptors)
@@ -407,7 +433,9 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--db-descriptors", type=Path, default=None)
     p.add_argument("--index", type=Path, default=None, help="vocabulary tree file")
     p.add_argument("--num-verify", type=int, default=default_vocab_conf["num_verify"])
-    p.add_argument("--overwrite", action="store_true")
+    p.add_argument(
+        "--overwrite", action="store_true", help="retrieve again (and rebuild the index)"
+    )
     a = p.parse_args(argv)
     return main(
         a.descriptors,

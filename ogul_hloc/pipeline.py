@@ -47,10 +47,13 @@ default_pipeline_conf: dict[str, Any] = {
         "query_num_matched": 5,
         "rotation_threshold": 60.0,
         "query": "poses",
-        "retrieval_num": 10,
+        "retrieval_num": 10,  # retrieved per query (its recall is reported)
+        "retrieval_num_matched": 10,  # of which matched and localized against
     },
     "triangulation": {"max_error": 4.0},
-    "localization": {"ransac_thresh": 12.0},
+    # pose_consensus: the pose most retrieved images agree on (localize_sfm); None: on when
+    # the query pairs are retrieved, off for pairs from the ground-truth poses
+    "localization": {"ransac_thresh": 12.0, "pose_consensus": None},
     "night_key": "night",
     # show COLMAP's own log lines (pycolmap SIFT, triangulation, localization); off: quiet
     "verbose": False,
@@ -142,7 +145,7 @@ def _retrieval_pairs(
     conf: dict, reference, images: Path, queries: list[str], features: Path, outputs: Path
 ) -> tuple[Path, Path]:
     """Query pairs from a vocabulary tree over the database's SIFT features: the top
-    ``retrieval_num`` (for recall) and the top ``query_num_matched`` (matched)."""
+    ``retrieval_num`` (for recall) and the top ``retrieval_num_matched`` (matched)."""
     from . import pairs_from_retrieval
 
     pc = conf["pairs"]
@@ -156,7 +159,7 @@ def _retrieval_pairs(
             feature_path=outputs / f"{sift['output']}.h5",
             verbose=conf["verbose"],
         )
-    n = max(pc["retrieval_num"], pc["query_num_matched"])
+    n = max(pc["retrieval_num"], pc["retrieval_num_matched"])
     top = pairs_from_retrieval.main(
         features,
         outputs / f"pairs-query-retrieval{n}.txt",
@@ -165,7 +168,7 @@ def _retrieval_pairs(
         db_model=reference,
         index_path=outputs / f"vocab_tree-{features.stem}.bin",
     )
-    k = pc["query_num_matched"]
+    k = pc["retrieval_num_matched"]
     retrieved = parse_retrieval(top)
     pairs = [(q, r) for q in queries for r in retrieved.get(q, [])[:k]]
     return top, write_pairs(outputs / f"pairs-query-retrieval{n}-top{k}.txt", pairs)
@@ -178,7 +181,7 @@ def _query_pairs(
     recall against the pose-based pairs."""
     sfm_pairs, loc_pairs = _pose_pairs(conf, reference, dataset, outputs)
     mode = conf["pairs"]["query"]
-    if mode == "poses":
+    if mode == "poses":  # (or the dataset's own retrieval file)
         return sfm_pairs, loc_pairs, None
     if mode != "retrieval":
         raise ValueError(f"pairs.query must be 'poses' or 'retrieval', got {mode!r}")
@@ -240,6 +243,9 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
         conf, reference, dataset, queries, features, outputs
     )
     qtag = tag + ("_retrieval" if retrieval_recall is not None else "")  # other query pairs
+    consensus = conf["localization"]["pose_consensus"]
+    if consensus is None:  # on unless the query pairs come from the ground-truth poses
+        consensus = retrieval_recall is not None or (dataset / "pairs_query.txt").exists()
     with timer("match_db"):
         sfm_matches = match_features.main(
             mconf, sfm_pairs, features, matches=outputs / f"{tag}_db.h5", **ray
@@ -268,7 +274,7 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
             loc_matches,
             outputs / f"results_{qtag}.txt",
             ransac_thresh=conf["localization"]["ransac_thresh"],
-            config={"verbose": conf["verbose"]},
+            config={"verbose": conf["verbose"], "pose_consensus": bool(consensus)},
         )
     summary: dict[str, Any] = {"name": conf["name"], "results": str(results)}
     summary["timings"] = timer.timings
@@ -421,6 +427,7 @@ def _run_photos(
         config={
             "refinement": {"refine_focal_length": True, "refine_extra_params": True},
             "verbose": verbose,
+            "pose_consensus": conf["localization"]["pose_consensus"] is not False,
         },
     )
     report = _write_photo_results(results, outputs)

@@ -202,9 +202,15 @@ def test_pipeline_with_retrieved_query_pairs(city_dir, sift_features, tmp_path):
     rec = summary["retrieval_recall"]
     assert rec["day"]["num"] == 5 and rec["night"]["num"] == 5
     assert rec["day"]["R@10"] == 1.0 and rec["day"]["R@5"] >= 0.8, rec
-    pairs = parse_pairs(out / "pairs-query-retrieval10-top5.txt")
-    assert len(pairs) == 10 * 5 and {q for q, _ in pairs} == set(summary["per_query"])
+    pairs = parse_pairs(out / "pairs-query-retrieval10-top10.txt")
+    assert len(pairs) == 10 * 10 and {q for q, _ in pairs} == set(summary["per_query"])
     assert summary["day"]["recall"][2] >= 0.6, summary["per_query"]
+    # retrieved pairs: the pose most retrieved images agree on (pose_consensus: None = auto)
+    logs = localize_sfm.read_logs(summary["results"])["loc"]
+    assert all(lg["pose_consensus"] for lg in logs.values())
+    ok = [lg for lg in logs.values() if lg["success"]]
+    assert ok and all(0 <= lg["PnP_ret"]["consensus"]["support"] <= len(lg["db"]) for lg in ok)
+    assert max(lg["PnP_ret"]["consensus"]["support"] for lg in ok) >= 2  # images agree by day
     with pytest.raises(ValueError, match="pairs.query"):
         pipeline.run({**conf, "pairs": {"query": "magic"}}, city_dir, out)
 

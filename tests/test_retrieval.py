@@ -97,6 +97,33 @@ def test_index_is_saved_reused_and_answers_do_not_depend_on_other_queries(city, 
     assert parse_retrieval(alone)[query] == parse_retrieval(city["q"])[query]
 
 
+def test_existing_answers_are_kept_and_anything_else_is_retrieved_again(city, monkeypatch):
+    """A pairs file that answers every query is reused (a resumed run and the next method of
+    a comparison see the same pairs); other queries, another k or a damaged file are
+    retrieved again, as is everything with overwrite."""
+    work, feats = city["work"], city["feats"]
+    out = work / "pairs-resume.txt"
+    kw = {"query_prefix": "query/", "db_prefix": "db/", "index_path": work / "vocab_tree.bin"}
+    first = parse_retrieval(pairs_from_retrieval.main(feats, out, 4, **kw))
+    calls = []
+    real = pairs_from_retrieval.vocab_tree_retrieval
+    monkeypatch.setattr(
+        pairs_from_retrieval,
+        "vocab_tree_retrieval",
+        lambda *a, **k: calls.append(a[1]) or real(*a, **k),
+    )
+    assert parse_retrieval(pairs_from_retrieval.main(feats, out, 4, **kw)) == first
+    assert calls == []
+    pairs_from_retrieval.main(feats, out, 3, **kw)  # another k
+    assert len(calls) == 1 and all(len(v) == 3 for v in parse_retrieval(out).values())
+    lines = out.read_text().splitlines()
+    out.write_text("\n".join(lines[:-1]) + "\n")  # the last answer cut short
+    pairs_from_retrieval.main(feats, out, 3, **kw)
+    assert len(calls) == 2 and len(out.read_text().splitlines()) == len(lines)
+    pairs_from_retrieval.main(feats, out, 3, overwrite=True, **kw)
+    assert len(calls) == 3
+
+
 def test_database_retrieval_never_pairs_an_image_with_itself(city):
     db = sorted(im.name for im in city["ref"].images.values())
     out = pairs_from_retrieval.main(
@@ -159,18 +186,32 @@ def test_recall_counts_any_reference_image_in_the_top_k():
 
 
 @pytest.fixture(scope="module")
-def localized(city):
-    """NN matches, the reference model triangulated, queries localized with retrieved pairs."""
+def matched(city):
+    """NN matches of the database and the retrieved pairs, the reference model triangulated."""
     root, work, feats, ref = city["root"], city["work"], city["feats"], city["ref"]
     db_pairs = pairs_from_poses.main(ref, work / "pairs-db.txt", 5, rotation_threshold=60)
     conf = match_features.confs["NN-mutual"]
     m_db = match_features.main(conf, db_pairs, feats, matches=work / "m-db.h5")
     sfm = triangulation.main(work / "sfm", ref, root / "images", db_pairs, feats, m_db)
     m_q = match_features.main(conf, city["q"], feats, matches=work / "m-q.h5")
+    return {**city, "sfm": sfm, "m_q": m_q}
+
+
+@pytest.fixture(scope="module", params=[False, True], ids=["pooled", "consensus"])
+def localized(matched, request):
+    """The queries localized with retrieved pairs: one PnP on all correspondences pooled
+    (hloc's) or the pose most retrieved images agree on (pose_consensus)."""
+    m = matched
     results = localize_sfm.main(
-        sfm, root / "queries_with_intrinsics.txt", city["q"], feats, m_q, work / "results.txt"
+        m["sfm"],
+        m["root"] / "queries_with_intrinsics.txt",
+        m["q"],
+        m["feats"],
+        m["m_q"],
+        m["work"] / f"results-{request.param_index}.txt",
+        config={"pose_consensus": request.param},
     )
-    return {**city, "sfm": sfm, "results": results, "m_q": m_q}
+    return {**m, "results": results, "consensus": request.param}
 
 
 def test_day_queries_localize_with_retrieved_pairs(localized):
@@ -227,6 +268,7 @@ def test_logs_hold_what_hloc_visualize_loc_reads(localized):
     retrieved = parse_retrieval(localized["q"])
     assert set(logs["loc"]) == {q for q in retrieved}
     for qname, loc in logs["loc"].items():
+        assert loc["pose_consensus"] is localized["consensus"]
         pnp = loc["PnP_ret"]
         assert {"success", "cam_from_world", "num_inliers", "inlier_mask"} <= set(pnp)
         assert loc["db"] == [rec.find_image_with_name(n).image_id for n in retrieved[qname]]

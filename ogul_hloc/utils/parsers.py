@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections import defaultdict
 from pathlib import Path
 
@@ -56,7 +57,9 @@ def write_pairs(path: str | Path, pairs: list[tuple[str, str]]) -> Path:
         )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")  # whole or absent, never cut short
+    tmp.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    os.replace(tmp, path)
     return path
 
 

@@ -1,0 +1,93 @@
+"""Pose consensus over retrieved images, on generated 2D-3D correspondences with a known pose."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+
+from ogul_hloc.localize_sfm import QueryLocalizer
+
+W, H = 640, 480
+
+
+def _camera() -> pycolmap.Camera:
+    return pycolmap.Camera(model="PINHOLE", width=W, height=H, params=[500.0, 500.0, W / 2, H / 2])
+
+
+def _pose(yaw_deg: float, t: tuple[float, float, float]) -> pycolmap.Rigid3d:
+    a = np.radians(yaw_deg)
+    rot = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    return pycolmap.Rigid3d(pycolmap.Rotation3d(rot), np.asarray(t, float))
+
+
+def _seen_points(rng, pose: pycolmap.Rigid3d, n: int, cam) -> tuple[np.ndarray, np.ndarray]:
+    """n world points 8-20 m in front of ``pose``, and their pixels (COLMAP convention)."""
+    uv = rng.uniform([20, 20], [W - 20, H - 20], (n, 2))
+    depth = rng.uniform(8, 20, n)
+    rays = np.c_[(uv - [W / 2, H / 2]) / 500.0, np.ones(n)] * depth[:, None]
+    m = np.asarray(pose.matrix())
+    world = (rays - m[:, 3]) @ m[:, :3]  # cam_from_world inverted
+    return world, np.asarray(cam.img_from_cam(rays))
+
+
+def _scene(num_right: tuple[int, ...], num_wrong: tuple[int, ...], seed: int = 0):
+    """Correspondences of one query from database images that see the right place (each
+    consistent with the true pose) and of look-alikes (each coherent with its own wrong
+    pose). Returns keypoints, query indices, 3D points, database index, true pose."""
+    rng = np.random.default_rng(seed)
+    cam = _camera()
+    truth = _pose(10.0, (0.5, 0.0, 1.0))
+    kps, xyz, db = [], [], []
+    wrong = [_pose(10.0 + 60 * (i + 1), (8.0 * (i + 1), 0.0, -3.0)) for i in range(9)]
+    groups = [(n, truth) for n in num_right] + [(n, wrong[i]) for i, n in enumerate(num_wrong)]
+    for j, (n, pose) in enumerate(groups):
+        world, uv = _seen_points(rng, pose, n, cam)
+        kps.append(uv - 0.5 + rng.normal(0, 0.5, uv.shape))  # ours: COLMAP's minus 0.5
+        xyz.append(world)
+        db.append(np.full(n, j))
+    kpq = np.concatenate(kps)
+    return cam, kpq, np.arange(len(kpq)), np.concatenate(xyz), np.concatenate(db), truth
+
+
+def _error(pose: pycolmap.Rigid3d, truth: pycolmap.Rigid3d) -> tuple[float, float]:
+    """Camera centre distance (m) and rotation angle (degrees) between two poses."""
+    rel = pose * truth.inverse()
+    centre = lambda p: -p.rotation.matrix().T @ p.translation  # noqa: E731
+    return float(np.linalg.norm(centre(pose) - centre(truth))), float(
+        np.degrees(rel.rotation.angle())
+    )
+
+
+def test_consensus_keeps_the_pose_several_images_agree_on():
+    """One look-alike image with more correspondences than the two right images together:
+    the pooled PnP follows it, the consensus keeps the pose both right images support."""
+    cam, kpq, q_idx, xyz, db, truth = _scene(num_right=(25, 20), num_wrong=(70,))
+    loc = QueryLocalizer(pycolmap.Reconstruction())
+    pooled = loc.estimate(cam, kpq, q_idx, xyz)
+    assert _error(pooled["cam_from_world"], truth)[0] > 5.0  # the look-alike wins the vote
+    ret = loc.estimate_consensus(cam, kpq, q_idx, xyz, db, 3)
+    t, r = _error(ret["cam_from_world"], truth)
+    assert t < 0.1 and r < 0.5, (t, r)
+    assert ret["consensus"]["support"] == 2 and ret["consensus"]["candidate"] in (0, 1)
+    mask = np.asarray(ret["inlier_mask"], bool)
+    assert mask.shape == (len(q_idx),) and int(mask.sum()) == ret["num_inliers"]
+    assert mask[db < 2].mean() > 0.95 and mask[db == 2].mean() < 0.05
+
+
+def test_consensus_agrees_with_pooled_pnp_when_every_image_is_right():
+    cam, kpq, q_idx, xyz, db, truth = _scene(num_right=(30, 20, 15), num_wrong=())
+    loc = QueryLocalizer(pycolmap.Reconstruction())
+    pooled = loc.estimate(cam, kpq, q_idx, xyz)
+    ret = loc.estimate_consensus(cam, kpq, q_idx, xyz, db, 3)
+    assert ret["consensus"]["support"] == 3
+    assert _error(ret["cam_from_world"], truth)[0] < 0.1
+    assert _error(ret["cam_from_world"], pooled["cam_from_world"])[0] < 0.05
+    assert ret["num_inliers"] >= 0.95 * len(q_idx)
+
+
+def test_consensus_with_too_few_correspondences_gives_no_pose():
+    """Two correspondences in all: no PnP and no pose, as the pooled PnP."""
+    cam, kpq, q_idx, xyz, db, _ = _scene(num_right=(2,), num_wrong=())
+    loc = QueryLocalizer(pycolmap.Reconstruction())
+    assert loc.estimate(cam, kpq, q_idx, xyz) is None
+    assert loc.estimate_consensus(cam, kpq, q_idx, xyz, db, 1) is None
