@@ -214,6 +214,20 @@ def localized(matched, request):
     return {**m, "results": results, "consensus": request.param}
 
 
+def test_cli_localize_with_pose_consensus(matched, tmp_path):
+    """``ogul localize --pose-consensus`` localizes with the consensus and logs it."""
+    from ogul_hloc.cli import main as cli_main
+
+    m, out = matched, tmp_path / "results.txt"
+    args = ["localize", "--reference-sfm", str(m["work"] / "sfm"), "--queries"]
+    args += [str(m["root"] / "queries_with_intrinsics.txt"), "--retrieval", str(m["q"])]
+    args += ["--features", str(m["feats"]), "--matches", str(m["m_q"]), "--results", str(out)]
+    assert cli_main([*args, "--pose-consensus"]) == 0
+    logs = localize_sfm.read_logs(out)["loc"]
+    assert logs and all(lg["pose_consensus"] for lg in logs.values())
+    assert any("consensus" in lg["PnP_ret"] for lg in logs.values() if lg["success"])
+
+
 def test_day_queries_localize_with_retrieved_pairs(localized):
     summary = evaluate.main(localized["results"], localized["root"] / "gt_poses.txt")
     assert summary["day"]["num"] == 3
