@@ -7,6 +7,7 @@ The logs (``RESULTS_logs.pkl``) follow hloc's ``localize_sfm`` layout, so hloc's
 from __future__ import annotations
 
 import argparse
+import copy
 import pickle
 from pathlib import Path
 
@@ -128,27 +129,32 @@ class QueryLocalizer:
         support and the candidate (-1: pooled, else the database index).
         """
         need = int(self.conf["min_inliers"])
-        pooled = self.estimate(camera, kpq, q_idx, pts3d)
+
+        def pnp(sel):  # on a copy: a refinement of the intrinsics changes the camera in place
+            cam = copy.deepcopy(camera)
+            ret = self.estimate(cam, kpq, q_idx[sel], pts3d[sel])
+            return None if ret is None else dict(ret, camera=cam)
+
+        pooled = pnp(slice(None))
         cands = [(-1, pooled)] if pooled is not None else []
         counts = np.bincount(db_idx, minlength=num_db)
         for j in np.nonzero(counts >= need)[0]:
-            sel = db_idx == j
-            ret = self.estimate(camera, kpq, q_idx[sel], pts3d[sel])
+            ret = pnp(db_idx == j)
             if ret is not None and ret["num_inliers"] >= need:
                 cands.append((int(j), ret))
         best = None
         for j, ret in cands:
-            inl = self.inliers_of(ret["cam_from_world"], camera, kpq, q_idx, pts3d)
+            inl = self.inliers_of(ret["cam_from_world"], ret["camera"], kpq, q_idx, pts3d)
             per_db = np.bincount(db_idx[inl], minlength=num_db)
             score = (int((per_db >= need).sum()), int(inl.sum()))
             if best is None or score > best[0]:
                 best = (score, j, ret, per_db)
         if best is None:
-            return pooled
+            return None
         (support, _), j, ret, per_db = best
         # the images that agree, localized together (as hloc localizes a covisible cluster)
         sub = np.nonzero(np.isin(db_idx, np.nonzero(per_db >= need)[0]))[0]
-        final = self.estimate(camera, kpq, q_idx[sub], pts3d[sub]) if len(sub) >= need else None
+        final = pnp(sub) if len(sub) >= need else None
         mask = np.zeros(len(q_idx), bool)
         if final is not None and final["num_inliers"] >= need:
             mask[sub[np.asarray(final["inlier_mask"], bool).reshape(-1)]] = True
@@ -156,6 +162,7 @@ class QueryLocalizer:
             final = ret
             own = np.arange(len(q_idx)) if j < 0 else np.nonzero(db_idx == j)[0]
             mask[own[np.asarray(ret["inlier_mask"], bool).reshape(-1)]] = True
+        camera.params = final.pop("camera").params  # as estimate: the camera it refined
         final = dict(final, inlier_mask=mask, num_inliers=int(mask.sum()))
         final["consensus"] = {"support": support, "candidate": j, "num_candidates": len(cands)}
         return final

@@ -24,24 +24,34 @@ def _seen_points(rng, pose: pycolmap.Rigid3d, n: int, cam) -> tuple[np.ndarray, 
     """n world points 8-20 m in front of ``pose``, and their pixels (COLMAP convention)."""
     uv = rng.uniform([20, 20], [W - 20, H - 20], (n, 2))
     depth = rng.uniform(8, 20, n)
-    rays = np.c_[(uv - [W / 2, H / 2]) / 500.0, np.ones(n)] * depth[:, None]
+    rays = np.c_[(uv - [W / 2, H / 2]) / cam.params[0], np.ones(n)] * depth[:, None]
     m = np.asarray(pose.matrix())
     world = (rays - m[:, 3]) @ m[:, :3]  # cam_from_world inverted
     return world, np.asarray(cam.img_from_cam(rays))
 
 
-def _scene(num_right: tuple[int, ...], num_wrong: tuple[int, ...], seed: int = 0):
+def _scene(
+    num_right: tuple[int, ...],
+    num_wrong: tuple[int, ...],
+    seed: int = 0,
+    wrong_focal: float = 500.0,
+):
     """Correspondences of one query from database images that see the right place (each
     consistent with the true pose) and of look-alikes (each coherent with its own wrong
-    pose). Returns keypoints, query indices, 3D points, database index, true pose."""
+    pose, seen with focal length ``wrong_focal``). Returns the camera, keypoints, query
+    indices, 3D points, database index and the true pose."""
     rng = np.random.default_rng(seed)
     cam = _camera()
+    other = pycolmap.Camera(
+        model="PINHOLE", width=W, height=H, params=[wrong_focal, wrong_focal, W / 2, H / 2]
+    )
     truth = _pose(10.0, (0.5, 0.0, 1.0))
     kps, xyz, db = [], [], []
     wrong = [_pose(10.0 + 60 * (i + 1), (8.0 * (i + 1), 0.0, -3.0)) for i in range(9)]
-    groups = [(n, truth) for n in num_right] + [(n, wrong[i]) for i, n in enumerate(num_wrong)]
-    for j, (n, pose) in enumerate(groups):
-        world, uv = _seen_points(rng, pose, n, cam)
+    groups = [(n, truth, cam) for n in num_right]
+    groups += [(n, wrong[i], other) for i, n in enumerate(num_wrong)]
+    for j, (n, pose, seen_by) in enumerate(groups):
+        world, uv = _seen_points(rng, pose, n, seen_by)
         kps.append(uv - 0.5 + rng.normal(0, 0.5, uv.shape))  # ours: COLMAP's minus 0.5
         xyz.append(world)
         db.append(np.full(n, j))
@@ -91,3 +101,19 @@ def test_consensus_with_too_few_correspondences_gives_no_pose():
     loc = QueryLocalizer(pycolmap.Reconstruction())
     assert loc.estimate(cam, kpq, q_idx, xyz) is None
     assert loc.estimate_consensus(cam, kpq, q_idx, xyz, db, 1) is None
+
+
+def test_consensus_scores_each_candidate_with_the_intrinsics_it_refined():
+    """With the focal length refined (photos without EXIF), every PnP refines the camera it
+    is given: each candidate is scored with its own intrinsics, and the caller's camera ends
+    with those of the returned pose. A look-alike seen with another focal length comes last,
+    so scoring every candidate with the camera as the last PnP left it would lose the pose
+    the right images agree on."""
+    cam, kpq, q_idx, xyz, db, truth = _scene((30, 25, 20), (40,), seed=2, wrong_focal=900.0)
+    guess = pycolmap.Camera(model="SIMPLE_PINHOLE", width=W, height=H, params=[420.0, W / 2, H / 2])
+    loc = QueryLocalizer(pycolmap.Reconstruction(), {"refinement": {"refine_focal_length": True}})
+    ret = loc.estimate_consensus(guess, kpq, q_idx, xyz, db, 4)
+    assert ret["consensus"]["support"] == 3, ret["consensus"]
+    t, r = _error(ret["cam_from_world"], truth)
+    assert t < 0.2 and r < 0.5, (t, r)
+    assert abs(guess.params[0] - 500.0) < 5.0, guess.params
