@@ -120,6 +120,12 @@ def finish_prediction(name: str, pred: dict, size: np.ndarray, scale: np.ndarray
     return pred
 
 
+def extract_image(model, image_dir: Path, name: str, pre: dict, as_half: bool) -> dict:
+    """One image's store-ready features (``InputError`` when it cannot be read)."""
+    image, size, scale = load_image_tensor(image_dir / name, pre["grayscale"], pre["resize_max"])
+    return finish_prediction(name, model({"image": image}), size, scale, as_half)
+
+
 def main(
     conf: dict,
     image_dir: str | Path,
@@ -172,14 +178,11 @@ def main(
             pre = conf["preprocessing"]
             for name in tqdm(todo, desc="extract", unit="img"):
                 try:
-                    image, size, scale = load_image_tensor(
-                        image_dir / name, pre["grayscale"], pre["resize_max"]
-                    )
+                    pred = extract_image(model, image_dir, name, pre, as_half)
                 except InputError as e:
                     logger.error("%s", e)
                     bad.append(f"{name} ({e})")
                     continue
-                pred = finish_prediction(name, model({"image": image}), size, scale, as_half)
                 store.write(name, pred)
     if bad:
         raise InputError(
@@ -211,13 +214,10 @@ class ExtractWorker:
         items, bad = [], []
         for name in names:
             try:
-                image, size, scale = load_image_tensor(
-                    self.image_dir / name, self.pre["grayscale"], self.pre["resize_max"]
-                )
+                pred = extract_image(self.model, self.image_dir, name, self.pre, self.as_half)
             except InputError as e:
                 bad.append(f"{name} ({e})")
                 continue
-            pred = finish_prediction(name, self.model({"image": image}), size, scale, self.as_half)
             items.append((name, pred, None))
         return {"items": items, "bad": bad}
 
