@@ -113,9 +113,9 @@ class _Timer:
         self.timings[stage] = time.time() - t
 
 
-def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, Path]:
+def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, Path, bool]:
     """Database pairs from the reference poses; query pairs from the dataset's retrieval file
-    (``pairs_query.txt``) or else from the ground-truth poses."""
+    (``pairs_query.txt``) or else from the ground-truth poses; whether they were retrieved."""
     pc = conf["pairs"]
     sfm_pairs = pairs_from_poses.main(
         reference,
@@ -124,7 +124,7 @@ def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Pa
         rotation_threshold=pc["rotation_threshold"],
     )
     if (dataset / "pairs_query.txt").exists():
-        return sfm_pairs, dataset / "pairs_query.txt"
+        return sfm_pairs, dataset / "pairs_query.txt", True
     gt_file = dataset / "gt_poses.txt"
     if not gt_file.exists():
         raise FileNotFoundError(
@@ -138,7 +138,7 @@ def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Pa
         query_poses=gt_file,
         rotation_threshold=pc["rotation_threshold"],
     )
-    return sfm_pairs, loc_pairs
+    return sfm_pairs, loc_pairs, False
 
 
 def _retrieval_pairs(
@@ -174,15 +174,21 @@ def _retrieval_pairs(
     return top, write_pairs(outputs / f"pairs-query-retrieval{n}-top{k}.txt", pairs)
 
 
+def _consensus(conf: dict, retrieved: bool) -> bool:
+    """The localization's pose_consensus: as configured, or (None) on for retrieved pairs."""
+    c = conf["localization"]["pose_consensus"]
+    return retrieved if c is None else bool(c)
+
+
 def _query_pairs(
     conf: dict, reference, dataset: Path, queries: list[str], features: Path, outputs: Path
-) -> tuple[Path, Path, dict | None]:
-    """Database pairs, query pairs (pairs.query: poses or retrieval) and, for retrieval, its
-    recall against the pose-based pairs."""
-    sfm_pairs, loc_pairs = _pose_pairs(conf, reference, dataset, outputs)
+) -> tuple[Path, Path, dict | None, bool]:
+    """Database pairs, query pairs (pairs.query: poses or retrieval), for retrieval its
+    recall against the pose-based pairs, and whether the query pairs were retrieved."""
+    sfm_pairs, loc_pairs, from_file = _pose_pairs(conf, reference, dataset, outputs)
     mode = conf["pairs"]["query"]
     if mode == "poses":  # (or the dataset's own retrieval file)
-        return sfm_pairs, loc_pairs, None
+        return sfm_pairs, loc_pairs, None, from_file
     if mode != "retrieval":
         raise ValueError(f"pairs.query must be 'poses' or 'retrieval', got {mode!r}")
     from .pairs_from_retrieval import retrieval_recall
@@ -191,7 +197,7 @@ def _query_pairs(
     top, retrieved = _retrieval_pairs(conf, reference, images, queries, features, outputs)
     recall = retrieval_recall(top, loc_pairs)
     logger.info("Retrieval recall against the pose-based pairs: %s", recall)
-    return sfm_pairs, retrieved, recall
+    return sfm_pairs, retrieved, recall, True
 
 
 def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
@@ -239,13 +245,10 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
         if mconf["model"]["name"] == "ogul":  # image evidence of the homographies
             mconf["model"].setdefault("images", str(images))
         tag += f"_{oconf.get('output', 'objects')}"  # matches depend on the boxes too
-    sfm_pairs, loc_pairs, retrieval_recall = _query_pairs(
+    sfm_pairs, loc_pairs, retrieval_recall, retrieved = _query_pairs(
         conf, reference, dataset, queries, features, outputs
     )
     qtag = tag + ("_retrieval" if retrieval_recall is not None else "")  # other query pairs
-    consensus = conf["localization"]["pose_consensus"]
-    if consensus is None:  # on unless the query pairs come from the ground-truth poses
-        consensus = retrieval_recall is not None or (dataset / "pairs_query.txt").exists()
     with timer("match_db"):
         sfm_matches = match_features.main(
             mconf, sfm_pairs, features, matches=outputs / f"{tag}_db.h5", **ray
@@ -274,7 +277,7 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
             loc_matches,
             outputs / f"results_{qtag}.txt",
             ransac_thresh=conf["localization"]["ransac_thresh"],
-            config={"verbose": conf["verbose"], "pose_consensus": bool(consensus)},
+            config={"verbose": conf["verbose"], "pose_consensus": _consensus(conf, retrieved)},
         )
     summary: dict[str, Any] = {"name": conf["name"], "results": str(results)}
     summary["timings"] = timer.timings
@@ -427,7 +430,7 @@ def _run_photos(
         config={
             "refinement": {"refine_focal_length": True, "refine_extra_params": True},
             "verbose": verbose,
-            "pose_consensus": conf["localization"]["pose_consensus"] is not False,
+            "pose_consensus": _consensus(conf, retrieved=True),
         },
     )
     report = _write_photo_results(results, outputs)
