@@ -6,6 +6,7 @@ import numpy as np
 import pycolmap
 
 from ogul_hloc.localize_sfm import QueryLocalizer
+from ogul_hloc.utils.geometry import rotation_translation_error
 
 W, H = 640, 480
 
@@ -61,11 +62,8 @@ def _scene(
 
 def _error(pose: pycolmap.Rigid3d, truth: pycolmap.Rigid3d) -> tuple[float, float]:
     """Camera centre distance (m) and rotation angle (degrees) between two poses."""
-    rel = pose * truth.inverse()
-    centre = lambda p: -p.rotation.matrix().T @ p.translation  # noqa: E731
-    return float(np.linalg.norm(centre(pose) - centre(truth))), float(
-        np.degrees(rel.rotation.angle())
-    )
+    R, t = pose.rotation.matrix(), pose.translation
+    return rotation_translation_error(R, t, truth.rotation.matrix(), truth.translation)
 
 
 def test_consensus_keeps_the_pose_several_images_agree_on():
