@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from ogul_hloc.geometry.quads import is_valid_quad, quad_iou
+from ogul_hloc.geometry.quads import is_valid_quad, quad_iou, quads_to_boxes
 from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
 from ogul_hloc.matchers.ogul import OGuL
 from ogul_hloc.ogul.homography import (
@@ -50,6 +50,25 @@ def test_quad_iou_known_values():
     assert quad_iou(flipped, a, valid_only=True)[0, 0] == 0.0
     assert quad_iou(flipped, a)[0, 0] == pytest.approx(1.0)  # orientation-free by default
     assert quad_iou(np.zeros((0, 4, 2)), a).shape == (0, 1)
+
+
+def test_quad_validity_and_bounds_known_cases():
+    sq = _square(2, 3, 4)
+    bowtie = sq[[0, 2, 1, 3]]
+    concave = sq.copy()
+    concave[2] = [3, 4]  # the BR corner pushed inside: a reflex turn
+    nan = sq.copy()
+    nan[1, 0] = np.nan
+    flat = np.array([[0, 0], [1, 0], [2, 0], [1, 1e-9]], np.float64)  # area below min_area
+    quads = np.stack([sq, sq[::-1], bowtie, concave, nan, flat, sq + 1e6])
+    assert is_valid_quad(quads).tolist() == [True, False, False, False, False, False, True]
+    assert is_valid_quad(np.zeros((0, 4, 2))).shape == (0,)
+    np.testing.assert_array_equal(quads_to_boxes(sq), [2, 3, 6, 7])
+    np.testing.assert_array_equal(
+        quads_to_boxes(np.stack([sq, bowtie])[None]), [[[2, 3, 6, 7]] * 2]
+    )
+    tri = np.array([[0, 0], [5, 1], [2, 4]], np.float64)  # any polygon, not only quads
+    np.testing.assert_array_equal(quads_to_boxes(tri), [0, 0, 5, 4])
 
 
 def test_homography_from_quads_exact_and_degenerate():

@@ -196,6 +196,29 @@ def test_box_index_finds_the_same_iou_pairs_as_the_kd_tree():
     assert set(zip(*[x.tolist() for x in a[:3]])) == set(zip(*[x.tolist() for x in b[:3]]))
 
 
+def test_box_index_lookup_lists_every_box_under_a_point():
+    # stacks of up to 6 boxes over one another: layers beyond the first 3 are added on demand
+    rng = np.random.default_rng(2)
+    s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)
+    q = rng.uniform(20, 200, (80, 1, 2)) + rng.uniform(4, 40, (80, 1, 1)) * s
+    q = np.concatenate([q, q[:6] * 0 + q[:1], q[7:9] + 1.0])
+    valid = np.ones(len(q), bool)
+    valid[3] = False
+    index = BoxIndex(q, valid, cell=2.0)
+    pts = rng.uniform(0, 240, (4000, 2))
+    got = index.lookup(np.concatenate([pts, [[np.nan, 5.0], [1e9, 1e9]]]))
+    assert index.labels.shape[0] >= 7 and (got[-2:] == -1).all()
+    got = got[:-2]
+    # signed distance of each point to each box (inside > 0), the boxes being axis-aligned
+    lo, hi = q.min(1), q.max(1)
+    depth = np.minimum(pts[:, None] - lo[None], hi[None] - pts[:, None]).min(-1)
+    for i in range(len(pts)):
+        listed = set(got[i][got[i] >= 0].tolist())
+        assert set(np.nonzero((depth[i] > 2.5) & valid)[0].tolist()) <= listed  # inside
+        assert listed <= set(np.nonzero(depth[i] > -2.5)[0].tolist())  # no box away from it
+        assert 3 not in listed
+
+
 def test_preemptive_scoring_recovers_a_large_facade():
     s = make_facade_pair(1, grid=(8, 12), n_distractors=10, n_points=10, n_clutter=10)
     full = match_boxes(s["objects0"], s["objects1"], {"max_projections": 10**9})

@@ -36,7 +36,15 @@ def boxes_to_quads(boxes_xyxy: np.ndarray) -> np.ndarray:
 def quads_to_boxes(quads: np.ndarray) -> np.ndarray:
     """(..., 4, 2) quads -> (..., 4) float64 enclosing axis-aligned boxes x0, y0, x1, y1."""
     q = np.asarray(quads, np.float64)
-    return np.concatenate([q.min(-2), q.max(-2)], axis=-1)
+    if q.ndim < 2 or q.shape[-2:] != (4, 2):
+        return np.concatenate([q.min(-2), q.max(-2)], axis=-1)
+    # four corners: elementwise min / max (a reduction over an axis of 4 is 10x slower)
+    x, y = q[..., 0], q[..., 1]
+    out = np.empty(q.shape[:-2] + (4,))
+    for k, (v, f) in enumerate(((x, np.minimum), (y, np.minimum), (x, np.maximum))):
+        f(f(v[..., 0], v[..., 1]), f(v[..., 2], v[..., 3]), out=out[..., k])
+    np.maximum(np.maximum(y[..., 0], y[..., 1]), np.maximum(y[..., 2], y[..., 3]), out=out[..., 3])
+    return out
 
 
 def cross2d(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -64,39 +72,40 @@ def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) 
     The intersection is the convex hull of the vertices of each quad inside the other and of
     the edge-edge crossings (at most 24 candidates, fixed size): candidates are sorted by
     angle around their mean and the polygon area is taken with the shoelace formula.
-    Missing candidates repeat a valid one (zero-length edges add no area).
+    Missing candidates repeat a valid one (zero-length edges add no area). Works on the x and
+    y coordinates as separate (P, ...) arrays (a trailing axis of 2 costs a strided pass).
     """
     p_ = len(qa)
-    ea = np.roll(qa, -1, axis=1) - qa  # (P, 4, 2) edge vectors
-    eb = np.roll(qb, -1, axis=1) - qb
+    ax, ay, bx, by = qa[:, :, 0], qa[:, :, 1], qb[:, :, 0], qb[:, :, 1]  # (P, 4)
+    eax, eay = np.roll(ax, -1, 1) - ax, np.roll(ay, -1, 1) - ay  # edge vectors
+    ebx, eby = np.roll(bx, -1, 1) - bx, np.roll(by, -1, 1) - by
+    dx = bx[:, None, :] - ax[:, :, None]  # (P, 4a, 4b): b_j - a_i
+    dy = by[:, None, :] - ay[:, :, None]
     # vertices of a inside b (left of / on every edge of b) and vice versa
-    sa = cross2d(eb[:, None], qa[:, :, None] - qb[:, None])  # (P, 4a, 4b)
-    sb = cross2d(ea[:, None], qb[:, :, None] - qa[:, None])  # (P, 4b, 4a)
-    scale_a = np.linalg.norm(eb, axis=-1)[:, None] * eps
-    scale_b = np.linalg.norm(ea, axis=-1)[:, None] * eps
-    in_a = np.all(sa >= -scale_a, axis=2)
-    in_b = np.all(sb >= -scale_b, axis=2)
+    sa = eby[:, None, :] * dx - ebx[:, None, :] * dy >= -(np.hypot(ebx, eby)[:, None, :] * eps)
+    sb = eax[:, :, None] * dy - eay[:, :, None] * dx >= -(np.hypot(eax, eay)[:, :, None] * eps)
+    in_a = (sa[:, :, 0] & sa[:, :, 1]) & (sa[:, :, 2] & sa[:, :, 3])  # over the edges of b
+    in_b = (sb[:, 0] & sb[:, 1]) & (sb[:, 2] & sb[:, 3])
     # edge-edge crossings: a_i + t ea_i = b_j + u eb_j
-    r, sv = ea[:, :, None], eb[:, None]  # (P, 4, 1, 2), (P, 1, 4, 2)
-    d = qb[:, None] - qa[:, :, None]  # (P, 4, 4, 2)
-    den = cross2d(r, sv)
+    den = eax[:, :, None] * eby[:, None, :] - eay[:, :, None] * ebx[:, None, :]
     ok_den = np.abs(den) > 1e-12
     den = np.where(ok_den, den, 1.0)
-    t = cross2d(d, sv) / den
-    u = cross2d(d, r) / den
+    t = (dx * eby[:, None, :] - dy * ebx[:, None, :]) / den
+    u = (dx * eay[:, :, None] - dy * eax[:, :, None]) / den
     hit = ok_den & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
-    x = qa[:, :, None] + t[..., None] * r  # (P, 4, 4, 2)
-    pts = np.concatenate([qa, qb, x.reshape(p_, 16, 2)], axis=1)  # (P, 24, 2)
-    valid = np.concatenate([in_a, in_b, hit.reshape(p_, 16)], axis=1)
+    px = np.concatenate([ax, bx, (ax[:, :, None] + t * eax[:, :, None]).reshape(p_, 16)], 1)
+    py = np.concatenate([ay, by, (ay[:, :, None] + t * eay[:, :, None]).reshape(p_, 16)], 1)
+    valid = np.concatenate([in_a, in_b, hit.reshape(p_, 16)], axis=1)  # (P, 24)
     n = valid.sum(1)
     first = np.argmax(valid, axis=1)
-    fill = pts[np.arange(p_), first]
-    pts = np.where(valid[..., None], pts, fill[:, None])
-    c = pts.mean(1, keepdims=True)
-    ang = np.arctan2(pts[..., 1] - c[..., 1], pts[..., 0] - c[..., 0])
+    rows = np.arange(p_)
+    px = np.where(valid, px, px[rows, first][:, None])
+    py = np.where(valid, py, py[rows, first][:, None])
+    ang = np.arctan2(py - py.mean(1, keepdims=True), px - px.mean(1, keepdims=True))
     order = np.argsort(ang, axis=1)
-    pts = np.take_along_axis(pts, order[..., None], axis=1)
-    return np.where(n >= 3, np.abs(polygon_area(pts)), 0.0)
+    px, py = np.take_along_axis(px, order, 1), np.take_along_axis(py, order, 1)
+    area = 0.5 * np.sum(px * np.roll(py, -1, 1) - py * np.roll(px, -1, 1), axis=1)
+    return np.where(n >= 3, np.abs(area), 0.0)
 
 
 def quad_areas(quads: np.ndarray) -> np.ndarray:
@@ -109,13 +118,22 @@ def is_valid_quad(quads: np.ndarray, min_area: float = 1e-6) -> np.ndarray:
     quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
     if len(quads) == 0:
         return np.zeros(0, bool)
-    finite = np.isfinite(quads).all(axis=(1, 2))
-    q = np.nan_to_num(quads)
-    e = np.roll(q, -1, axis=1) - q  # edges v_i -> v_{i+1}
-    turns = cross2d(e, np.roll(e, -1, axis=1))  # (M, 4)
-    scale = np.maximum(np.abs(e).max(axis=(1, 2)), 1e-12) ** 2
-    convex = (turns > 1e-9 * scale[:, None]).all(1)
-    return finite & convex & (polygon_area(q) > min_area)
+    finite = np.isfinite(quads.reshape(-1, 8)).all(1)
+    q = quads if finite.all() else np.nan_to_num(quads)
+    # corner by corner on (M,) arrays: reductions over axes of 4 and 2 cost more than the math
+    x, y = [q[:, i, 0] for i in range(4)], [q[:, i, 1] for i in range(4)]
+    ex = [x[(i + 1) % 4] - x[i] for i in range(4)]  # edges v_i -> v_{i+1}
+    ey = [y[(i + 1) % 4] - y[i] for i in range(4)]
+    scale = np.abs(ex[0])
+    for v in ex[1:] + ey:
+        scale = np.maximum(scale, np.abs(v))
+    thr = 1e-9 * np.maximum(scale, 1e-12) ** 2
+    ok = finite.copy()
+    for i in range(4):
+        j = (i + 1) % 4
+        ok &= ex[i] * ey[j] - ey[i] * ex[j] > thr  # strictly convex turns
+    c = [x[i] * y[(i + 1) % 4] - y[i] * x[(i + 1) % 4] for i in range(4)]
+    return ok & (0.5 * (((c[0] + c[1]) + c[2]) + c[3]) > min_area)
 
 
 def order_corners(quads: np.ndarray) -> np.ndarray:

@@ -37,19 +37,23 @@ class BoxIndex:
         self.origin = np.floor(lo) - self.cell
         size = np.ceil((hi - self.origin) / self.cell).astype(int) + 2
         labels = np.full((layers, size[1], size[0]), -1, np.int32)
-        for k in ids:
-            pts = np.round((q[k] - self.origin) / self.cell).astype(np.int32)
-            x0, y0 = pts.min(0)
-            x1, y1 = pts.max(0) + 1
+        pts = np.round((q[ids] - self.origin) / self.cell).astype(np.int32)  # (B, 4, 2) cells
+        p0, p1 = pts.min(1), pts.max(1) + 1
+        for b, k in enumerate(ids):
+            (x0, y0), (x1, y1) = p0[b], p1[b]
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            cv2.fillConvexPoly(mask, pts - [x0, y0], 1)
-            mask = mask.astype(bool)
+            cv2.fillConvexPoly(mask, pts[b] - p0[b], 1)
+            mask = mask.view(bool)
             layer = 0
-            while mask.any():  # the first free layer of each cell
+            while True:  # the first free layer of each cell
                 if layer == len(labels):
                     labels = np.concatenate([labels, np.full_like(labels[:1], -1)])
                 crop = labels[layer, y0:y1, x0:x1]
-                free = mask & (crop < 0)
+                free = crop < 0
+                if free.all() or not (mask & ~free).any():  # every cell of the box is free here
+                    crop[mask] = k
+                    break
+                free &= mask
                 crop[free] = k
                 mask &= ~free
                 layer += 1
@@ -57,11 +61,14 @@ class BoxIndex:
 
     def lookup(self, points: np.ndarray) -> np.ndarray:
         """(P, layers) indices of the boxes whose cells hold each (P, 2) point, -1 for none."""
-        p = np.floor((np.asarray(points, np.float64) - self.origin) / self.cell + 0.5)
+        p = np.floor(
+            (np.asarray(points, np.float64).reshape(-1, 2) - self.origin) / self.cell + 0.5
+        )
         n_layers, h, w = self.labels.shape
-        ok = np.isfinite(p).all(1)
-        p = np.where(ok[:, None], p, -1)
-        ok &= (p[:, 0] >= 0) & (p[:, 0] < w) & (p[:, 1] >= 0) & (p[:, 1] < h)
-        out = np.full((len(p), n_layers), -1, np.int64)
-        out[ok] = self.labels[:, p[ok, 1].astype(np.int64), p[ok, 0].astype(np.int64)].T
+        x, y = p[:, 0], p[:, 1]
+        with np.errstate(invalid="ignore"):  # NaN points are outside
+            ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+        flat = np.where(ok, y * w + x, 0).astype(np.int64)
+        out = self.labels.reshape(n_layers, -1)[:, flat].T.astype(np.int64)
+        out[~ok] = -1
         return out
