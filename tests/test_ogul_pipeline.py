@@ -135,6 +135,14 @@ def test_wxbs_benchmark_contract(city, tmp_path):
         else:
             assert h["correct"] is None and h["median_error"] is None
     assert any(h["num_gt"] and h["correct"] for h in entries)
+    # and the census of every box-pair homography, with the evidence ranks
+    census = [p["hypotheses"] for p in res["methods"]["sift+ogul-rawdesc"]["pairs"].values()]
+    for c in census:
+        assert c["plausible"] == c["single_box"] + c["supported"]
+        assert c["correct"] <= c["judged"] <= c["supported"]
+        assert (c["rank_by_support"] is None) == (c["correct"] == 0)
+        assert (c.get("rank_by_evidence") is None) == (c["correct"] == 0)
+    assert any(c["correct"] for c in census)
     # the F-recall of a perfect F is 1 at 1 px: the evaluation itself is right
     from ogul_hloc.utils.geometry import calibration_matrix, fundamental_from_poses
 

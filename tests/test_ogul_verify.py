@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from ogul_hloc import match_features
+from ogul_hloc.benchmarks.wxbs_diagnose import hypothesis_census
 from ogul_hloc.geometry.quads import is_valid_quad
 from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
 from ogul_hloc.matchers.ogul import OGuL
@@ -217,6 +218,30 @@ def test_box_index_lookup_lists_every_box_under_a_point():
         assert set(np.nonzero((depth[i] > 2.5) & valid)[0].tolist()) <= listed  # inside
         assert listed <= set(np.nonzero(depth[i] > -2.5)[0].tolist())  # no box away from it
         assert 3 not in listed
+
+
+def test_hypothesis_census_on_a_facade_with_known_homography():
+    s = make_facade_pair(1, grid=(3, 4), n_points=300, n_clutter=100)
+    conf = OGuL().conf
+    p0 = s["facade_pts0"]
+    p1 = project(s["H"], p0)[0]
+    by_support = hypothesis_census(s["objects0"], s["objects1"], np.c_[p0, p1], conf)
+    # each of the 12 window pairs gives the facade's homography, supported by all 12 windows
+    assert by_support["correct"] == 12 and by_support["max_support_correct"] == 12
+    assert by_support["max_support_wrong"] < 12 and by_support["rank_by_support"] == 1
+
+    def ranker(sign):
+        return lambda b0s, b1s: sign * np.array([len(b) for b in b0s], np.float64)
+
+    c = hypothesis_census(s["objects0"], s["objects1"], np.c_[p0, p1], conf, ranker(1.0))
+    assert c["rank_by_evidence"] == 1 and c["best_evidence_correct"] == 12
+    # an evidence that prefers small box sets puts wrong ones first
+    c = hypothesis_census(s["objects0"], s["objects1"], np.c_[p0, p1], conf, ranker(-1.0))
+    assert c["rank_by_evidence"] > 10 and c["best_evidence_wrong"] > c["best_evidence_correct"]
+    # GT moved by 30 px (a third of a window): no homography of these boxes agrees with it
+    moved = hypothesis_census(s["objects0"], s["objects1"], np.c_[p0, p1 + [30.0, 0.0]], conf)
+    assert moved["correct"] == 0 and moved["rank_by_support"] is None
+    assert moved["supported"] == by_support["supported"]
 
 
 def test_preemptive_scoring_recovers_a_large_facade():

@@ -138,7 +138,7 @@ def run_method(
     diagnose: bool = False,
 ) -> dict:
     """Per-pair recall, match count and time of one method ({pair id: {...}}); with diagnose,
-    an OGuL pair also gets ``"homographies"`` (``wxbs_diagnose``)."""
+    an OGuL pair also gets ``"homographies"`` and ``"hypotheses"`` (``wxbs_diagnose``)."""
     confs = method_stage_confs(method, weights_dir)
     fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
     images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
@@ -165,8 +165,14 @@ def run_method(
             "match_time_s": float(dt),
         }
         if diagnose and oconf is not None:
+            obj0, obj1 = read_objects(objects, a), read_objects(objects, b)
+            corrs = load_corrs(corrs_path)
             per_pair[pid]["homographies"] = wxbs_diagnose.diagnose_pair(
-                diagnostics, read_objects(objects, a)["boxes"], load_corrs(corrs_path), model.conf
+                diagnostics, obj0["boxes"], corrs, model.conf
+            )
+            data = match_features.make_data(cache.get(feats, a), cache.get(feats, b), a, b)
+            per_pair[pid]["hypotheses"] = wxbs_diagnose.hypothesis_census(
+                obj0, obj1, corrs, model.conf, model.evidence_ranker(data)
             )
     return per_pair
 
@@ -183,7 +189,8 @@ def run(
 ) -> dict:
     """Run the benchmark; writes the JSON contract to out and prints night/day averages.
 
-    With ``diagnose``, each OGuL pair also gets ``"homographies"`` (``wxbs_diagnose``).
+    With ``diagnose``, each OGuL pair also gets ``"homographies"`` (every candidate judged) and
+    ``"hypotheses"`` (the census of all box-pair homographies, ``wxbs_diagnose``).
     """
     root, out = Path(root), Path(out)
     work = Path(work_dir) if work_dir else out.parent / f"{out.stem}_work"
@@ -266,7 +273,11 @@ def cli(argv: list[str] | None = None) -> dict:
         default=None,
         help="file of night-vs-day CATEGORY/SCENE ids, one per line (default: ../shared's list)",
     )
-    p.add_argument("--diagnose", action="store_true", help="GT check of every box homography")
+    p.add_argument(
+        "--diagnose",
+        action="store_true",
+        help="GT check of every box homography, and a census of all box-pair homographies",
+    )
     a = p.parse_args(argv)
     methods = [m for m in a.methods.split(",") if m]
     unknown = [m for m in methods if m not in METHODS]

@@ -12,8 +12,10 @@ from typing import Any
 
 import numpy as np
 
+from ..geometry.quads import is_valid_quad
 from ..ogul.guided import convex_hull, in_support
-from ..ogul.homography import project
+from ..ogul.homography import fit_homography, homography_from_quads, homography_ok, project
+from ..ogul.object_matching import _greedy_one_to_one, score_hypotheses
 from ..ogul.verify import STATUS_NAMES
 
 
@@ -74,6 +76,110 @@ def diagnose_pair(
     return out
 
 
+def _supported_sets(H, q0, q1, conf, chunk: int = 1000):
+    """One-to-one IoU support (box0 ids, box1 ids, summed IoU) of every homography H, in
+    chunks of H."""
+    out = []
+    for s in range(0, len(H), chunk):
+        part = H[s : s + chunk]
+        hyp, i0, i1, iou = score_hypotheses(part, q0, q1, conf["iou_threshold"])
+        keep = _greedy_one_to_one(hyp, i0, i1, iou, len(part), len(q0), len(q1))
+        order = np.nonzero(keep)[0][np.argsort(hyp[keep], kind="stable")]
+        hyp, i0, i1, iou = hyp[order], i0[order], i1[order], iou[order]
+        cuts = np.searchsorted(hyp, np.arange(len(part) + 1))
+        out += [(i0[a:b], i1[a:b], float(iou[a:b].sum())) for a, b in zip(cuts[:-1], cuts[1:])]
+    return out
+
+
+def _rank_of_best(key: np.ndarray, correct: np.ndarray) -> int | None:
+    """1-based rank of the best-keyed correct entry, None if none; ties and the entries that
+    could not be judged count against it."""
+    if not correct.any():
+        return None
+    best = key[correct].max()
+    return int((key[~correct] >= best).sum()) + 1
+
+
+def hypothesis_census(
+    objects0: dict, objects1: dict, corrs: np.ndarray, conf: dict, rank=None
+) -> dict[str, Any]:
+    """Every box-pair homography of a pair judged on the GT inside its support (module doc).
+
+    Each plausible hypothesis (valid quads, ``homography_ok``) gets its one-to-one IoU support
+    on all boxes; a supported one (``min_support`` pairs or more) is refitted on its boxes and
+    judged as ``diagnose_pair`` judges a candidate (median transfer error of the GT inside the
+    dilated hull of its image-0 boxes < r_search), a single-box one on its own box.
+    ``rank(b0s, b1s)``, e.g. ``OGuL.evidence_ranker(data)``, adds the evidence scores of the
+    supported ones. Returns counts, the largest support of a right and of a wrong one, and the
+    rank of the best right one by support (then summed IoU, as box matching orders them) and
+    by evidence.
+    """
+    q0 = np.asarray(objects0["boxes"], np.float64).reshape(-1, 4, 2)
+    q1 = np.asarray(objects1["boxes"], np.float64).reshape(-1, 4, 2)
+    corrs = np.asarray(corrs, np.float64).reshape(-1, 4)
+    out: dict[str, Any] = {"boxes": [len(q0), len(q1)], "plausible": 0}
+    m0, m1 = len(q0), len(q1)
+    ii, jj = (x.ravel() for x in np.meshgrid(np.arange(m0), np.arange(m1), indexing="ij"))
+    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
+    H, ok = homography_from_quads(q0[ii], q1[jj])
+    if len(ii):
+        ok &= is_valid_quad(q0)[ii] & is_valid_quad(q1)[jj]
+    if ok.any():
+        ok[ok] &= homography_ok(H[ok], q0[ii[ok]], **lim)
+    ii, jj, H = ii[ok], jj[ok], H[ok]
+    out["plausible"] = int(len(H))
+    sets = _supported_sets(H, np.nan_to_num(q0), np.nan_to_num(q1), conf)
+    margin = (conf["support_margin"], conf["support_margin_px"])
+    r = float(conf["r_search"])
+
+    def judge(Hj, b0):
+        inside = in_support(corrs[:, :2], convex_hull(q0[b0].reshape(-1, 2)), *margin)
+        if not inside.any():
+            return None
+        return float(np.median(transfer_errors(Hj, corrs[inside, :2], corrs[inside, 2:])))
+
+    single = correct_single = 0
+    sup, iou_sum, err, b0s, b1s = [], [], [], [], []
+    for h, (b0, b1, q) in enumerate(sets):
+        if len(b0) < conf["min_support"]:
+            single += 1
+            e = judge(H[h], np.array([ii[h]]))
+            correct_single += int(e is not None and e < r)
+            continue
+        Hf = fit_homography(q0[b0].reshape(-1, 2), q1[b1].reshape(-1, 2))
+        e = judge(H[h] if Hf is None else Hf, b0)
+        sup.append(len(b0))
+        iou_sum.append(q)
+        err.append(np.nan if e is None else e)
+        b0s.append(b0)
+        b1s.append(b1)
+    err = np.array(err, np.float64)
+    sup = np.array(sup, np.int64)
+    right = np.nan_to_num(err, nan=np.inf) < r
+    wrong = np.nan_to_num(err, nan=-np.inf) >= r
+    out.update(
+        {
+            "single_box": single,
+            "single_box_correct": correct_single,
+            "supported": int(len(sup)),
+            "judged": int(np.isfinite(err).sum()),
+            "correct": int(right.sum()),
+            "max_support_correct": int(sup[right].max()) if right.any() else None,
+            "max_support_wrong": int(sup[wrong].max()) if wrong.any() else None,
+            # support first, summed IoU breaking ties (< support, so < max support + 1)
+            "rank_by_support": _rank_of_best(
+                sup + np.array(iou_sum) / (sup.max(initial=0) + 1.0), right
+            ),
+        }
+    )
+    if rank is not None and len(sup):
+        score = np.nan_to_num(np.asarray(rank(b0s, b1s), np.float64), nan=-np.inf)
+        out["rank_by_evidence"] = _rank_of_best(score, right)
+        out["best_evidence_correct"] = float(score[right].max()) if right.any() else None
+        out["best_evidence_wrong"] = float(score[wrong].max()) if wrong.any() else None
+    return out
+
+
 def summarize(result: dict, night_pairs: set[str] | None = None) -> str:
     """Correct / wrong counts per method and status, median errors before / after refinement."""
     lines = []
@@ -107,4 +213,27 @@ def summarize(result: dict, night_pairs: set[str] | None = None) -> str:
                 )
             if night_pairs is None:
                 break
+        lines += census_lines(r["pairs"], night_pairs)
     return "\n".join(lines)
+
+
+def census_lines(pairs: dict, night_pairs: set[str] | None = None) -> list[str]:
+    """One line per pair with a ``"hypotheses"`` census: right / supported hypotheses, the
+    largest support of a right and of a wrong one, the right one's rank by support / evidence."""
+    lines = []
+    for pid, p in sorted(
+        pairs.items(), key=lambda x: (night_pairs is None or x[0] not in night_pairs, x[0])
+    ):
+        c = p.get("hypotheses")
+        if not c:
+            continue
+        split = "" if night_pairs is None else ("night " if pid in night_pairs else "day   ")
+        lines.append(
+            f"  census {split}{pid}: boxes {c['boxes'][0]}x{c['boxes'][1]}, right "
+            f"{c.get('correct', 0)} of {c.get('supported', 0)} supported (single boxes "
+            f"{c.get('single_box_correct', 0)} of {c.get('single_box', 0)}), largest support "
+            f"right {c.get('max_support_correct')} / wrong {c.get('max_support_wrong')}, "
+            f"rank of the best right one by support {c.get('rank_by_support')}, by evidence "
+            f"{c.get('rank_by_evidence')}"
+        )
+    return lines

@@ -290,6 +290,17 @@ class OGuL(BaseModel):
             obj0["boxes"], obj1["boxes"], kp0, kp1, sim.numpy(), self.conf, ev0, ev1
         )
 
+    def evidence_ranker(self, data: dict) -> EvidenceRanker:
+        """The evidence score (verification z) of box sets of one pair, from its data dict."""
+        kp0 = torch.as_tensor(data["keypoints0"])[0].double().cpu().numpy()
+        kp1 = torch.as_tensor(data["keypoints1"])[0].double().cpu().numpy()
+        desc0 = torch.as_tensor(data["descriptors0"])[0]
+        desc1 = torch.as_tensor(data["descriptors1"])[0]
+        sim = similarity_matrix(desc0, desc1, self.conf["device"]).cpu().numpy()
+        obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
+        ev0, ev1 = self._evidence(data)
+        return EvidenceRanker(obj0["boxes"], obj1["boxes"], kp0, kp1, sim, self.conf, ev0, ev1)
+
     def _verify(self, data, boxes, hulls, obj1, kp0, kp1, sim) -> dict[str, np.ndarray]:
         """Evidence scores of every box homography; all verified when ``verify`` is off."""
         n = len(boxes)
