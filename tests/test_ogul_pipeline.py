@@ -166,4 +166,9 @@ def test_unknown_wxbs_method_is_rejected(tmp_path):
 def test_speed_benchmark_rows():
     rows = speed.run(kps=(512,), boxes=(10,), repeats=1)
     assert len(rows) == 1 and rows[0]["ratio"] > 0
+    # OGuL's stages of that call: every stage timed once, together at most the whole call
+    st = rows[0]["stages"]
+    assert set(st) == {"similarity", "boxes", "verification", "top-k", "guided", "nn", "other"}
+    assert all(v >= 0 for v in st.values()) and sum(st.values()) <= rows[0]["ogul_s"]
+    assert st["boxes"] > 0 and st["similarity"] > 0
     assert {"keypoints", "boxes", "nn_s", "ogul_s", "ratio"} <= set(rows[0])

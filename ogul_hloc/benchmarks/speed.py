@@ -28,22 +28,27 @@ def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
     return matcher_data(pair)
 
 
-def _time_pair(models: list, data: dict, repeats: int) -> list[float]:
+def _time_pair(models: list, data: dict, repeats: int) -> tuple[list[float], list[dict]]:
     """Fastest of ``repeats`` runs per model, the models alternating (after one warm-up run
-    each), so that load from other processes hits all of them alike."""
+    each), so that load from other processes hits all of them alike; and the ``timings`` the
+    fastest run of each model returned (OGuL's stages, empty for NN)."""
     best = [float("inf")] * len(models)
+    stages: list[dict] = [{} for _ in models]
     for m in models:
         m(data)
     for _ in range(repeats):
         for k, m in enumerate(models):
             t = time.perf_counter()
-            m(data)
-            best[k] = min(best[k], time.perf_counter() - t)
-    return best
+            out = m(data)
+            dt = time.perf_counter() - t
+            if dt < best[k]:
+                best[k], stages[k] = dt, dict(out.get("timings", {}))
+    return best, stages
 
 
 def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 5, threads: int = 1):
-    """Rows of {keypoints, boxes, nn_s, ogul_s, ratio} measured in one run."""
+    """Rows of {keypoints, boxes, nn_s, ogul_s, ratio, stages} measured in one run (stages:
+    OGuL's seconds per stage in its fastest run)."""
     torch.set_num_threads(threads)
     nn = build_matcher(confs["NN-ratio"])
     ogul = build_matcher(confs["ogul"])
@@ -51,9 +56,16 @@ def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 5, threads: 
     for n in kps:
         for m in boxes:
             data = synthetic_pair(n, m)
-            t_nn, t_ogul = _time_pair([nn, ogul], data, repeats)
+            (t_nn, t_ogul), (_, stages) = _time_pair([nn, ogul], data, repeats)
             rows.append(
-                {"keypoints": n, "boxes": m, "nn_s": t_nn, "ogul_s": t_ogul, "ratio": t_ogul / t_nn}
+                {
+                    "keypoints": n,
+                    "boxes": m,
+                    "nn_s": t_nn,
+                    "ogul_s": t_ogul,
+                    "ratio": t_ogul / t_nn,
+                    "stages": stages,
+                }
             )
     return rows
 
@@ -65,6 +77,9 @@ def cli(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--boxes", default="10,50,200")
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument(
+        "--breakdown", action="store_true", help="also OGuL's time per stage (ms, fastest run)"
+    )
     a = p.parse_args(argv)
     rows = run(
         tuple(int(x) for x in a.keypoints.split(",")),
@@ -72,10 +87,15 @@ def cli(argv: list[str] | None = None) -> list[dict]:
         a.repeats,
         a.threads,
     )
-    print(f"{'keypoints':>9} {'boxes':>6} {'NN (s)':>8} {'OGuL (s)':>9} {'OGuL/NN':>8}")
+    names = list(dict.fromkeys(k for r in rows for k in r["stages"])) if a.breakdown else []
+    head = f"{'keypoints':>9} {'boxes':>6} {'NN (s)':>8} {'OGuL (s)':>9} {'OGuL/NN':>8}"
+    print(head + "".join(f" {n:>12}" for n in names))
     for r in rows:
-        print(
+        line = (
             f"{r['keypoints']:>9} {r['boxes']:>6} {r['nn_s']:8.3f} {r['ogul_s']:9.3f} "
             f"{r['ratio']:8.2f}"
         )
+        print(line + "".join(f" {1e3 * r['stages'].get(n, 0.0):12.1f}" for n in names))
+    if names:
+        print("(stage columns: OGuL's ms per stage in its fastest run; NN runs similarity + top-2)")
     return rows

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
 import numpy as np
@@ -65,7 +66,9 @@ class OGuL(BaseModel):
     ``fallback_ratio_threshold``). Conf keys are documented where they are defined
     (``ogul.object_matching.BOX_MATCH_DEFAULTS``, ``ogul.guided.GUIDED_DEFAULTS``,
     ``ogul.verify.VERIFY_DEFAULTS``, ``ogul.refine.REFINE_DEFAULTS``, and below).
-    Diagnostics (``return_diagnostics``), stored as ``ogul_*`` datasets next to ``matches0``:
+    ``timings``: seconds per stage of the call (similarity, boxes, verification, top-k,
+    guided, nn, other; not stored). Diagnostics (``return_diagnostics``), stored as ``ogul_*``
+    datasets next to ``matches0``:
     homographies (H,3,3) used for guided matching, box_homographies (H,3,3) before refinement,
     box_pairs (P,3) [box0, box1, homography], homography_support / _vp / _refined (H,),
     homography_candidate (H,) candidate index, match_source (N0,) 0 none / 1 guided /
@@ -115,6 +118,7 @@ class OGuL(BaseModel):
     keypoint_diagnostics = {"match_source": SOURCE_NONE, "match_homography": -1}
 
     def _init(self, conf: dict) -> None:
+        self._clock = _Clock()
         if not conf["additional_matches"] and (conf["keep_confident_nn"] or conf["keep_mutual_nn"]):
             # kept NN matches are additional matches: without them only guided matches remain
             logger.debug("OGuL: additional_matches off, so no NN match is kept before guided ones")
@@ -137,21 +141,26 @@ class OGuL(BaseModel):
         return _numpy_objects(read_objects(path, name))
 
     def _forward(self, data: dict) -> dict:
+        self._clock = clock = _Clock()
         kp0 = torch.as_tensor(data["keypoints0"])[0].double().cpu().numpy()
         kp1 = torch.as_tensor(data["keypoints1"])[0].double().cpu().numpy()
         desc0 = torch.as_tensor(data["descriptors0"])[0]
         desc1 = torch.as_tensor(data["descriptors1"])[0]
         sim = similarity_matrix(desc0, desc1, self.conf["device"]).cpu()
+        clock.lap("similarity")
         obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
         cand = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
+        clock.lap("boxes")
         chk = self._check_candidates(data, cand, obj0, obj1, kp0, kp1, sim)
         st = _PairMatches.empty(len(kp0), chk["boxes"].homographies)
         r_cand = np.full(len(cand), np.nan)
         if len(chk["boxes"]):
             r_cand[chk["kept_ids"]] = self._guided_pass(data, st, chk, kp0, kp1, sim)
+        clock.lap("guided")
         boxes = chk["boxes"]
         if self.conf["additional_matches"] or (len(boxes) == 0 and self.conf["fallback_nn"]):
             self._nn_pass(st, sim, len(kp1), chk["top"], len(boxes))
+        clock.lap("nn")
         logger.debug(
             f"OGuL {data.get('name0')} - {data.get('name1')}: {len(boxes)} homographies, "
             f"{int((st.source == 1).sum())} guided + {int((st.source == 2).sum())} additional "
@@ -160,6 +169,8 @@ class OGuL(BaseModel):
         out = {"matches0": st.m0[None], "matching_scores0": st.s0[None]}
         if self.conf["return_diagnostics"]:
             out["diagnostics"] = _diagnostics(cand, chk, st, r_cand)
+        clock.lap("other")
+        out["timings"] = dict(clock.laps)
         return out
 
     def _keeps_nn(self) -> bool:
@@ -177,11 +188,13 @@ class OGuL(BaseModel):
         vetoed = np.zeros(len(cand), bool)
         conf_nn = mut_nn = top = None
         ver = self._verify(data, cand, hulls, obj1, kp0, kp1, sim)
+        self._clock.lap("verification")
         if len(cand) and (self.conf["nn_check"] or self._keeps_nn() or not ver["verified"].all()):
             # top-8: the NN pass on the remaining features reuses it for most rows / columns
             # (another k orders exactly tied similarities, duplicate keypoints, differently)
             top = topk_rows_cols(sim, 8) if n0 and n1 else None
             conf_nn, mut_nn = self._full_nn(top, n0)
+        self._clock.lap("top-k")
         if len(cand) and self.conf["nn_check"]:
             vetoed = self._appearance_veto(kp0, kp1, conf_nn, cand.homographies, hulls)
         drop = vetoed | (~ver["verified"] & (self.conf["unverified"] == "drop"))
@@ -420,6 +433,20 @@ def _subset_boxes(boxes, keep: np.ndarray):
         support=boxes.support[keep],
         vp_used=boxes.vp_used[keep],
     )
+
+
+class _Clock:
+    """Seconds per named stage of one call: ``lap(name)`` adds the time since the last lap."""
+
+    def __init__(self) -> None:
+        self.t = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        """Charge the time since the previous lap to ``name``."""
+        now = time.perf_counter()
+        self.laps[name] = self.laps.get(name, 0.0) + now - self.t
+        self.t = now
 
 
 @dataclass
