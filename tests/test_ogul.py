@@ -199,15 +199,23 @@ def test_refinement_on_guided_matches_pays_with_noisy_boxes():
     assert res[True][2] < 0.5 * res[False][2]
 
 
+@pytest.mark.parametrize("twins", [False, True])
 @pytest.mark.parametrize("n_boxes", [0, 1])
 @pytest.mark.parametrize(
     "ratio, fallback, expected",
     [(None, None, None), (0.9, None, 0.9), (None, 0.95, 0.95), (0.8, 0.95, 0.95)],
 )
-def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback, expected):
-    """Without a homography OGuL is NN, with the fallback ratio test when one is set."""
+def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback, expected, twins):
+    """Without a homography OGuL is NN, with the fallback ratio test when one is set (also
+    with exact duplicate keypoints, whose tied similarities both must order alike)."""
     s = night_pair
     data = _data(s)
+    if twins:  # every 5th keypoint of each image repeated: tied rows and columns
+        for i in (0, 1):
+            kp, desc = data[f"keypoints{i}"], data[f"descriptors{i}"]
+            data[f"keypoints{i}"] = torch.cat([kp, kp[:, ::5]], 1)
+            data[f"descriptors{i}"] = torch.cat([desc, desc[:, :, ::5]], 2)
+            data[f"scores{i}"] = torch.ones(1, data[f"keypoints{i}"].shape[1])
     objs = {
         k: (v[:n_boxes] if k != "box_descriptors" else v[:, :n_boxes])
         for k, v in s["objects0"].items()

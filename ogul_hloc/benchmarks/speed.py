@@ -1,4 +1,7 @@
-"""OGuL versus NN matching time per pair at 2k/4k/8k keypoints and 10/50/200 boxes (ratios)."""
+"""OGuL versus NN matching time per pair at 2k/4k/8k keypoints and 10/50/200 boxes (ratios).
+
+``--boxes 0`` times a pair without boxes, where OGuL falls back to NN with a ratio test.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +13,18 @@ import torch
 
 from ..match_features import build_matcher, confs
 from ..synth.facade_pair import make_facade_pair, matcher_data
+from ..utils.io import empty_objects
 
 
 def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
     """A facade pair (synth.facade_pair) with num_kp keypoints (3/4 on the facade) and num_boxes
-    boxes per image (a window grid plus distractors), as a matcher data dict."""
+    boxes per image (a window grid plus distractors), as a matcher data dict; with 0 boxes the
+    same keypoints and no detection in either image."""
+    if num_boxes == 0:
+        data = synthetic_pair(num_kp, 10, seed)
+        for i in (0, 1):
+            data[f"objects{i}"] = empty_objects(len(data[f"objects{i}"]["box_descriptors"]))
+        return data
     cols = max(1, int(np.sqrt(num_boxes * 4 / 3)))
     rows = max(1, num_boxes // cols)
     n_points = (3 * num_kp) // 4

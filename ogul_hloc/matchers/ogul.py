@@ -256,6 +256,10 @@ class OGuL(BaseModel):
         used0 = st.source > 0
         used1 = np.zeros(n1, bool)
         used1[st.m0[st.m0 >= 0].numpy()] = True
+        if top is None and not used0.any() and not used1.any() and len(used0) and n1:
+            # nothing matched yet (no candidate homography): nn_match's own top-2 lists of the
+            # whole matrix (its tie order too: a top-1 orders tied similarities differently)
+            top = topk_rows_cols(sim, 2)
         a0, a_s = nn_on_remaining(
             sim, used0, used1, ratio, c["distance_threshold"], c["do_mutual_check"], top=top
         )
