@@ -26,6 +26,7 @@ from ogul_hloc.ogul.verify import (
     score_candidates,
 )
 from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
+from ogul_hloc.utils.io import empty_objects
 
 torch.set_num_threads(1)
 
@@ -242,6 +243,10 @@ def test_hypothesis_census_on_a_facade_with_known_homography():
     moved = hypothesis_census(s["objects0"], s["objects1"], np.c_[p0, p1 + [30.0, 0.0]], conf)
     assert moved["correct"] == 0 and moved["rank_by_support"] is None
     assert moved["supported"] == by_support["supported"]
+    # an image without boxes: nothing to judge, every field present
+    none = hypothesis_census(s["objects0"], empty_objects(64), np.c_[p0, p1], conf, ranker(1.0))
+    assert none["plausible"] == none["supported"] == 0
+    assert none["rank_by_support"] is None and none["rank_by_evidence"] is None
 
 
 def test_preemptive_scoring_recovers_a_large_facade():

@@ -172,8 +172,10 @@ def hypothesis_census(
             ),
         }
     )
-    if rank is not None and len(sup):
-        score = np.nan_to_num(np.asarray(rank(b0s, b1s), np.float64), nan=-np.inf)
+    if rank is not None:
+        score = np.zeros(0)
+        if len(sup):
+            score = np.nan_to_num(np.asarray(rank(b0s, b1s), np.float64), nan=-np.inf)
         out["rank_by_evidence"] = _rank_of_best(score, right)
         out["best_evidence_correct"] = float(score[right].max()) if right.any() else None
         out["best_evidence_wrong"] = float(score[wrong].max()) if wrong.any() else None
