@@ -318,8 +318,8 @@ def _top_on_remaining(
         i[clean] = ti[clean][first[clean]].view(-1, k)
     if dirty.any() and k > 0:
         d = rows[torch.nonzero(dirty)[:, 0]]
-        if transposed:  # rows of sim are contiguous: select them first, reduce over dim 0
-            ds, di = sim.index_select(0, cols).index_select(1, d).topk(k, dim=0)
+        if transposed:  # the few dirty columns first (not a copy of nearly every row), dim 0
+            ds, di = sim.index_select(1, d).index_select(0, cols).topk(k, dim=0)
             ds, di = ds.t(), di.t()
         else:
             ds, di = sim.index_select(0, d).index_select(1, cols).topk(k, dim=1)
