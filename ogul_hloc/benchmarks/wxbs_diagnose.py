@@ -14,8 +14,8 @@ import numpy as np
 
 from ..geometry.quads import is_valid_quad
 from ..ogul.guided import convex_hull, in_support
-from ..ogul.homography import fit_homography, homography_from_quads, homography_ok, project
-from ..ogul.object_matching import _greedy_one_to_one, score_hypotheses
+from ..ogul.homography import fit_homography, project
+from ..ogul.object_matching import _greedy_one_to_one, _plausible_hypotheses, score_hypotheses
 from ..ogul.verify import STATUS_NAMES
 
 
@@ -117,18 +117,14 @@ def hypothesis_census(
     q0 = np.asarray(objects0["boxes"], np.float64).reshape(-1, 4, 2)
     q1 = np.asarray(objects1["boxes"], np.float64).reshape(-1, 4, 2)
     corrs = np.asarray(corrs, np.float64).reshape(-1, 4)
-    out: dict[str, Any] = {"boxes": [len(q0), len(q1)], "plausible": 0}
-    m0, m1 = len(q0), len(q1)
-    ii, jj = (x.ravel() for x in np.meshgrid(np.arange(m0), np.arange(m1), indexing="ij"))
-    lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
-    H, ok = homography_from_quads(q0[ii], q1[jj])
-    if len(ii):
-        ok &= is_valid_quad(q0)[ii] & is_valid_quad(q1)[jj]
-    if ok.any():
-        ok[ok] &= homography_ok(H[ok], q0[ii[ok]], **lim)
-    ii, jj, H = ii[ok], jj[ok], H[ok]
+    out: dict[str, Any] = {"boxes": [len(q0), len(q1)]}
+    valid0, valid1 = is_valid_quad(q0), is_valid_quad(q1)
+    q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
+    d = [np.zeros((0, len(q))) for q in (q0, q1)]  # no descriptors: K = M1 takes every pair
+    pairs, H = _plausible_hypotheses(q0, q1, *d, valid0, valid1, {**conf, "K": len(q1)})
+    ii = pairs[:, 0]
     out["plausible"] = int(len(H))
-    sets = _supported_sets(H, np.nan_to_num(q0), np.nan_to_num(q1), conf)
+    sets = _supported_sets(H, q0, q1, conf)
     margin = (conf["support_margin"], conf["support_margin_px"])
     r = float(conf["r_search"])
 

@@ -41,9 +41,9 @@ def quads_to_boxes(quads: np.ndarray) -> np.ndarray:
     # four corners: elementwise min / max (a reduction over an axis of 4 is 10x slower)
     x, y = q[..., 0], q[..., 1]
     out = np.empty(q.shape[:-2] + (4,))
-    for k, (v, f) in enumerate(((x, np.minimum), (y, np.minimum), (x, np.maximum))):
+    sides = ((x, np.minimum), (y, np.minimum), (x, np.maximum), (y, np.maximum))
+    for k, (v, f) in enumerate(sides):
         f(f(v[..., 0], v[..., 1]), f(v[..., 2], v[..., 3]), out=out[..., k])
-    np.maximum(np.maximum(y[..., 0], y[..., 1]), np.maximum(y[..., 2], y[..., 3]), out=out[..., 3])
     return out
 
 

@@ -118,7 +118,6 @@ class OGuL(BaseModel):
     keypoint_diagnostics = {"match_source": SOURCE_NONE, "match_homography": -1}
 
     def _init(self, conf: dict) -> None:
-        self._clock = _Clock()
         if not conf["additional_matches"] and (conf["keep_confident_nn"] or conf["keep_mutual_nn"]):
             # kept NN matches are additional matches: without them only guided matches remain
             logger.debug("OGuL: additional_matches off, so no NN match is kept before guided ones")
@@ -140,18 +139,22 @@ class OGuL(BaseModel):
 
         return _numpy_objects(read_objects(path, name))
 
-    def _forward(self, data: dict) -> dict:
-        self._clock = clock = _Clock()
+    def _features(self, data: dict) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
+        """Keypoints of both images (float64 numpy) and their descriptor similarity (CPU)."""
         kp0 = torch.as_tensor(data["keypoints0"])[0].double().cpu().numpy()
         kp1 = torch.as_tensor(data["keypoints1"])[0].double().cpu().numpy()
         desc0 = torch.as_tensor(data["descriptors0"])[0]
         desc1 = torch.as_tensor(data["descriptors1"])[0]
-        sim = similarity_matrix(desc0, desc1, self.conf["device"]).cpu()
+        return kp0, kp1, similarity_matrix(desc0, desc1, self.conf["device"]).cpu()
+
+    def _forward(self, data: dict) -> dict:
+        clock = _Clock()
+        kp0, kp1, sim = self._features(data)
         clock.lap("similarity")
         obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
         cand = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
         clock.lap("boxes")
-        chk = self._check_candidates(data, cand, obj0, obj1, kp0, kp1, sim)
+        chk = self._check_candidates(data, cand, obj0, obj1, kp0, kp1, sim, clock)
         st = _PairMatches.empty(len(kp0), chk["boxes"].homographies)
         r_cand = np.full(len(cand), np.nan)
         if len(chk["boxes"]):
@@ -178,8 +181,9 @@ class OGuL(BaseModel):
         keep = self.conf["keep_confident_nn"] or self.conf["keep_mutual_nn"]
         return bool(keep and self.conf["additional_matches"])
 
-    def _check_candidates(self, data, cand, obj0, obj1, kp0, kp1, sim) -> dict:
-        """Verify, veto and drop the candidate homographies; what guided matching needs."""
+    def _check_candidates(self, data, cand, obj0, obj1, kp0, kp1, sim, clock) -> dict:
+        """Verify, veto and drop the candidate homographies; what guided matching needs
+        (``clock``: the call's ``_Clock``, for the verification and top-k laps)."""
         n0, n1 = len(kp0), len(kp1)
         hulls = [
             convex_hull(obj0["boxes"][cand.boxes_of(h)[0]].reshape(-1, 2)) for h in range(len(cand))
@@ -188,13 +192,13 @@ class OGuL(BaseModel):
         vetoed = np.zeros(len(cand), bool)
         conf_nn = mut_nn = top = None
         ver = self._verify(data, cand, hulls, obj1, kp0, kp1, sim)
-        self._clock.lap("verification")
+        clock.lap("verification")
         if len(cand) and (self.conf["nn_check"] or self._keeps_nn() or not ver["verified"].all()):
             # top-8: the NN pass on the remaining features reuses it for most rows / columns
             # (another k orders exactly tied similarities, duplicate keypoints, differently)
             top = topk_rows_cols(sim, 8) if n0 and n1 else None
             conf_nn, mut_nn = self._full_nn(top, n0)
-        self._clock.lap("top-k")
+        clock.lap("top-k")
         if len(cand) and self.conf["nn_check"]:
             vetoed = self._appearance_veto(kp0, kp1, conf_nn, cand.homographies, hulls)
         drop = vetoed | (~ver["verified"] & (self.conf["unverified"] == "drop"))
@@ -256,10 +260,6 @@ class OGuL(BaseModel):
         used0 = st.source > 0
         used1 = np.zeros(n1, bool)
         used1[st.m0[st.m0 >= 0].numpy()] = True
-        if top is None and not used0.any() and not used1.any() and len(used0) and n1:
-            # nothing matched yet (no candidate homography): nn_match's own top-2 lists of the
-            # whole matrix (its tie order too: a top-1 orders tied similarities differently)
-            top = topk_rows_cols(sim, 2)
         a0, a_s = nn_on_remaining(
             sim, used0, used1, ratio, c["distance_threshold"], c["do_mutual_check"], top=top
         )
@@ -302,6 +302,10 @@ class OGuL(BaseModel):
         """Evidence ranking of the box-homography candidates (``rank_by_evidence``), or None."""
         if not (self.conf["verify"] and self.conf["rank_by_evidence"]):
             return None
+        return self._evidence_ranker(data, obj0, obj1, kp0, kp1, sim)
+
+    def _evidence_ranker(self, data, obj0, obj1, kp0, kp1, sim) -> EvidenceRanker:
+        """An ``EvidenceRanker`` of one pair's boxes, features and (with ``images``) images."""
         ev0, ev1 = self._evidence(data)
         return EvidenceRanker(
             obj0["boxes"], obj1["boxes"], kp0, kp1, sim.numpy(), self.conf, ev0, ev1
@@ -309,14 +313,9 @@ class OGuL(BaseModel):
 
     def evidence_ranker(self, data: dict) -> EvidenceRanker:
         """The evidence score (verification z) of box sets of one pair, from its data dict."""
-        kp0 = torch.as_tensor(data["keypoints0"])[0].double().cpu().numpy()
-        kp1 = torch.as_tensor(data["keypoints1"])[0].double().cpu().numpy()
-        desc0 = torch.as_tensor(data["descriptors0"])[0]
-        desc1 = torch.as_tensor(data["descriptors1"])[0]
-        sim = similarity_matrix(desc0, desc1, self.conf["device"]).cpu().numpy()
+        kp0, kp1, sim = self._features(data)
         obj0, obj1 = _checked_pair(self._objects(data, 0), self._objects(data, 1), data)
-        ev0, ev1 = self._evidence(data)
-        return EvidenceRanker(obj0["boxes"], obj1["boxes"], kp0, kp1, sim, self.conf, ev0, ev1)
+        return self._evidence_ranker(data, obj0, obj1, kp0, kp1, sim)
 
     def _verify(self, data, boxes, hulls, obj1, kp0, kp1, sim) -> dict[str, np.ndarray]:
         """Evidence scores of every box homography; all verified when ``verify`` is off."""

@@ -12,7 +12,7 @@ from scipy.spatial import ConvexHull, QhullError, cKDTree
 from .. import logger
 from ..geometry.quads import polygon_area
 from ..utils.device import resolve_device
-from ..utils.nn import normalize_descriptors, select_matches
+from ..utils.nn import normalize_descriptors, select_matches, topk_rows_cols
 from .homography import homography_ok, project
 
 GUIDED_DEFAULTS = {
@@ -352,6 +352,10 @@ def nn_on_remaining(
     rem1 = torch.from_numpy(np.nonzero(free1)[0])
     if len(rem0) == 0 or len(rem1) == 0:
         return out_m, out_s
+    if top is None and free0.all() and free1.all():
+        # nothing used: nn_match's own top-2 lists of the whole matrix (and its tie order: a
+        # top-1, or a top-k of a copy reduced along dim 0, orders tied similarities otherwise)
+        top = topk_rows_cols(sim, 2)
     k = 2 if ratio_threshold is not None else 1
     row_s, row_i, col_s, col_i = top if top is not None else (None,) * 4
     rs, ri = _top_on_remaining(sim, row_s, row_i, rem0, rem1, free1, k)
