@@ -230,6 +230,23 @@ def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback,
     assert out["diagnostics"]["homographies"].shape == (0, 3, 3)
 
 
+def test_kept_nn_matches_are_nns_own_with_twins(night_pair):
+    """With homographies, the NN matches OGuL keeps (keep_mutual_nn) are NN-mutual's own, also
+    for exact duplicate keypoints: OGuL takes NN's top-2 lists, so ties order alike."""
+    data = _data(night_pair)
+    for i in (0, 1):  # every 5th keypoint of each image repeated: tied rows and columns
+        kp, desc = data[f"keypoints{i}"], data[f"descriptors{i}"]
+        data[f"keypoints{i}"] = torch.cat([kp, kp[:, ::5]], 1)
+        data[f"descriptors{i}"] = torch.cat([desc, desc[:, :, ::5]], 2)
+        data[f"scores{i}"] = torch.ones(1, data[f"keypoints{i}"].shape[1])
+    out = OGuL({"keep_mutual_nn": True})(data)
+    ref = NearestNeighbor({"ratio_threshold": None, "do_mutual_check": True})(data)["matches0"][0]
+    assert len(out["diagnostics"]["homographies"]) > 0
+    has_twin = ref >= 0
+    assert has_twin.sum() > 100
+    assert torch.equal(out["matches0"][0][has_twin], ref[has_twin])
+
+
 def _check_output(out: dict, n0: int, n1: int) -> None:
     m0 = out["matches0"]
     assert m0.shape == (1, n0) and out["matching_scores0"].shape == (1, n0)

@@ -24,6 +24,10 @@ __all__ = [
 ]
 
 
+_NEXT4 = np.array([1, 2, 3, 0])  # the next corner (an index is cheaper than np.roll)
+_NEXT24 = np.r_[1:24, 0]
+
+
 def boxes_to_quads(boxes_xyxy: np.ndarray) -> np.ndarray:
     """(M, 4) x0, y0, x1, y1 boxes -> (M, 4, 2) float32 quads TL, TR, BR, BL."""
     b = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
@@ -57,7 +61,7 @@ def polygon_area(poly: np.ndarray, count: np.ndarray | None = None) -> np.ndarra
     p = np.asarray(poly, np.float64)
     v = p.shape[-2]
     if count is None:
-        nxt = np.roll(p, -1, axis=-2)
+        nxt = p[..., _NEXT4 if v == 4 else np.r_[1:v, 0], :]
         return 0.5 * np.sum(cross2d(p, nxt), axis=-1)
     idx = np.arange(v)
     valid = idx < count[..., None]
@@ -77,8 +81,8 @@ def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) 
     """
     p_ = len(qa)
     ax, ay, bx, by = qa[:, :, 0], qa[:, :, 1], qb[:, :, 0], qb[:, :, 1]  # (P, 4)
-    eax, eay = np.roll(ax, -1, 1) - ax, np.roll(ay, -1, 1) - ay  # edge vectors
-    ebx, eby = np.roll(bx, -1, 1) - bx, np.roll(by, -1, 1) - by
+    eax, eay = ax[:, _NEXT4] - ax, ay[:, _NEXT4] - ay  # edge vectors
+    ebx, eby = bx[:, _NEXT4] - bx, by[:, _NEXT4] - by
     dx = bx[:, None, :] - ax[:, :, None]  # (P, 4a, 4b): b_j - a_i
     dy = by[:, None, :] - ay[:, :, None]
     # vertices of a inside b (left of / on every edge of b) and vice versa
@@ -102,9 +106,9 @@ def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) 
     px = np.where(valid, px, px[rows, first][:, None])
     py = np.where(valid, py, py[rows, first][:, None])
     ang = np.arctan2(py - py.mean(1, keepdims=True), px - px.mean(1, keepdims=True))
-    order = np.argsort(ang, axis=1)
-    px, py = np.take_along_axis(px, order, 1), np.take_along_axis(py, order, 1)
-    area = 0.5 * np.sum(px * np.roll(py, -1, 1) - py * np.roll(px, -1, 1), axis=1)
+    order = np.argsort(ang, axis=1) + 24 * rows[:, None]  # flat indices: one gather each
+    px, py = px.ravel()[order], py.ravel()[order]
+    area = 0.5 * np.sum(px * py[:, _NEXT24] - py * px[:, _NEXT24], axis=1)
     return np.where(n >= 3, np.abs(area), 0.0)
 
 

@@ -194,9 +194,10 @@ class OGuL(BaseModel):
         ver = self._verify(data, cand, hulls, obj1, kp0, kp1, sim)
         clock.lap("verification")
         if len(cand) and (self.conf["nn_check"] or self._keeps_nn() or not ver["verified"].all()):
-            # top-8: the NN pass on the remaining features reuses it for most rows / columns
-            # (another k orders exactly tied similarities, duplicate keypoints, differently)
-            top = topk_rows_cols(sim, 8) if n0 and n1 else None
+            # NN's own top-2 lists (the same call, so exactly tied similarities of duplicate
+            # keypoints come in NN's order); the NN pass on the remaining features reuses them
+            # where both entries are free and searches the other rows / columns again
+            top = topk_rows_cols(sim, 2) if n0 and n1 else None
             conf_nn, mut_nn = self._full_nn(top, n0)
         clock.lap("top-k")
         if len(cand) and self.conf["nn_check"]:

@@ -287,6 +287,13 @@ def guided_matching(
     return out
 
 
+def _gather(sim: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
+    """sim[rows][:, cols] in one gather of its entries (an index_select of whole rows or
+    columns first copies, or strides over, far more than the sub-matrix)."""
+    flat = (rows[:, None] * sim.shape[1] + cols[None]).reshape(-1)
+    return sim.reshape(-1).index_select(0, flat).view(len(rows), len(cols))
+
+
 def _top_on_remaining(
     sim: torch.Tensor,
     top_s: torch.Tensor | None,
@@ -318,11 +325,11 @@ def _top_on_remaining(
         i[clean] = ti[clean][first[clean]].view(-1, k)
     if dirty.any() and k > 0:
         d = rows[torch.nonzero(dirty)[:, 0]]
-        if transposed:  # the few dirty columns first (not a copy of nearly every row), dim 0
-            ds, di = sim.index_select(1, d).index_select(0, cols).topk(k, dim=0)
+        if transposed:  # the dirty columns x the free rows, reduced along dim 0
+            ds, di = _gather(sim, cols, d).topk(k, dim=0)
             ds, di = ds.t(), di.t()
         else:
-            ds, di = sim.index_select(0, d).index_select(1, cols).topk(k, dim=1)
+            ds, di = _gather(sim, d, cols).topk(k, dim=1)
         s[dirty], i[dirty] = ds, cols[di]
     return s, i
 

@@ -25,11 +25,12 @@ def normalization_transform(pts: np.ndarray, weights: np.ndarray | None = None) 
     """
     if weights is None:
         c = pts.mean(-2)
-        d = np.linalg.norm(pts - c[..., None, :], axis=-1).mean(-1)
     else:
         cnt = np.maximum(weights.sum(-1), 1e-300)
         c = (pts * weights[..., None]).sum(-2) / cnt[..., None]
-        d = (np.linalg.norm(pts - c[..., None, :], axis=-1) * weights).sum(-1) / cnt
+    dx, dy = pts[..., 0] - c[..., None, 0], pts[..., 1] - c[..., None, 1]
+    dist = np.sqrt(dx * dx + dy * dy)  # = the norm over the last axis, on x and y arrays
+    d = dist.mean(-1) if weights is None else (dist * weights).sum(-1) / cnt
     s = np.sqrt(2) / np.maximum(d, 1e-12)
     T = np.zeros(pts.shape[:-2] + (3, 3))
     T[..., 0, 0] = s

@@ -159,7 +159,7 @@ def _overlap_candidates(
     """(projected box, detected box) index pairs that may overlap: see ``score_hypotheses``."""
     if index1 is not None:
         # the boxes under the centre and under the points halfway to the corners
-        c = pq.mean(1, keepdims=True)
+        c = ((((pq[:, 0] + pq[:, 1]) + pq[:, 2]) + pq[:, 3]) / 4)[:, None]  # = mean(1), cheaper
         probe = np.concatenate([c, 0.5 * (c + pq)], 1)  # (P, 5, 2)
         j = index1.lookup(probe.reshape(-1, 2)).reshape(len(pq), -1)
         j = np.where(valid1[np.maximum(j, 0)] & (j >= 0), j, -1)
