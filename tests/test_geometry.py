@@ -312,3 +312,20 @@ def test_synthetic_city_day_images(tiny_city):
     assert np.mean(h_hit) >= 0.5
     before, after = np.concatenate(before), np.concatenate(after)
     assert len(before) > 20 and after.mean() > before.mean() + 0.03
+
+
+def test_polygon_area_known_values_and_degenerate_polygons():
+    """Shoelace areas: signed by orientation, any vertex count, zero without a vertex."""
+    from ogul_hloc.geometry.quads import polygon_area
+
+    square = np.array([[0, 0], [2, 0], [2, 2], [0, 2]], np.float64)
+    assert polygon_area(square) == pytest.approx(4.0)
+    assert polygon_area(square[::-1]) == pytest.approx(-4.0)
+    assert polygon_area(np.array([[0, 0], [4, 0], [0, 3]], np.float64)) == pytest.approx(6.0)
+    hexagon = np.c_[np.cos(np.arange(6) * np.pi / 3), np.sin(np.arange(6) * np.pi / 3)]
+    assert polygon_area(hexagon) == pytest.approx(1.5 * np.sqrt(3))
+    assert polygon_area(np.array([[1.0, 2.0]])) == 0.0
+    assert polygon_area(np.zeros((0, 2))) == 0.0
+    assert polygon_area(np.zeros((3, 0, 2))).tolist() == [0.0, 0.0, 0.0]
+    batch = polygon_area(np.stack([square, square * 3]))
+    assert batch == pytest.approx([4.0, 36.0])

@@ -61,7 +61,7 @@ def polygon_area(poly: np.ndarray, count: np.ndarray | None = None) -> np.ndarra
     p = np.asarray(poly, np.float64)
     v = p.shape[-2]
     if count is None:
-        nxt = p[..., _NEXT4 if v == 4 else np.r_[1:v, 0], :]
+        nxt = p[..., _NEXT4 if v == 4 else np.r_[1:v, 0][:v], :]  # (no vertex: none)
         return 0.5 * np.sum(cross2d(p, nxt), axis=-1)
     idx = np.arange(v)
     valid = idx < count[..., None]
