@@ -199,6 +199,16 @@ def test_refinement_on_guided_matches_pays_with_noisy_boxes():
     assert res[True][2] < 0.5 * res[False][2]
 
 
+def _add_twins(data: dict) -> dict:
+    """Every 5th keypoint of each image repeated (exact duplicates: tied rows and columns)."""
+    for i in (0, 1):
+        kp, desc = data[f"keypoints{i}"], data[f"descriptors{i}"]
+        data[f"keypoints{i}"] = torch.cat([kp, kp[:, ::5]], 1)
+        data[f"descriptors{i}"] = torch.cat([desc, desc[:, :, ::5]], 2)
+        data[f"scores{i}"] = torch.ones(1, data[f"keypoints{i}"].shape[1])
+    return data
+
+
 @pytest.mark.parametrize("twins", [False, True])
 @pytest.mark.parametrize("n_boxes", [0, 1])
 @pytest.mark.parametrize(
@@ -210,12 +220,8 @@ def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback,
     with exact duplicate keypoints, whose tied similarities both must order alike)."""
     s = night_pair
     data = _data(s)
-    if twins:  # every 5th keypoint of each image repeated: tied rows and columns
-        for i in (0, 1):
-            kp, desc = data[f"keypoints{i}"], data[f"descriptors{i}"]
-            data[f"keypoints{i}"] = torch.cat([kp, kp[:, ::5]], 1)
-            data[f"descriptors{i}"] = torch.cat([desc, desc[:, :, ::5]], 2)
-            data[f"scores{i}"] = torch.ones(1, data[f"keypoints{i}"].shape[1])
+    if twins:
+        _add_twins(data)
     objs = {
         k: (v[:n_boxes] if k != "box_descriptors" else v[:, :n_boxes])
         for k, v in s["objects0"].items()
@@ -233,18 +239,13 @@ def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback,
 def test_kept_nn_matches_are_nns_own_with_twins(night_pair):
     """With homographies, the NN matches OGuL keeps (keep_mutual_nn) are NN-mutual's own, also
     for exact duplicate keypoints: OGuL takes NN's top-2 lists, so ties order alike."""
-    data = _data(night_pair)
-    for i in (0, 1):  # every 5th keypoint of each image repeated: tied rows and columns
-        kp, desc = data[f"keypoints{i}"], data[f"descriptors{i}"]
-        data[f"keypoints{i}"] = torch.cat([kp, kp[:, ::5]], 1)
-        data[f"descriptors{i}"] = torch.cat([desc, desc[:, :, ::5]], 2)
-        data[f"scores{i}"] = torch.ones(1, data[f"keypoints{i}"].shape[1])
+    data = _add_twins(_data(night_pair))
     out = OGuL({"keep_mutual_nn": True})(data)
     ref = NearestNeighbor({"ratio_threshold": None, "do_mutual_check": True})(data)["matches0"][0]
     assert len(out["diagnostics"]["homographies"]) > 0
-    has_twin = ref >= 0
-    assert has_twin.sum() > 100
-    assert torch.equal(out["matches0"][0][has_twin], ref[has_twin])
+    matched = ref >= 0
+    assert matched.sum() > 100
+    assert torch.equal(out["matches0"][0][matched], ref[matched])
 
 
 def _check_output(out: dict, n0: int, n1: int) -> None:
