@@ -16,7 +16,12 @@ from ogul_hloc.matchers.ogul import OGuL
 from ogul_hloc.ogul.box_index import BoxIndex
 from ogul_hloc.ogul.guided import convex_hull, similarity_matrix
 from ogul_hloc.ogul.homography import corner_error, project
-from ogul_hloc.ogul.object_matching import match_boxes, score_hypotheses
+from ogul_hloc.ogul.object_matching import (
+    _overlap_candidates,
+    match_boxes,
+    score_hypotheses,
+    top_k_stable,
+)
 from ogul_hloc.ogul.refine import REFINE_DEFAULTS, refine_homography
 from ogul_hloc.ogul.verify import (
     STATUS_UNVERIFIED,
@@ -219,6 +224,36 @@ def test_box_index_lookup_lists_every_box_under_a_point():
         assert set(np.nonzero((depth[i] > 2.5) & valid)[0].tolist()) <= listed  # inside
         assert listed <= set(np.nonzero(depth[i] > -2.5)[0].tolist())  # no box away from it
         assert 3 not in listed
+
+
+def test_overlap_candidates_list_each_box_under_the_probes_once_in_order():
+    # overlapping boxes (several label layers) and boxes left out as used: the pairs are the
+    # boxes under a projection's centre or its points halfway to the corners, each once,
+    # sorted by projection and then by box (the order the greedy IoU ranking breaks ties by)
+    rng = np.random.default_rng(5)
+    s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)
+    q1 = rng.uniform(20, 300, (150, 1, 2)) + rng.uniform(4, 30, (150, 1, 1)) * s
+    free = rng.random(150) > 0.2
+    index = BoxIndex(q1, np.ones(150, bool))
+    pq = rng.uniform(0, 320, (400, 1, 2)) + rng.uniform(4, 30, (400, 1, 1)) * s
+    r, j = _overlap_candidates(pq, q1, np.nonzero(free)[0], free, 4, index)
+    c = pq.mean(1, keepdims=True)
+    probes = np.concatenate([c, 0.5 * (c + pq)], 1)
+    under = index.lookup(probes.reshape(-1, 2)).reshape(len(pq), -1)
+    want = sorted({(p, b) for p in range(len(pq)) for b in under[p] if b >= 0 and free[b]})
+    assert len(want) > 200 and list(zip(r.tolist(), j.tolist())) == want
+
+
+def test_top_k_stable_is_the_stable_sort_with_ties():
+    rng = np.random.default_rng(6)
+    for trial in range(200):
+        m0, m1 = rng.integers(1, 25, 2)
+        k = int(rng.integers(1, m1 + 1))
+        sim = rng.normal(size=(m0, m1))
+        if trial % 2:  # coarse values: ties at and around the k-th value
+            sim = np.round(sim, 0)
+        want = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+        assert np.array_equal(top_k_stable(sim, k), want)
 
 
 def test_hypothesis_census_on_a_facade_with_known_homography():

@@ -118,7 +118,8 @@ def method_stage_confs(method: str, weights_dir: Path | None) -> dict:
 
 
 def match_pair(model, cache, feats: Path, a: str, b: str):
-    """Matched keypoints (M,2) of both images of a pair, the matcher's time (s), diagnostics."""
+    """Matched keypoints (M,2) of both images of a pair, the matcher's time (s), diagnostics
+    and the matcher's input (the data dict)."""
     f0, f1 = cache.get(feats, a), cache.get(feats, b)
     data = match_features.make_data(f0, f1, a, b)
     t = time.perf_counter()
@@ -126,7 +127,8 @@ def match_pair(model, cache, feats: Path, a: str, b: str):
     dt = time.perf_counter() - t
     m0 = pred["matches0"][0].cpu().numpy()
     idx = np.where(m0 > -1)[0]
-    return f0["keypoints"][idx], f1["keypoints"][m0[idx]], dt, pred.get("diagnostics") or {}
+    diagnostics = pred.get("diagnostics") or {}
+    return f0["keypoints"][idx], f1["keypoints"][m0[idx]], dt, diagnostics, data
 
 
 def run_method(
@@ -155,7 +157,7 @@ def run_method(
     cache = match_features.FeatureCache()
     per_pair = {}
     for pid, a, b, corrs_path in pairs:
-        p0, p1, dt, diagnostics = match_pair(model, cache, feats, a, b)
+        p0, p1, dt, diagnostics, data = match_pair(model, cache, feats, a, b)
         F = estimate_f(p0, p1)
         if F is None and len(p0) >= 8:
             logger.warning("%s, %s: no fundamental matrix from %d matches", method, pid, len(p0))
@@ -170,7 +172,6 @@ def run_method(
             per_pair[pid]["homographies"] = wxbs_diagnose.diagnose_pair(
                 diagnostics, obj0["boxes"], corrs, model.conf
             )
-            data = match_features.make_data(cache.get(feats, a), cache.get(feats, b), a, b)
             per_pair[pid]["hypotheses"] = wxbs_diagnose.hypothesis_census(
                 obj0, obj1, corrs, model.conf, model.evidence_ranker(data)
             )

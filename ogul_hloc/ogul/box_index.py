@@ -39,7 +39,15 @@ class BoxIndex:
         labels = np.full((layers, size[1], size[0]), -1, np.int32)
         pts = np.round((q[ids] - self.origin) / self.cell).astype(np.int32)  # (B, 4, 2) cells
         p0, p1 = pts.min(1), pts.max(1) + 1
+        # a box whose cell bounds meet no earlier box's lies on free cells of layer 0: it is
+        # drawn there directly (the same cells as through its own mask)
+        meets = (p0[:, None, 0] < p1[None, :, 0]) & (p0[None, :, 0] < p1[:, None, 0])
+        meets &= (p0[:, None, 1] < p1[None, :, 1]) & (p0[None, :, 1] < p1[:, None, 1])
+        alone = ~np.tril(meets, -1).any(1)
         for b, k in enumerate(ids):
+            if alone[b]:
+                cv2.fillConvexPoly(labels[0], pts[b], int(k))
+                continue
             (x0, y0), (x1, y1) = p0[b], p1[b]
             mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
             cv2.fillConvexPoly(mask, pts[b] - p0[b], 1)

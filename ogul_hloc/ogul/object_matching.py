@@ -79,6 +79,24 @@ def _normalize_desc(d: np.ndarray) -> np.ndarray:
     return d / np.maximum(np.linalg.norm(d, axis=0, keepdims=True), 1e-12)
 
 
+def top_k_stable(sim: np.ndarray, k: int) -> np.ndarray:
+    """Each row's k largest columns, largest first and the lower column first on ties.
+
+    The same as ``np.argsort(-sim, axis=1, kind="stable")[:, :k]``, from a partition: only the
+    rows with a tie at their k-th value are sorted in full.
+    """
+    neg = -np.asarray(sim, np.float64)
+    if k >= neg.shape[1] or len(neg) == 0:
+        return np.argsort(neg, axis=1, kind="stable")[:, :k]
+    part = np.argpartition(neg, k - 1, axis=1)[:, :k]
+    vals = np.take_along_axis(neg, part, 1)
+    top = np.take_along_axis(part, np.lexsort((part, vals), axis=1), 1)
+    tie = (neg <= vals.max(1, keepdims=True)).sum(1) > k  # a k-th value shared outside part
+    if tie.any():
+        top[tie] = np.argsort(neg[tie], axis=1, kind="stable")[:, :k]
+    return top
+
+
 def box_hypotheses(
     quads0: np.ndarray, quads1: np.ndarray, desc0: np.ndarray, desc1: np.ndarray, K: int
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -94,7 +112,7 @@ def box_hypotheses(
         sim = _normalize_desc(desc0).T @ _normalize_desc(desc1)
     else:
         sim = np.zeros((m0, m1))
-    top = np.argsort(-sim, axis=1, kind="stable")[:, :k]
+    top = top_k_stable(sim, k)
     pairs = np.stack([np.repeat(np.arange(m0), k), top.reshape(-1)], 1)
     H, ok = homography_from_quads(quads0[pairs[:, 0]], quads1[pairs[:, 1]])
     return pairs, H, ok
@@ -161,12 +179,13 @@ def _overlap_candidates(
         # the boxes under the centre and under the points halfway to the corners
         c = ((((pq[:, 0] + pq[:, 1]) + pq[:, 2]) + pq[:, 3]) / 4)[:, None]  # = mean(1), cheaper
         probe = np.concatenate([c, 0.5 * (c + pq)], 1)  # (P, 5, 2)
-        j = index1.lookup(probe.reshape(-1, 2)).reshape(len(pq), -1)
-        j = np.where(valid1[np.maximum(j, 0)] & (j >= 0), j, -1)
-        j = np.sort(j, axis=1)
-        j[:, 1:][j[:, 1:] == j[:, :-1]] = -1  # each box once per projection
-        r, col = np.nonzero(j >= 0)
-        return r, j[r, col]
+        j = index1.lookup(probe.reshape(-1, 2)).reshape(-1)
+        per, m1 = len(j) // max(len(pq), 1), len(valid1)
+        hit = np.nonzero(j >= 0)[0]
+        hit = hit[valid1[j[hit]]]
+        # each box once per projection, by projection then box (a sort of the hits only)
+        key = np.unique((hit // per) * m1 + j[hit])
+        return key // m1, key % m1
     k = min(max_neighbors, len(idx1))
     _, nb = cKDTree(quads1[idx1].mean(1)).query(pq.mean(1), k=k)
     return np.repeat(np.arange(len(pq)), k), idx1[nb.reshape(-1)]
@@ -497,7 +516,9 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=N
         best, (b0, b1) = _best_of_round(
             ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank
         )
-        vp0, vp1 = _vp_pairs(b0, b1, objects0, objects1)
+        vp0 = vp1 = None  # the VP pairs matter only to the VP-constrained refit
+        if conf["vp_constraint"]:
+            vp0, vp1 = _vp_pairs(b0, b1, objects0, objects1)
         H_fit, vp_used = refit_homography(H[best], q0[b0], q1[b1], vp0, vp1, conf)
         out_pairs.append(np.stack([b0, b1, np.full(len(b0), len(out_H))], 1))
         out_H.append(H_fit)
