@@ -278,3 +278,34 @@ def test_bad_ray_addresses_are_one_line_errors(city, capsys):
     assert not (city["work"] / "never.h5").exists()  # refused before the store is opened
     assert cli.main(base[:-2] + ["--ray-address", "auto"]) == 2  # without --workers
     assert "needs --workers" in capsys.readouterr().err
+
+
+def test_workers_load_zlib_and_pillow_before_pycolmap(cluster, tmp_path):
+    def factory(device):  # pickled by value: the worker imports pycolmap only through it
+        def work(chunk):
+            import sys
+            import zlib
+
+            import numpy as np
+            import pycolmap  # noqa: F401
+            from PIL import Image
+
+            loaded = list(sys.modules)
+            path = f"{tmp_path}/w{chunk[0]}.png"
+            Image.fromarray(np.full((32, 32, 3), chunk[0], np.uint8)).save(path)
+            text = zlib.decompress(zlib.compress(b"ogul" * 5000))
+            order = loaded.index("PIL._imaging") < loaded.index("pycolmap")
+            return {"safe_order": order, "png": path, "zlib": len(text)}
+
+        return work
+
+    results = []
+    opts = parallel.RayOptions(workers=2, chunk_size=1)
+    parallel.run_chunks(factory, [7, 9], opts, results.append, desc="import order")
+    assert len(results) == 2
+    for r in results:  # Pillow's core was loaded when the actor imported ogul_hloc.parallel
+        assert r["safe_order"] and r["zlib"] == 20000
+        from PIL import Image
+
+        with Image.open(r["png"]) as im:
+            im.load()  # a truncated PNG raises here
