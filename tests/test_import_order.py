@@ -114,3 +114,17 @@ def test_run_on_photos_exits_zero_with_its_three_outputs(tmp_path):
     assert fields[0] == "night.jpg" and len(fields) == 8  # name, qvec, tvec
     assert (out / "localization.json").stat().st_size > 0
     _whole_png(out / "model_with_queries.png")
+
+
+@pytest.mark.shared
+def test_geometry_benchmark_writes_whole_figures(tmp_path):
+    data = shared_path("data")
+    out = tmp_path / "geometry"
+    p = _ogul(
+        "benchmark", "geometry", "--quick", "--data", str(data), "--out", str(out), cwd=tmp_path
+    )
+    assert p.returncode == 0, p.stderr[-2000:]
+    figures = sorted((out / "figures").glob("*.png"))
+    assert len(figures) == 2
+    for path in figures:
+        _whole_png(path)

@@ -228,11 +228,11 @@ def real_images(data: Path | None) -> list[Path]:
     return [p for p in paths if p.exists()]
 
 
-def eval_real(out: Path, data: Path) -> dict:
+def eval_real(out: Path, data: Path, limit: int | None = None) -> dict:
     """Rectification residuals (deg) of VP inlier segments; one figure per image."""
     res = {}
     all_res = []
-    for p in tqdm(real_images(data), desc="real facades"):
+    for p in tqdm(real_images(data)[:limit], desc="real facades"):
         img = cv2.imread(str(p))
         if img is None:
             raise FileNotFoundError(f"cannot read {p}")
@@ -329,7 +329,9 @@ def cli(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--num-renders", type=int, default=40)
     ap.add_argument("--jitter", type=float, default=1.5, help="box jitter (px std)")
-    ap.add_argument("--quick", action="store_true", help="tiny city, 10 renders, no real/speed")
+    ap.add_argument(
+        "--quick", action="store_true", help="tiny city, 10 renders, 2 real images, no speed"
+    )
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -350,9 +352,9 @@ def cli(argv: list[str] | None = None) -> None:
     for key, its in items.items():
         for use_k in (True, False):
             results[f"{key}/{'K' if use_k else 'noK'}"] = eval_synthetic(its, use_k, args.jitter)
+    if args.data is not None:
+        results["real"] = eval_real(args.out, args.data, limit=2 if args.quick else None)
     if not args.quick:
-        if args.data is not None:
-            results["real"] = eval_real(args.out, args.data)
         results["speed"] = eval_speed(args.data)
     (args.out / "results.json").write_text(json.dumps(results, indent=1))
     print(summary(results))
