@@ -1,0 +1,120 @@
+"""Every pipeline subcommand as a real process, chained the way an hloc user chains them on the
+tiny generated city: extract, detect, pairs, match (NN and OGuL), triangulate against the
+city's reference poses, localize, evaluate; and reconstruct (the ten shared photos) and demo on
+their own."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import pytest
+
+from .conftest import shared_path
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+
+
+def _ogul(*args: object, cwd: Path) -> subprocess.CompletedProcess:
+    argv = [sys.executable, "-m", "ogul_hloc.cli", *map(str, args)]
+    p = subprocess.run(argv, env=ENV, cwd=cwd, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, f"ogul {args[0]}: exit {p.returncode}\n{p.stderr[-3000:]}"
+    return p
+
+
+def _names(path: Path) -> set[str]:
+    out: set[str] = set()
+    with h5py.File(path, "r") as f:
+        f.visititems(lambda n, o: out.add(n) if isinstance(o, h5py.Group) and o.attrs else None)
+        f.visititems(
+            lambda n, o: (
+                out.add(n.rsplit("/", 1)[0])
+                if isinstance(o, h5py.Dataset) and n.endswith(("keypoints", "boxes"))
+                else None
+            )
+        )
+    return out
+
+
+@pytest.fixture(scope="module")
+def city(tmp_path_factory) -> Path:
+    work = tmp_path_factory.mktemp("cli")
+    _ogul("generate-city", "--out", work / "city", "--size", "tiny", cwd=work)
+    return work
+
+
+def test_hloc_stages_chain_as_processes(city):
+    w, c = city, city / "city"
+    images = c / "images"
+    db = sorted(p.relative_to(images).as_posix() for p in (images / "db").glob("*.png"))
+    queries = [
+        line.split()[0] for line in (c / "queries_with_intrinsics.txt").read_text().splitlines()
+    ]
+    (w / "db.txt").write_text("\n".join(db) + "\n")
+    (w / "q.txt").write_text("\n".join(queries) + "\n")
+    _ogul("extract", "--images", images, "--out", w / "f.h5", "--conf", "sift", cwd=w)
+    _ogul("detect", "--images", images, "--out", w / "o.h5", "--conf", "mser-raw", cwd=w)
+    with h5py.File(w / "f.h5", "r") as f:
+        assert all(len(f[n]["keypoints"]) > 50 for n in db + queries)
+    with h5py.File(w / "o.h5", "r") as f:
+        assert all(n in f for n in db + queries)
+    _ogul("pairs-poses", "--model", c / "sfm_reference", "--output", w / "pdb.txt",
+          "--num-matched", 3, cwd=w)  # fmt: skip
+    pairs_db = (w / "pdb.txt").read_text().split("\n")
+    assert len([p for p in pairs_db if p]) >= len(db)
+    _ogul("match", "--pairs", w / "pdb.txt", "--features", w / "f.h5", "--out", w / "mdb.h5",
+          "--conf", "ogul", "--objects", w / "o.h5", "--images", images, cwd=w)  # fmt: skip
+    _ogul("triangulate", "--sfm-dir", w / "sfm", "--reference", c / "sfm_reference",
+          "--images", images, "--pairs", w / "pdb.txt", "--features", w / "f.h5",
+          "--matches", w / "mdb.h5", cwd=w)  # fmt: skip
+    import pycolmap
+
+    model = pycolmap.Reconstruction(str(w / "sfm"))
+    assert model.num_reg_images() == len(db) and model.num_points3D() > 10  # tiny 320x240 city
+    assert model.compute_mean_reprojection_error() < 2.0
+    _ogul("pairs-exhaustive", "--output", w / "pq.txt", "--image-list", w / "q.txt",
+          "--ref-list", w / "db.txt", cwd=w)  # fmt: skip
+    assert len((w / "pq.txt").read_text().split("\n")) - 1 == len(db) * len(queries)
+    _ogul("match", "--pairs", w / "pq.txt", "--features", w / "f.h5", "--out", w / "mq.h5",
+          "--conf", "NN-mutual", cwd=w)  # fmt: skip
+    _ogul("localize", "--reference-sfm", w / "sfm", "--queries", c / "queries_with_intrinsics.txt",
+          "--retrieval", w / "pq.txt", "--features", w / "f.h5", "--matches", w / "mq.h5",
+          "--results", w / "poses.txt", cwd=w)  # fmt: skip
+    poses = (w / "poses.txt").read_text().splitlines()
+    assert sorted(line.split()[0] for line in poses) == sorted(queries)
+    assert all(len(line.split()) == 8 for line in poses)
+    _ogul("evaluate", "--results", w / "poses.txt", "--gt", c / "gt_poses.txt",
+          "--out", w / "eval.json", cwd=w)  # fmt: skip
+    assert (w / "eval.json").stat().st_size > 0
+    json.loads((w / "eval.json").read_text())
+
+
+@pytest.mark.shared
+def test_reconstruct_from_unposed_photos_as_a_process(tmp_path):
+    photos = sorted(shared_path("data", "sacre_coeur", "mapping").glob("*.jpg"))
+    (tmp_path / "photos").mkdir()
+    for path in photos:
+        os.symlink(path, tmp_path / "photos" / path.name)
+    _ogul("reconstruct", "--images", tmp_path / "photos", "--outputs", tmp_path / "rec",
+          "--features", "sift", "--matcher", "NN-mutual", "--pairs", "exhaustive",
+          cwd=tmp_path)  # fmt: skip
+    import pycolmap
+
+    models = sorted((tmp_path / "rec").rglob("images.bin"))
+    assert models, "no model written"
+    best = max(
+        (pycolmap.Reconstruction(str(m.parent)) for m in models), key=lambda r: r.num_reg_images()
+    )
+    assert best.num_reg_images() >= 9 and best.num_points3D() > 500
+    assert best.compute_mean_reprojection_error() < 2.0
+
+
+def test_demo_as_a_process(tmp_path):
+    _ogul("demo", "--out", tmp_path, "--city", "tiny", "--methods", "sift+nn-mutual", cwd=tmp_path)
+    res = json.loads((tmp_path / "results.json").read_text())
+    assert "sift+nn-mutual" in res["methods"]
