@@ -8,33 +8,46 @@ import importlib
 import sys
 from pathlib import Path
 
-STAGES = {
-    "extract": "ogul_hloc.extract_features",
-    "match": "ogul_hloc.match_features",
-    "triangulate": "ogul_hloc.triangulation",
-    "localize": "ogul_hloc.localize_sfm",
-    "evaluate": "ogul_hloc.evaluate",
-    "detect": "ogul_hloc.detect_objects",
-    "pairs-exhaustive": "ogul_hloc.pairs_from_exhaustive",
-    "pairs-poses": "ogul_hloc.pairs_from_poses",
-    "pairs-retrieval": "ogul_hloc.pairs_from_retrieval",
-    "reconstruct": "ogul_hloc.reconstruction",
+from .utils.weights import add_weights_option
+
+# command: (module, one-line description); `ogul --help` lists them in this order
+COMMANDS = {
+    "demo": (None, "synthetic day-night city, every method localized, the recall table"),
+    "run": (None, "a pipeline preset on a dataset, or your own photos (--images, --queries)"),
+    "generate-city": (None, "write a synthetic city (images, reference model, GT poses)"),
+    "extract": ("ogul_hloc.extract_features", "local features of a folder into features.h5"),
+    "detect": ("ogul_hloc.detect_objects", "windows: boxes, VPs and box descriptors, objects.h5"),
+    "match": ("ogul_hloc.match_features", "match a pairs file into matches.h5 (NN, AdaLAM, OGuL)"),
+    "triangulate": ("ogul_hloc.triangulation", "a reference model from known poses and matches"),
+    "localize": ("ogul_hloc.localize_sfm", "queries against a model: 2D-3D matches and PnP"),
+    "evaluate": ("ogul_hloc.evaluate", "recall of localization results at pose thresholds"),
+    "pairs-exhaustive": ("ogul_hloc.pairs_from_exhaustive", "all pairs of an image list"),
+    "pairs-poses": ("ogul_hloc.pairs_from_poses", "pairs of the images nearest in pose"),
+    "pairs-retrieval": ("ogul_hloc.pairs_from_retrieval", "pairs from a vocabulary tree"),
+    "reconstruct": ("ogul_hloc.reconstruction", "structure-from-motion from unposed photos"),
+    "benchmark": (None, "measurements that print tables: ogul benchmark NAME --help"),
 }
+STAGES = {name: module for name, (module, _) in COMMANDS.items() if module is not None}
 # `ogul benchmark NAME` runs ogul_hloc/benchmarks/NAME.py ('-' in NAME for '_')
-BENCHMARKS = (
-    "wxbs",
-    "speed",
-    "matching-speed",
-    "detection",
-    "object-speed",
-    "geometry",
-    "guided",
-    "faults",
-    "scale",
-)
+BENCHMARKS = {
+    "wxbs": "WxBS night/day and day/day F-recall, methods side by side",
+    "speed": "OGuL against NN time per pair (keypoints x boxes)",
+    "matching-speed": "our NN matcher against kornia's match_smnn",
+    "detection": "window detectors: AP50 and recall50, day and night",
+    "object-speed": "time of each step of the object stage",
+    "geometry": "vanishing points, plane columns, box adjustment",
+    "guided": "guided matching with a simulated box homography",
+    "faults": "kill -9 and bad inputs: stores stay readable, errors one line",
+    "scale": "the stages on 1, 2, ... Ray workers, Aachen projection",
+}
 # errors of the user's input: bad or missing files, refused resumes, locked stores
 USER_ERRORS = (ValueError, OSError)
 USER_ERROR_STATUS = 2
+TINY_NOTE = (
+    "ogul demo: --city tiny is a smoke test (6 database images of 320x240, 2 + 2 queries): "
+    "it checks that every stage runs, and its recalls mean nothing (mostly 0); the table to "
+    "read is the default city's (ogul demo --out DIR)"
+)
 
 
 def _demo(argv: list[str]) -> int:
@@ -44,8 +57,13 @@ def _demo(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="ogul demo", description=demo.main.__doc__)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--methods", default=",".join(demo.DEFAULT_METHODS))
-    p.add_argument("--city", default="default", choices=sorted(CITY_CONFS))
-    p.add_argument("--weights-dir", type=Path, default=None)
+    p.add_argument(
+        "--city",
+        default="default",
+        choices=sorted(CITY_CONFS),
+        help="default (40 + 20 + 20 images), large (60 + 60 queries) or tiny (a smoke test)",
+    )
+    add_weights_option(p)
     p.add_argument(
         "--seeds", default=None, help="comma-separated city seeds: one city each, mean and spread"
     )
@@ -57,6 +75,8 @@ def _demo(argv: list[str]) -> int:
     seeds = [int(x) for x in a.seeds.split(",") if x] if a.seeds else None
     methods = [m for m in a.methods.split(",") if m]
     demo.main(a.out, methods, a.city, a.weights_dir, seeds, a.pairs, a.verbose)
+    if a.city == "tiny":  # beside the table it qualifies
+        print(TINY_NOTE)
     return 0
 
 
@@ -74,9 +94,7 @@ def _run(argv: list[str]) -> int:
     p.add_argument("--images", type=Path, help="folder of database (day) photos")
     p.add_argument("--queries", type=Path, help="folder of query photos to localize")
     p.add_argument("--outputs", type=Path, required=True)
-    p.add_argument(
-        "--weights-dir", type=Path, default=None, help="folder holding aliked/ (else downloaded)"
-    )
+    add_weights_option(p)
     p.add_argument("--num-loc", type=int, default=10, help="retrieved database images per query")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     p.add_argument("--workers", type=int, default=None, help="Ray workers of extract/detect/match")
@@ -139,11 +157,18 @@ def main(argv: list[str] | None = None) -> int:
         return USER_ERROR_STATUS
 
 
+def _usage(title: str, table: dict[str, str]) -> str:
+    """A usage line and one line per command with its description."""
+    width = max(map(len, table)) + 2
+    return "\n".join([title, *(f"  {name:<{width}}{text}" for name, text in table.items())])
+
+
 def _dispatch(argv: list[str]) -> int:
-    commands = ["demo", "run", "generate-city", *STAGES, "benchmark"]
+    commands = {name: text for name, (_, text) in COMMANDS.items()}
     if not argv or argv[0] in ("-h", "--help") or argv[0] not in commands:
-        print("usage: ogul {" + ",".join(commands) + "} [options] [--debug]")
-        print("       ogul benchmark {" + ",".join(BENCHMARKS) + "} [options] [--debug]")
+        print(_usage("usage: ogul COMMAND [options] [--debug]   (ogul COMMAND --help)", commands))
+        if argv and argv[0] not in ("-h", "--help"):
+            print(f"ogul: error: unknown command {argv[0]!r}", file=sys.stderr)
         return 0 if argv and argv[0] in ("-h", "--help") else 2
     cmd, rest = argv[0], argv[1:]
     if cmd == "demo":
@@ -154,8 +179,8 @@ def _dispatch(argv: list[str]) -> int:
         return _generate(rest)
     if cmd == "benchmark":
         if not rest or rest[0] not in BENCHMARKS:
-            print("usage: ogul benchmark {" + ",".join(BENCHMARKS) + "} [options]")
-            return 2
+            print(_usage("usage: ogul benchmark NAME [options]", BENCHMARKS))
+            return 0 if rest[:1] in (["-h"], ["--help"]) else 2
         module = importlib.import_module(f"ogul_hloc.benchmarks.{rest[0].replace('-', '_')}")
         module.cli(rest[1:])
         return 0

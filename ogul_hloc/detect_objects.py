@@ -31,6 +31,7 @@ from .geometry.quads import boxes_to_quads, quad_areas, quad_iou, quads_to_boxes
 from .geometry.scene import analyze_image
 from .utils import io
 from .utils.io import list_images
+from .utils.weights import add_weights_option
 
 # one box source: quads (M,4,2), scores (M,), source ids (M,), box VPs (M,2), planes (M,)
 _Part = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
@@ -157,6 +158,27 @@ def fuse_boxes(
 # --------------------------------------------------------------------------------------------
 
 
+def _backbone(desc_conf: Mapping[str, Any], device) -> DenseBackbone:
+    """The (cached) dense backbone of a descriptor conf (defaults merged)."""
+    d = desc_conf
+    kwargs = {k: d[k] for k in ("resize_max", "model_name", "n_bins", "sigmas") if k in d}
+    if d["backbone"] != "aliked":
+        kwargs.pop("model_name", None)
+    if d["backbone"] != "raw":
+        kwargs.pop("n_bins", None)
+        kwargs.pop("sigmas", None)
+        kwargs["device"] = device
+    return get_backbone(d["backbone"], d.get("weights"), **kwargs)
+
+
+def check_weights(conf: Mapping[str, Any]) -> None:
+    """Fail now (one-line user error) when the box descriptors' weights are missing or offline.
+
+    The backbone is cached, so the stage that follows loads it no second time.
+    """
+    _backbone({**_DESCRIPTOR_DEFAULTS, **conf.get("descriptor", {})}, conf.get("device"))
+
+
 class ObjectPipeline:
     """Detector + geometry + descriptor for one conf; ``process(image)`` → store datasets.
 
@@ -185,15 +207,7 @@ class ObjectPipeline:
         self.backbone = self._make_backbone()
 
     def _make_backbone(self) -> DenseBackbone:
-        d = self.desc_conf
-        kwargs = {k: d[k] for k in ("resize_max", "model_name", "n_bins", "sigmas") if k in d}
-        if d["backbone"] != "aliked":
-            kwargs.pop("model_name", None)
-        if d["backbone"] != "raw":
-            kwargs.pop("n_bins", None)
-            kwargs.pop("sigmas", None)
-            kwargs["device"] = self.device
-        return get_backbone(d["backbone"], d.get("weights"), **kwargs)
+        return _backbone(self.desc_conf, self.device)
 
     @property
     def descriptor_dim(self) -> int:
@@ -626,14 +640,14 @@ def _finite_detections(dets: dict) -> dict:
 
 
 def cli(argv: list[str] | None = None) -> Path:
-    """ogul detect --images DIR --out OBJECTS.h5 [--conf NAME] [--weights PATH]."""
+    """ogul detect --images DIR --out OBJECTS.h5 [--conf NAME] [--weights-dir DIR]."""
     parser = argparse.ArgumentParser(prog="ogul detect", description=__doc__.splitlines()[0])
     parser.add_argument("--images", "--image_dir", dest="image_dir", type=Path, required=True)
     parser.add_argument("--out", "--objects_path", dest="objects_path", type=Path)
     parser.add_argument("--export_dir", type=Path)
     parser.add_argument("--image-list", "--image_list", dest="image_list", type=Path)
     parser.add_argument("--conf", default="windownet-aliked", choices=list(confs))
-    parser.add_argument("--weights", type=Path, default=None, help="box-descriptor weights file")
+    add_weights_option(parser, "folder holding aliked/ (or the box-descriptor weights file)")
     parser.add_argument(
         "--detections",
         type=Path,
@@ -645,8 +659,8 @@ def cli(argv: list[str] | None = None) -> Path:
     parallel.add_cli_options(parser)
     args = parser.parse_args(argv)
     conf = copy.deepcopy(confs[args.conf])
-    if args.weights is not None:
-        conf["descriptor"]["weights"] = str(args.weights)
+    if args.weights_dir is not None:
+        conf["descriptor"]["weights"] = str(args.weights_dir)
     if args.device is not None:
         conf["device"] = args.device
     if args.objects_path is None and args.export_dir is None:

@@ -24,6 +24,7 @@ from .utils.io import (
     list_images,
     read_image,
 )
+from .utils.weights import add_weights_option
 
 confs = {
     "sift": {
@@ -74,6 +75,15 @@ def build_extractor(conf: dict):
     model_conf = dict(conf["model"])
     name = model_conf.pop("name")
     return dynamic_load("ogul_hloc.extractors", name)(model_conf)
+
+
+def check_weights(conf: dict) -> None:
+    """Fail now (one-line user error) when the extractor's weights are missing or offline."""
+    model_conf = dict(conf["model"])
+    cls = dynamic_load("ogul_hloc.extractors", model_conf.pop("name"))
+    check = getattr(cls, "check_weights", None)
+    if check is not None:
+        check(model_conf)
 
 
 # where the weights lie and where the model runs do not change the features
@@ -238,15 +248,15 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--images", type=Path, required=True)
     p.add_argument("--out", type=Path, required=True, help="features .h5 path")
     p.add_argument("--conf", default="sift", choices=list(confs))
-    p.add_argument("--weights", type=Path, default=None, help="ALIKED weights file or folder")
+    add_weights_option(p)
     p.add_argument("--image-list", type=Path, default=None)
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cuda if any)")
     parallel.add_cli_options(p)
     args = p.parse_args(argv)
     conf = merge_confs(confs[args.conf], {})
-    if args.weights is not None:
-        conf["model"]["weights"] = str(args.weights)
+    if args.weights_dir is not None:
+        conf["model"]["weights"] = str(args.weights_dir)
     if args.device is not None:
         conf["model"]["device"] = args.device
     return main(

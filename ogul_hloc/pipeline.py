@@ -83,6 +83,13 @@ def apply_weights_dir(features: dict, objects: dict | None, weights_dir) -> None
         desc["weights"] = str(Path(weights_dir) / "aliked" / f"{name}.pth")
 
 
+def check_weights(conf: dict) -> None:
+    """Fail before the first stage when a resolved config's weights are missing or offline."""
+    extract_features.check_weights(conf["features"])
+    if conf["objects"] is not None:
+        detect_objects.check_weights(conf["objects"])
+
+
 def resolve(conf: dict | str) -> dict:
     """Fill a pipeline config (dict or preset name) with defaults and expand stage presets."""
     if isinstance(conf, (str, Path)):
@@ -207,6 +214,7 @@ def run(conf: dict | str, dataset: str | Path, outputs: str | Path) -> dict:
     ``queries_with_intrinsics.txt`` and optionally ``gt_poses.txt``.
     """
     conf = resolve(conf)
+    check_weights(conf)
     with parallel.maybe_session(ray_kwargs(conf)):
         return _run(conf, Path(dataset), Path(outputs))
 
@@ -350,6 +358,7 @@ def run_photos(
     OUT/poses.txt, OUT/localization.json and OUT/model_with_queries.png. Every stage resumes.
     """
     conf = resolve(conf)
+    check_weights(conf)
     verbose = verbose or conf["verbose"]
     with parallel.maybe_session(ray_kwargs(conf)):
         return _run_photos(

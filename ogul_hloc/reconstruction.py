@@ -21,6 +21,7 @@ from .triangulation import import_features
 from .utils.colmap_output import colmap_output
 from .utils.io import StoreError, get_matches, list_images, names_in_store, open_h5
 from .utils.parsers import parse_pairs
+from .utils.weights import add_weights_option
 
 CAMERA_MODES = tuple(pycolmap.CameraMode.__members__)  # AUTO, SINGLE, PER_FOLDER, PER_IMAGE
 STATS_FILE = "reconstruction.json"
@@ -488,7 +489,7 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
     )
     p.add_argument("--features", default=None, choices=list(extract_features.confs))
     p.add_argument("--matcher", default="NN-mutual", choices=list(match_features.confs))
-    p.add_argument("--weights-dir", type=Path, default=None, help="folder of ALIKED weights")
+    add_weights_option(p)
     p.add_argument("--pairs", default="exhaustive", choices=["exhaustive", "retrieval"])
     p.add_argument("--num-matched", type=int, default=20, help="retrieved pairs per image")
     p.add_argument("--camera-mode", default="AUTO", choices=list(CAMERA_MODES))
@@ -509,6 +510,7 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
         feature_conf = feature_name
     if feature_conf["model"].get("name") == "aliked" and a.weights_dir is not None:
         feature_conf["model"].setdefault("weights", str(a.weights_dir / "aliked"))
+    extract_features.check_weights(feature_conf)
     return run_from_images(
         a.images,
         a.outputs,

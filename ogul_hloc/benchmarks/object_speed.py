@@ -25,6 +25,7 @@ from ..detect_objects import ObjectPipeline, confs
 from ..detection.descriptors import describe_boxes
 from ..geometry.scene import analyze_image
 from ..utils.io import list_images, read_image
+from ..utils.weights import add_weights_option
 
 
 def time_image(
@@ -64,12 +65,12 @@ def cli(argv: list[str] | None = None) -> list[dict[str, float]]:
     p.add_argument("--images", type=Path, required=True)
     p.add_argument("--num", type=int, default=3)
     p.add_argument("--conf", default="windownet-aliked", choices=list(confs))
-    p.add_argument("--weights", type=Path, default=None, help="box-descriptor weights file")
+    add_weights_option(p, "folder holding aliked/ (or the box-descriptor weights file)")
     p.add_argument("--long-side", type=int, default=1024)
     a = p.parse_args(argv)
     conf = copy.deepcopy(confs[a.conf])
-    if a.weights is not None:
-        conf["descriptor"]["weights"] = str(a.weights)
+    if a.weights_dir is not None:
+        conf["descriptor"]["weights"] = str(a.weights_dir)
     torch.set_num_threads(1)
     rows = []
     for name in list_images(a.images)[: a.num]:

@@ -20,6 +20,7 @@ from .. import detect_objects, extract_features, logger, match_features, pipelin
 from ..methods import METHODS, method_conf
 from ..utils.io import read_objects
 from ..utils.parsers import parse_image_list, write_pairs
+from ..utils.weights import add_weights_option
 from . import wxbs_diagnose
 
 THRESHOLDS = list(range(20))
@@ -211,11 +212,13 @@ def run(
             root,
             night_pairs_file or DEFAULT_NIGHT_PAIRS,
         )
+    for method in methods:  # every method's weights before the first one runs
+        pipeline.check_weights(method_stage_confs(method, weights_dir))
+    out.parent.mkdir(parents=True, exist_ok=True)
     for method in methods:
         per_pair = run_method(method, root, work, pairs, weights_dir, diagnose)
         result["methods"][method] = {"pairs": per_pair}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+        out.write_text(json.dumps(result, indent=2))  # the finished methods, if a later one fails
     print(format_summary(result))
     if diagnose:
         print(wxbs_diagnose.summarize(result, night))
@@ -265,7 +268,7 @@ def cli(argv: list[str] | None = None) -> dict:
     p.add_argument("--root", type=Path, required=True, help="folder of CATEGORY/SCENE pairs")
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--methods", default=",".join(DEFAULT_METHODS))
-    p.add_argument("--weights-dir", type=Path, default=None)
+    add_weights_option(p)
     p.add_argument("--work-dir", type=Path, default=None, help="feature/object cache folder")
     p.add_argument("--pairs", default=None, help="comma-separated CATEGORY/SCENE subset")
     p.add_argument(

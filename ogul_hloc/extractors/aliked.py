@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from ..utils.base_model import BaseModel
 from ..utils.device import resolve_device
-from ..utils.weights import load_aliked
+from ..utils.weights import check_aliked, load_aliked
 
 
 class ALIKEDExtractor(BaseModel):
@@ -20,6 +20,12 @@ class ALIKEDExtractor(BaseModel):
         "device": None,
     }
     required_inputs = ["image"]
+
+    @classmethod
+    def check_weights(cls, conf: dict) -> None:
+        """Fail before any image is read when the conf's weights cannot be had."""
+        conf = {**cls.default_conf, **conf}
+        check_aliked(conf["model_name"], conf["weights"])
 
     def _init(self, conf: dict) -> None:
         self.net = load_aliked(
