@@ -1,7 +1,7 @@
 """The package's layers only point down, and nothing in the core imports the benchmarks.
 
 Every import of every module (top-level and function-level) is read with ``ast`` and mapped
-to the layer of the imported module; DESIGN.md states the same rules in words.
+to the layer of the imported module; docs/design.md states the same rules in words.
 """
 
 from __future__ import annotations

@@ -133,7 +133,7 @@ class City:
         return self._json("windows_meta").get(name, [])
 
     def vps(self, name: str) -> dict:
-        """Ground-truth vanishing points of an image (see DESIGN.md)."""
+        """Ground-truth vanishing points of an image (see docs/design.md)."""
         self._meta(name)
         return self._json("vps")[name]
 

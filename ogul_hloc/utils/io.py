@@ -570,7 +570,7 @@ def objects_item(
     box_plane: np.ndarray | None = None,
     attrs: Mapping[str, Any] | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Validate and cast one image's objects to the DESIGN.md dtypes: (datasets, attrs).
+    """Validate and cast one image's objects to the docs/design.md dtypes: (datasets, attrs).
 
     Boxes whose corners, score or descriptor are NaN/Inf are dropped with a warning that
     counts them; VPs with NaN/Inf are dropped (and the boxes' VP ids that pointed to them).
@@ -643,7 +643,7 @@ def write_objects(
     attrs: Mapping[str, Any] | None = None,
     overwrite: bool = True,
 ) -> None:
-    """Validate, cast to the DESIGN.md dtypes and write one image's objects atomically."""
+    """Validate, cast to the docs/design.md dtypes and write one image's objects atomically."""
     data, clean = objects_item(
         name, quads, scores, sources, descriptors, vps, vp_kinds, box_vps, box_plane, attrs
     )
