@@ -114,13 +114,16 @@ def test_wxbs_benchmark_contract(city, tmp_path):
     )
     assert rc == 0
     res = json.loads(out.read_text())
-    assert res["thresholds"] == list(range(20))
+    assert res["thresholds"] == list(range(20)) and res["ransac_states"] == 5
     assert set(res["methods"]) == {"sift+nn-mutual", "sift+ogul-rawdesc"}
     for method in res["methods"].values():
         assert set(method["pairs"]) == set(pairs)
         for p in method["pairs"].values():
             assert len(p["recall"]) == 20 and p["recall"] == sorted(p["recall"])
             assert isinstance(p["num_matches"], int) and p["match_time_s"] >= 0
+            # the mean over the 5 RANSAC states, its spread and each state's recall
+            assert len(p["recall_states"]) == 5 and len(p["recall_std"]) == 20
+            assert np.allclose(np.mean(p["recall_states"], 0), p["recall"])
     # --diagnose: every candidate homography of the OGuL method, judged on the GT inside it
     assert all("homographies" not in p for p in res["methods"]["sift+nn-mutual"]["pairs"].values())
     entries = [h for p in res["methods"]["sift+ogul-rawdesc"]["pairs"].values()

@@ -1,8 +1,11 @@
 """WxBS benchmark: fundamental-matrix recall of GT correspondences, methods side by side.
 
-Protocol (WxBS paper, eq. 1): F from each method's matches with OpenCV USAC_MAGSAC (0.25 px,
-confidence 0.999, 100000 iterations); per pair, the recall at θ is the fraction of hand-marked
-correspondences whose symmetric epipolar distance under F is ≤ θ px (θ = 0…19); mean over pairs.
+Protocol (WxBS paper, eq. 1): F from each method's matches with OpenCV's USAC (MAGSAC score,
+sigma local optimisation, 0.25 px, confidence 0.999, 100000 iterations); per pair, the recall
+at θ is the fraction of hand-marked correspondences whose symmetric epipolar distance under F
+is ≤ θ px (θ = 0…19). RANSAC runs at several random states (``--ransac-states``): a pair's
+recall is its mean over the states (its spread is reported beside it), a split's the mean of
+its pairs' means.
 """
 
 from __future__ import annotations
@@ -26,6 +29,8 @@ THRESHOLDS = list(range(20))
 # the night-vs-day pairs of ../shared/data/wxbs (one CATEGORY/SCENE per line)
 DEFAULT_NIGHT_PAIRS = Path(__file__).with_name("wxbs_night_pairs.txt")
 OBJECTS = "windownet-aliked"  # object preset of the OGuL methods
+DEFAULT_RANSAC_STATES = 5
+DASH = "–"  # printed for a split with no pairs
 DEFAULT_METHODS = (
     "sift+nn-mutual",
     "sift+nn-ratio",
@@ -85,22 +90,45 @@ def symmetric_epipolar_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -
     return np.sqrt(d)
 
 
-def estimate_f(p0: np.ndarray, p1: np.ndarray, seed: int = 0) -> np.ndarray | None:
-    """F with OpenCV USAC_MAGSAC (0.25 px, 0.999, 100000 iterations); None when < 8 matches
-    or when OpenCV fails on the matches (an F failure: recall 0)."""
+def usac_params(state: int = 0) -> cv2.UsacParams:
+    """The benchmark's USAC settings (MAGSAC score, sigma LO, 0.25 px, 0.999, 100000
+    iterations) at one random state (``cv2.setRNGSeed`` does not reach the USAC flags)."""
+    p = cv2.UsacParams()
+    p.score = cv2.SCORE_METHOD_MAGSAC
+    p.loMethod = cv2.LOCAL_OPTIM_SIGMA
+    p.threshold = 0.25
+    p.confidence = 0.999
+    p.maxIterations = 100000
+    p.randomGeneratorState = int(state)
+    return p
+
+
+def estimate_f(p0: np.ndarray, p1: np.ndarray, state: int = 0) -> np.ndarray | None:
+    """F with OpenCV USAC (``usac_params(state)``); None when < 8 matches or when OpenCV
+    fails on the matches (an F failure: recall 0)."""
     if len(p0) < 8:
         return None
-    cv2.setRNGSeed(seed)
     try:
         F, mask = cv2.findFundamentalMat(
-            p0.astype(np.float64), p1.astype(np.float64), cv2.USAC_MAGSAC, 0.25, 0.999, 100000
+            np.ascontiguousarray(p0, np.float64),
+            np.ascontiguousarray(p1, np.float64),
+            usac_params(state),
         )
     except cv2.error as e:
         logger.warning("F estimation failed on %d matches (%s): recall 0", len(p0), e)
         return None
-    if F is None or F.shape != (3, 3):
+    if F is None or F.shape != (3, 3) or not np.isfinite(F).all():
         return None
     return F
+
+
+def state_recalls(
+    p0: np.ndarray, p1: np.ndarray, corrs: np.ndarray, states: int, thresholds=THRESHOLDS
+) -> np.ndarray:
+    """(states, T) recall of the GT correspondences under F estimated at states 0…states-1."""
+    return np.array(
+        [pair_recall(estimate_f(p0, p1, s), corrs, thresholds) for s in range(states)], float
+    ).reshape(states, len(thresholds))
 
 
 def pair_recall(F: np.ndarray | None, corrs: np.ndarray, thresholds=THRESHOLDS) -> list[float]:
@@ -138,9 +166,11 @@ def run_method(
     pairs: list,
     weights_dir: Path | None,
     diagnose: bool = False,
+    ransac_states: int = DEFAULT_RANSAC_STATES,
 ) -> dict:
-    """Per-pair recall, match count and time of one method ({pair id: {...}}); with diagnose,
-    an OGuL pair also gets ``"homographies"`` and ``"hypotheses"`` (``wxbs_diagnose``)."""
+    """Per-pair recall (mean and spread over the RANSAC states), match count and time of one
+    method ({pair id: {...}}); with diagnose, an OGuL pair also gets ``"homographies"`` and
+    ``"hypotheses"`` (``wxbs_diagnose``)."""
     confs = method_stage_confs(method, weights_dir)
     fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
     images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
@@ -158,11 +188,13 @@ def run_method(
     per_pair = {}
     for pid, a, b, corrs_path in pairs:
         p0, p1, dt, diagnostics, data = match_pair(model, cache, feats, a, b)
-        F = estimate_f(p0, p1)
-        if F is None and len(p0) >= 8:
-            logger.warning("%s, %s: no fundamental matrix from %d matches", method, pid, len(p0))
+        rec = state_recalls(p0, p1, load_corrs(corrs_path), ransac_states)
+        if len(p0) >= 8 and not rec.any():
+            logger.warning("%s, %s: recall 0 at every state from %d matches", method, pid, len(p0))
         per_pair[pid] = {
-            "recall": pair_recall(F, load_corrs(corrs_path)),
+            "recall": rec.mean(0).tolist(),
+            "recall_std": rec.std(0).tolist(),
+            "recall_states": rec.tolist(),
             "num_matches": int(len(p0)),
             "match_time_s": float(dt),
         }
@@ -187,8 +219,10 @@ def run(
     pairs_filter: list[str] | None = None,
     night_pairs_file: str | Path | None = None,
     diagnose: bool = False,
+    ransac_states: int = DEFAULT_RANSAC_STATES,
 ) -> dict:
-    """Run the benchmark; writes the JSON contract to out and prints night/day averages.
+    """Run the benchmark; writes the JSON contract to out and prints the per-pair table and
+    the night/day averages (F at ``ransac_states`` random states per pair).
 
     With ``diagnose``, each OGuL pair also gets ``"homographies"`` (every candidate judged) and
     ``"hypotheses"`` (the census of all box-pair homographies, ``wxbs_diagnose``).
@@ -202,7 +236,10 @@ def run(
         pairs = [p for p in pairs if p[0] in pairs_filter]
     write_pairs(work / "pairs.txt", [(a, b) for _, a, b, _ in pairs])
     night = night_pairs(night_pairs_file)
-    result: dict[str, Any] = {"thresholds": THRESHOLDS, "methods": {}}
+    if ransac_states < 1:
+        raise ValueError(f"--ransac-states must be at least 1, got {ransac_states}")
+    result: dict[str, Any] = {"thresholds": THRESHOLDS, "ransac_states": ransac_states}
+    result["methods"] = {}
     result["night_pairs"] = sorted(night & {p[0] for p in pairs})
     if not result["night_pairs"]:
         logger.warning(
@@ -212,10 +249,11 @@ def run(
             night_pairs_file or DEFAULT_NIGHT_PAIRS,
         )
     for method in methods:
-        per_pair = run_method(method, root, work, pairs, weights_dir, diagnose)
+        per_pair = run_method(method, root, work, pairs, weights_dir, diagnose, ransac_states)
         result["methods"][method] = {"pairs": per_pair}
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(result, indent=2))
+    print(format_pairs(result))
     print(format_summary(result))
     if diagnose:
         print(wxbs_diagnose.summarize(result, night))
@@ -242,8 +280,14 @@ def averages(result: dict, at: int = 10) -> dict[str, dict[str, float]]:
     return out
 
 
+def _cell(x: float, width: int) -> str:
+    """A recall cell: three decimals, or "–" for a split with no pairs."""
+    return f"{DASH:>{width}}" if not np.isfinite(x) else f"{x:{width}.3f}"
+
+
 def format_summary(result: dict) -> str:
-    """A table of mean recall at 5/10/15 px, night-vs-day and day-vs-day, per method."""
+    """A table of mean recall at 5/10/15 px, night-vs-day and day-vs-day, per method (the
+    mean over a split's pairs of each pair's mean over the RANSAC states; "–": no pair)."""
     lines = [
         f"{'method':<22} {'night@5':>8} {'night@10':>9} {'night@15':>9} "
         f"{'day@5':>7} {'day@10':>7} {'day@15':>7} {'matches':>8} {'time/pair':>10}"
@@ -251,11 +295,34 @@ def format_summary(result: dict) -> str:
     avg = {t: averages(result, t) for t in (5, 10, 15)}
     for m in result["methods"]:
         a5, a10, a15 = avg[5][m], avg[10][m], avg[15][m]
+        cells = [_cell(a5["night"], 8), _cell(a10["night"], 9), _cell(a15["night"], 9)]
+        cells += [_cell(a["day"], 7) for a in (a5, a10, a15)]
         lines.append(
-            f"{m:<22} {a5['night']:8.3f} {a10['night']:9.3f} {a15['night']:9.3f} "
-            f"{a5['day']:7.3f} {a10['day']:7.3f} {a15['day']:7.3f} {a10['num_matches']:8.0f} "
-            f"{a10['match_time_s']:9.3f}s"
+            f"{m:<22} {' '.join(cells)} {a10['num_matches']:8.0f} {a10['match_time_s']:9.3f}s"
         )
+    return "\n".join(lines)
+
+
+def format_pairs(result: dict, at: int = 10) -> str:
+    """Per-pair recall at ``at`` px, mean ± spread (std) over the RANSAC states, per method."""
+    ti = result["thresholds"].index(at)
+    nights = set(result.get("night_pairs", ()))
+    methods = list(result["methods"])
+    states = result.get("ransac_states", 1)
+    head = f"recall@{at}, mean ± std over {states} RANSAC states"
+    lines = [f"{head:<34} " + " ".join(f"{m:>16}" for m in methods)]
+    pids = sorted({k for r in result["methods"].values() for k in r["pairs"]})
+    for pid in pids:
+        cells = []
+        for m in methods:
+            p = result["methods"][m]["pairs"].get(pid)
+            if p is None:
+                cells.append(f"{DASH:>16}")
+                continue
+            sd = p.get("recall_std", [0.0] * len(p["recall"]))[ti]
+            cells.append(f"{p['recall'][ti]:>9.3f} ± {sd:.3f}")
+        split = "night" if pid in nights else "day"
+        lines.append(f"{pid:<28} {split:<5} " + " ".join(cells))
     return "\n".join(lines)
 
 
@@ -279,10 +346,28 @@ def cli(argv: list[str] | None = None) -> dict:
         action="store_true",
         help="GT check of every box homography, and a census of all box-pair homographies",
     )
+    p.add_argument(
+        "--ransac-states",
+        type=int,
+        default=DEFAULT_RANSAC_STATES,
+        help="USAC random states per pair: recall is their mean, spread reported (default 5)",
+    )
     a = p.parse_args(argv)
+    if a.ransac_states < 1:
+        p.error(f"--ransac-states must be at least 1, got {a.ransac_states}")
     methods = [m for m in a.methods.split(",") if m]
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         p.error(f"unknown methods {unknown}; choose from {sorted(METHODS)}")
     pairs = a.pairs.split(",") if a.pairs else None
-    return run(a.root, a.out, methods, a.weights_dir, a.work_dir, pairs, a.night_pairs, a.diagnose)
+    return run(
+        a.root,
+        a.out,
+        methods,
+        a.weights_dir,
+        a.work_dir,
+        pairs,
+        a.night_pairs,
+        a.diagnose,
+        a.ransac_states,
+    )
