@@ -23,6 +23,13 @@ from .mser import MserDetector
 WEIGHTS_PATH = Path(__file__).resolve().parents[1] / "weights" / "windownet.pt"
 DEFAULT_WINDOWNET_THRESHOLD = 0.2  # used only if a checkpoint carries no calibrated threshold
 MIN_SIDE = 16  # images smaller than this (after resizing) give no detections
+MAP_STEP = 1.0 / 1024  # the network's output map is rounded to this before decoding
+
+
+def rounded_map(out: torch.Tensor) -> torch.Tensor:
+    """The output map rounded to ``MAP_STEP``, so that its last float bits, which move with
+    torch's thread count, move no peak, score threshold or NMS decision (same boxes always)."""
+    return torch.round(out.double() / MAP_STEP).mul_(MAP_STEP).float()
 
 
 def nms(boxes: np.ndarray, scores: np.ndarray, iou_thr: float = 0.5) -> np.ndarray:
@@ -134,7 +141,7 @@ class WindowDetector:
         out = self.model(x[None])[0]
         if scale in self.flip_scales:
             out = (out + mirror_output(self.model(x.flip(-1)[None])[0])) / 2
-        boxes, scores = decode(out, score_threshold=min_score, topk=1000)
+        boxes, scores = decode(rounded_map(out), score_threshold=min_score, topk=1000)
         boxes, scores = boxes.cpu(), scores.cpu()
         boxes = unscale_boxes(boxes.numpy(), fx, fy)
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, w - 0.5)
