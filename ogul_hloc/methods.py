@@ -12,6 +12,7 @@ from copy import deepcopy
 from typing import Any
 
 BASE_OBJECTS = "<objects>"  # placeholder for the caller's object preset
+NN_RATIO = {"ratio_threshold": 0.8, "distance_threshold": None, "do_mutual_check": True}
 
 
 def _ogul(objects: str = BASE_OBJECTS, **conf: Any) -> dict[str, Any]:
@@ -50,6 +51,21 @@ METHODS: dict[str, dict[str, Any]] = {
     "sift+ogul-mutualfb": _matcher_ablation("mutualfb", fallback_ratio_threshold=None),
     # the paper's order: no appearance check, guided matches first, NN only on the rest
     "sift+ogul-paper": _matcher_ablation("paper", nn_check=False, keep_confident_nn=False),
+    # safety rules (issue 24): no verified homography -> exactly NN-ratio (s1); and only verified
+    # homographies add matches, the other added matches pass NN-ratio's ratio test (s2)
+    "sift+ogul-s1": _matcher_ablation("s1", nn_below_evidence=True, fallback_ratio_threshold=0.8),
+    "sift+ogul-s2": _matcher_ablation(
+        "s2", unverified="drop", fallback_ratio_threshold=0.8, nn=NN_RATIO
+    ),
+    "sift+ogul-s3": _matcher_ablation("s3", unverified="drop", fallback_ratio_threshold=0.8),
+    "aliked+ogul-s2": _ogul(
+        features="aliked-n16",
+        matcher={
+            "preset": "ogul-aliked",
+            "output": "matches-ogul-aliked-s2",
+            "model": {"nn": NN_RATIO},
+        },
+    ),
     # box detectors and descriptors
     "sift+ogul-mser": _ogul("mser-raw"),
     "sift+ogul-rawdesc": _ogul("windownet-raw"),

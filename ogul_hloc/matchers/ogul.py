@@ -91,6 +91,9 @@ class OGuL(BaseModel):
         # ratio test of those NN matches on a pair where no homography is kept (None: the
         # ``nn`` conf's); there SIFT's plain mutual NN matches are mostly ambiguous ones
         "fallback_ratio_threshold": 0.95,
+        # a pair where no homography is verified gets exactly the fallback NN matches (the
+        # unverified homographies add nothing there)
+        "nn_below_evidence": False,
         # add the ``diagnostics`` arrays to the output
         "return_diagnostics": True,
         # where the descriptor similarity runs (None: CUDA when available); the rest is CPU
@@ -155,6 +158,8 @@ class OGuL(BaseModel):
         cand = match_boxes(obj0, obj1, self.conf, self._ranker(data, obj0, obj1, kp0, kp1, sim))
         clock.lap("boxes")
         chk = self._check_candidates(data, cand, obj0, obj1, kp0, kp1, sim, clock)
+        if self.conf["nn_below_evidence"] and not chk["trusted"].any():
+            chk = _without_homographies(chk)
         st = _PairMatches.empty(len(kp0), chk["boxes"].homographies)
         r_cand = np.full(len(cand), np.nan)
         if len(chk["boxes"]):
@@ -420,6 +425,22 @@ def _check_box_descriptors(obj0: dict, obj1: dict, name0, name1) -> None:
             f"Pair ({name0}, {name1}): box descriptors of dimension {d[0]} and {d[1]} "
             "cannot be compared (objects of two descriptor confs?)"
         )
+
+
+def _without_homographies(chk: dict) -> dict:
+    """``chk`` with no kept homography (the unverified ones dropped): the pair gets NN."""
+    drop = chk["kept_ids"]
+    status = chk["status"].copy()
+    status[drop[status[drop] == STATUS_UNVERIFIED]] = STATUS_REJECTED
+    none = np.zeros(0, np.int64)
+    return {
+        **chk,
+        "boxes": _subset_boxes(chk["boxes"], none),
+        "hulls": [],
+        "kept_ids": none,
+        "status": status,
+        "trusted": np.zeros(0, bool),
+    }
 
 
 def _subset_boxes(boxes, keep: np.ndarray):
