@@ -54,9 +54,9 @@ def inference_mode(flip_scales: tuple[float, ...] | list[float]) -> str:
 
 
 def mirror_output(out: torch.Tensor) -> torch.Tensor:
-    """Map a (5, h, w) WindowNet output of the mirrored input back onto the input's grid."""
+    """Map a (C+4, h, w) WindowNet output of the mirrored input back onto the input's grid."""
     out = out.flip(-1).clone()
-    out[3] = -out[3]  # the x offset changes sign; the padded width is a multiple of the stride
+    out[-2] = -out[-2]  # the x offset changes sign; the padded width is a multiple of the stride
     return out
 
 
@@ -74,8 +74,10 @@ class WindowDetector:
         meta: dict | None = None,
         flip_scales: tuple[float, ...] = (),
         device: str | torch.device | None = None,
+        classes: tuple[str, ...] = ("window",),
     ):
         self.device = resolve_device(device)
+        self.classes = tuple(classes)  # names of the heatmap channels (BOX_CLASSES order)
         self.model = model.eval().to(self.device)
         self.score_threshold = float(score_threshold)
         self.base_size = base_size
@@ -112,13 +114,15 @@ class WindowDetector:
         elif tuple(flip_scales) != tuple(ckpt.get("flip_scales", ())):
             logger.warning(f"{path}: no threshold calibrated for {mode}; using {thr:.3f}")
         model = fuse_batchnorm(model.eval())
-        return cls(model, thr, base_size, ckpt.get("meta", {}), flip_scales, device)
+        classes = tuple(ckpt.get("classes", ("window",)))
+        return cls(model, thr, base_size, ckpt.get("meta", {}), flip_scales, device, classes)
 
     @torch.no_grad()
     def detect_single(
-        self, image: np.ndarray, scale: float, min_score: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Detections of one scale in input-image pixels (before cross-scale NMS)."""
+        self, image: np.ndarray, scale: float, min_score: float, with_classes: bool = False
+    ) -> tuple[np.ndarray, ...]:
+        """Detections of one scale in input-image pixels (before cross-scale NMS); with
+        ``with_classes`` the class indices (into ``self.classes``) come third."""
         h, w = image.shape[:2]
         long_side = None if self.base_size is None else self.base_size * scale
         if self.base_size is None and scale != 1.0:
@@ -126,7 +130,8 @@ class WindowDetector:
         img, _ = resize_to(image, long_side)
         ih, iw = img.shape[:2]
         if min(ih, iw) < MIN_SIDE:
-            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+            empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+            return (*empty, np.zeros(0, np.int64)) if with_classes else empty
         fx, fy = iw / w, ih / h
         ph, pw = -ih % 32, -iw % 32
         x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
@@ -134,13 +139,16 @@ class WindowDetector:
         out = self.model(x[None])[0]
         if scale in self.flip_scales:
             out = (out + mirror_output(self.model(x.flip(-1)[None])[0])) / 2
-        boxes, scores = decode(out, score_threshold=min_score, topk=1000)
-        boxes, scores = boxes.cpu(), scores.cpu()
+        boxes, scores, cls = decode(out, score_threshold=min_score, topk=1000, with_classes=True)
+        boxes, scores, cls = boxes.cpu(), scores.cpu(), cls.cpu().numpy()
         boxes = unscale_boxes(boxes.numpy(), fx, fy)
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, w - 0.5)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, h - 0.5)
         ok = ((boxes[:, 2] - boxes[:, 0]) >= 1) & ((boxes[:, 3] - boxes[:, 1]) >= 1)
-        return boxes[ok], scores.numpy().astype(np.float32)[ok]
+        scores = scores.numpy().astype(np.float32)
+        if with_classes:
+            return boxes[ok], scores[ok], cls[ok]
+        return boxes[ok], scores[ok]
 
 
 def detect(
@@ -149,29 +157,45 @@ def detect(
     scales: tuple[float, ...] = (1.0, 2.0),
     score_threshold: float | None = None,
     nms_iou: float = 0.5,
-) -> tuple[np.ndarray, np.ndarray]:
+    return_classes: bool = False,
+) -> tuple[np.ndarray, ...]:
     """Detect windows at several scales, merge with NMS; boxes (M,4) xyxy f32, scores (M,) f32.
 
     `detector` is a detector object or a registry name ('windownet', 'mser');
-    `score_threshold` None uses the detector's calibrated operating threshold.
+    `score_threshold` None uses the detector's calibrated operating threshold. NMS runs per
+    class; ``return_classes`` adds the class index (M,) int64 into ``detector.classes``
+    (0 for single-class detectors).
     """
     if isinstance(detector, str):
         detector = get_detector(detector)
     image = as_rgb(image_rgb_uint8)
     thr = detector.score_threshold if score_threshold is None else float(score_threshold)
     empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+    if return_classes:
+        empty = (*empty, np.zeros(0, np.int64))
     if min(image.shape[:2]) < 2 or image.max() == image.min():
         return empty  # blank / degenerate image
-    all_b, all_s = [], []
+    multi = len(getattr(detector, "classes", ("window",))) > 1
+    all_b, all_s, all_c = [], [], []
     for s in scales:
-        b, sc = detector.detect_single(image, float(s), thr)
+        if multi:
+            b, sc, c = detector.detect_single(image, float(s), thr, with_classes=True)
+        else:
+            b, sc = detector.detect_single(image, float(s), thr)
+            c = np.zeros(len(sc), np.int64)
         all_b.append(b)
         all_s.append(sc)
+        all_c.append(c)
     boxes = np.concatenate(all_b).astype(np.float32).reshape(-1, 4)
     scores = np.concatenate(all_s).astype(np.float32)
+    cls = np.concatenate(all_c).astype(np.int64)
     if len(boxes) == 0:
         return empty
-    keep = nms(boxes, scores, nms_iou)
+    # per-class NMS: shift each class's boxes far apart so they never overlap
+    shift = (cls * (4.0 * float(max(image.shape[:2])) + 16.0))[:, None]
+    keep = nms(boxes + shift, scores, nms_iou)
+    if return_classes:
+        return boxes[keep], scores[keep], cls[keep]
     return boxes[keep], scores[keep]
 
 

@@ -117,6 +117,8 @@ class Sample:
     image: np.ndarray  # (H, W, 3) uint8 RGB
     boxes: np.ndarray  # (M, 4) float32 xyxy
     scale: float  # cached size / original size
+    classes: np.ndarray | None = None  # (M,) int64 indices into BOX_CLASSES (None: windows)
+    labelled: tuple[int, ...] = (0,)  # classes this image's labels annotate
 
 
 def load_samples(root: Path, names: list[str], max_side: int = 640) -> list[Sample]:

@@ -1,7 +1,14 @@
-"""Train WindowNet on LabelMeFacade (CPU, time-budgeted, checkpointing periodically).
+"""Train WindowNet on LabelMeFacade and SPB facades (time-budgeted, checkpointing, resumable).
 
 python -m ogul_hloc.detection.train --data ../shared/data/labelmefacade \
-    --out ogul_hloc/weights/windownet.pt --minutes 65 --threads 1
+    --spb ../shared/data/spb-facades --classes window,door,sign,arch \
+    --init ogul_hloc/weights/windownet.pt --out /work/train-ckpt/multi.pt --minutes 60 \
+    --until 17:00 --threads 1
+python -m ogul_hloc.detection.train ... --resume /work/train-ckpt/multi.pt.resume.pt
+
+Without ``--spb`` and ``--classes`` it trains the single-class window detector on LabelMeFacade
+as before. Splits come from ``splits/scene_split.json`` (``--split`` names an older
+LabelMeFacade-only split file instead). Validation (the operating threshold) uses val only.
 """
 
 from __future__ import annotations
@@ -20,6 +27,8 @@ import torch
 import torch.nn.functional as F
 
 from .. import logger
+from ..utils.classes import BOX_CLASSES
+from ..utils.device import resolve_device
 from .labelme import Sample, load_samples, load_split
 from .model import STRIDE, build_model
 
@@ -27,9 +36,13 @@ DEFAULT_CONFIG = {"widths": [16, 32, 80, 160, 224], "blocks": [0, 1, 2, 3, 2], "
 
 
 # ----------------------------------------------------------------------------- augmentation
-def night_augment(img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def night_augment(
+    img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator, lit_mask: np.ndarray | None = None
+) -> np.ndarray:
     """Imitate night on a float RGB image in [0,1]: lit windows, exposure/gamma drop, tint,
-    street-lamp glow and sensor noise. Returns a new float32 image."""
+    street-lamp glow and sensor noise. Returns a new float32 image.
+
+    ``lit_mask`` (M,) bool, when given, is filled with which boxes were lit."""
     h, w = img.shape[:2]
     luma = img.mean(axis=2, keepdims=True)
     # exposure and gamma drop
@@ -47,6 +60,8 @@ def night_augment(img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator) 
     # randomly lit windows: warm light inside a random subset of the GT boxes
     if len(boxes):
         lit = rng.random(len(boxes)) < rng.uniform(0.1, 0.7)
+        if lit_mask is not None:
+            lit_mask[:] = lit
         for b in boxes[lit]:
             x0, y0 = max(int(b[0] + 0.5), 0), max(int(b[1] + 0.5), 0)
             x1, y1 = min(int(b[2] + 0.5) + 1, w), min(int(b[3] + 0.5) + 1, h)
@@ -73,6 +88,100 @@ def night_augment(img: np.ndarray, boxes: np.ndarray, rng: np.random.Generator) 
     return np.clip(out, 0, 1).astype(np.float32)
 
 
+def _box_slices(b: np.ndarray, h: int, w: int) -> tuple[slice, slice] | None:
+    """Integer row/column slices of a pixel box clipped to the image (None if empty)."""
+    x0, y0 = max(int(b[0] + 0.5), 0), max(int(b[1] + 0.5), 0)
+    x1, y1 = min(int(b[2] + 0.5) + 1, w), min(int(b[3] + 0.5) + 1, h)
+    return (slice(y0, y1), slice(x0, x1)) if x1 > x0 and y1 > y0 else None
+
+
+def water_reflection(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, float]:
+    """Mirror the image above a horizon into rippled, darkened water below it; the horizon row."""
+    h, w = img.shape[:2]
+    yh = rng.uniform(0.5, 0.85) * h
+    rows = np.arange(h, dtype=np.float32)
+    below = rows > yh
+    d = rows[below] - yh
+    src_y = np.clip(yh - d, 0, h - 1)
+    amp = rng.uniform(0.5, 4.0) * (1 + d / max(h - yh, 1) * 3)
+    phase = rng.uniform(0, 2 * np.pi)
+    freq = rng.uniform(0.15, 0.6)
+    xs = np.arange(w, dtype=np.float32)[None, :] + (amp * np.sin(freq * d + phase))[:, None]
+    map_x = xs.astype(np.float32)
+    map_y = np.repeat(src_y[:, None], w, 1).astype(np.float32)
+    refl = cv2.remap(img, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+    k = int(rng.integers(1, 4)) * 2 + 1
+    refl = cv2.GaussianBlur(refl, (1, k), 0)
+    water = np.array([0.01, 0.015, 0.02], np.float32) * rng.uniform(0.3, 1.5)
+    out = img.copy()
+    out[below] = water + refl * rng.uniform(0.3, 0.75)
+    return out, float(yh)
+
+
+def lamps_and_projections(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Rows of street lamps with glare, and pools of light projected onto the walls."""
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    out = img.copy()
+    if rng.random() < 0.6:  # a row of lamps along a line
+        n = int(rng.integers(3, 10))
+        p0 = np.array([rng.uniform(-0.1, 0.5) * w, rng.uniform(0.1, 0.9) * h])
+        p1 = np.array([rng.uniform(0.5, 1.1) * w, rng.uniform(0.1, 0.9) * h])
+        t = np.linspace(0, 1, n)
+        pts = p0[None] + t[:, None] * (p1 - p0)[None]
+        core = rng.uniform(1.0, 3.0)
+        halo = core * rng.uniform(4, 10)
+        col = np.array([1.0, rng.uniform(0.6, 0.95), rng.uniform(0.3, 0.8)], np.float32)
+        d2 = (xx[None] - pts[:, 0, None, None]) ** 2 + (yy[None] - pts[:, 1, None, None]) ** 2
+        g = (np.exp(-d2 / (2 * core**2)) * 1.5 + np.exp(-d2 / (2 * halo**2)) * 0.35).sum(0)
+        out = out + g[..., None] * col * rng.uniform(0.5, 1.0)
+    for _ in range(int(rng.integers(0, 3))):  # light projected on a wall: lit albedo
+        cx, cy = rng.uniform(0, w), rng.uniform(0, h)
+        ax, ay = rng.uniform(0.05, 0.3) * w, rng.uniform(0.05, 0.4) * h
+        r = ((xx - cx) / ax) ** 2 + ((yy - cy) / ay) ** 2
+        m = np.clip((1.2 - r) / 0.4, 0, 1)[..., None]
+        col = np.array([1.0, rng.uniform(0.7, 1.0), rng.uniform(0.4, 0.9)], np.float32)
+        out = out + m * col * rng.uniform(0.3, 1.2) * np.sqrt(np.clip(img, 0, 1)) * 0.6
+    return out
+
+
+def night_augment_extended(
+    img: np.ndarray, boxes: np.ndarray, classes: np.ndarray, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """The night rendering plus what night failures show: reflections of lit facades in water,
+    lamp rows, glare and light projected on walls, lit shop fronts and signs, dark unlit
+    windows. Returns the image and which boxes stay visible (those under water do not)."""
+    h, w = img.shape[:2]
+    classes = np.zeros(len(boxes), np.int64) if classes is None else classes
+    lit = np.zeros(len(boxes), bool)
+    out = night_augment(img, boxes, rng, lit)
+    # dark unlit windows: glass darker than the wall
+    dark = (classes == 0) & ~lit & (rng.random(len(boxes)) < rng.uniform(0.2, 0.8))
+    for b in boxes[dark]:
+        sl = _box_slices(b, h, w)
+        if sl is not None:
+            out[sl] *= rng.uniform(0.2, 0.6)
+    # lit signs (saturated emissive colour) and shop fronts (doors: bright warm)
+    for b, c in zip(boxes, classes):
+        sl = _box_slices(b, h, w)
+        if sl is None or c == 0 or rng.random() < 0.3:
+            continue
+        if c == 2:  # sign
+            col = np.eye(3, dtype=np.float32)[rng.integers(3)] * 0.6 + rng.uniform(0.1, 0.5, 3)
+            tex = np.clip(img[sl], 0, 1).mean(2, keepdims=True)
+            out[sl] = np.maximum(out[sl], col * (0.4 + 0.6 * tex) * rng.uniform(0.6, 1.0))
+        else:  # door / shop front / arch
+            warm = np.array([1.0, rng.uniform(0.7, 0.95), rng.uniform(0.4, 0.7)], np.float32)
+            out[sl] = np.maximum(out[sl], warm * (0.3 + 0.7 * img[sl]) * rng.uniform(0.5, 1.0))
+    if rng.random() < 0.5:
+        out = lamps_and_projections(out, rng)
+    keep = np.ones(len(boxes), bool)
+    if rng.random() < 0.25:
+        out, yh = water_reflection(np.clip(out, 0, 1), rng)
+        keep = (boxes[:, 1] + boxes[:, 3]) / 2 < yh if len(boxes) else keep
+    return np.clip(out, 0, 1).astype(np.float32), keep
+
+
 def day_jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Brightness / contrast / saturation jitter on a float RGB image."""
     b = rng.uniform(0.7, 1.3)
@@ -87,9 +196,10 @@ def day_jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 def random_crop(
     sample: Sample, crop: int, rng: np.random.Generator, scale_range=(0.55, 2.2)
-) -> tuple[np.ndarray, np.ndarray]:
-    """Random scaled crop (crop x crop) with flip; returns float image [0,1] and boxes."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Random scaled crop (crop x crop) with flip; float image [0,1], boxes and their classes."""
     img, boxes = sample.image, sample.boxes
+    classes = sample.classes if sample.classes is not None else np.zeros(len(boxes), np.int64)
     h, w = img.shape[:2]
     s = math.exp(rng.uniform(math.log(scale_range[0]), math.log(scale_range[1])))
     sw, sh = w * s, h * s
@@ -121,22 +231,30 @@ def random_crop(
         cb = np.clip(nb, -0.5, crop - 0.5)
         carea = np.clip(cb[:, 2] - cb[:, 0], 0, None) * np.clip(cb[:, 3] - cb[:, 1], 0, None)
         keep = (carea >= 0.5 * area) & ((cb[:, 2] - cb[:, 0]) >= 2) & ((cb[:, 3] - cb[:, 1]) >= 2)
-        nb = cb[keep]
+        nb, nc = cb[keep], classes[keep]
     else:
-        nb = np.zeros((0, 4), np.float32)
-    return out, nb.astype(np.float32)
+        nb, nc = np.zeros((0, 4), np.float32), np.zeros(0, np.int64)
+    return out, nb.astype(np.float32), nc
 
 
 # ----------------------------------------------------------------------------- targets
-def make_targets(boxes: np.ndarray, size: int, alpha: float = 0.54) -> dict[str, np.ndarray]:
-    """CenterNet/TTF targets on a (size/4)^2 grid: heat (elliptic Gaussians, 1 at centres),
-    regression targets (log w, log h, dx, dy) and weights in each box's Gaussian core."""
+def make_targets(
+    boxes: np.ndarray,
+    size: int,
+    alpha: float = 0.54,
+    classes: np.ndarray | None = None,
+    n_classes: int = 1,
+) -> dict[str, np.ndarray]:
+    """CenterNet/TTF targets on a (size/4)^2 grid: heat (elliptic Gaussians, 1 at centres; one
+    (g,g) map, or (C,g,g) when n_classes > 1), regression targets (log w, log h, dx, dy) and
+    weights in each box's Gaussian core (shared by the classes)."""
     g = size // STRIDE
-    heat = np.zeros((g, g), np.float32)
+    heat = np.zeros((g, g) if n_classes == 1 else (n_classes, g, g), np.float32)
     reg = np.zeros((4, g, g), np.float32)
     wgt = np.zeros((g, g), np.float32)
     if len(boxes) == 0:
         return {"heat": heat, "reg": reg, "wgt": wgt}
+    classes = np.zeros(len(boxes), np.int64) if classes is None else np.asarray(classes)
     cx = (boxes[:, 0] + boxes[:, 2]) / 2
     cy = (boxes[:, 1] + boxes[:, 3]) / 2
     bw = (boxes[:, 2] - boxes[:, 0]) / STRIDE
@@ -151,75 +269,123 @@ def make_targets(boxes: np.ndarray, size: int, alpha: float = 0.54) -> dict[str,
     ex = np.exp(-((X[None, :] - iu[:, None]) ** 2) / (2 * sx[:, None] ** 2))  # (K, g)
     ey = np.exp(-((X[None, :] - iv[:, None]) ** 2) / (2 * sy[:, None] ** 2))
     hk = ey[:, :, None] * ex[:, None, :]  # (K, g, g)
-    heat = hk.max(0)
+    all_heat = hk.max(0)
     arg = hk.argmax(0)
     # centre cells hold exactly 1 (positives of the focal loss)
-    heat[iv.astype(int), iu.astype(int)] = 1.0
-    core = heat > 0.3
+    all_heat[iv.astype(int), iu.astype(int)] = 1.0
+    core = all_heat > 0.3
+    if n_classes == 1:
+        heat = all_heat
+    else:
+        for c in np.unique(classes):
+            m = classes == c
+            heat[c] = hk[m].max(0)
+            heat[c][iv[m].astype(int), iu[m].astype(int)] = 1.0
+    heat = all_heat if n_classes == 1 else heat
     reg[0] = np.log(np.maximum(bw, 0.25))[arg]
     reg[1] = np.log(np.maximum(bh, 0.25))[arg]
     reg[2] = u[arg] - X[None, :]
     reg[3] = v[arg] - X[:, None]
-    wgt = np.where(core, heat, 0.0).astype(np.float32)
+    wgt = np.where(core, all_heat, 0.0).astype(np.float32)
     return {"heat": heat, "reg": reg, "wgt": wgt}
 
 
 def make_batch(
-    samples: list[Sample], batch: int, crop: int, rng: np.random.Generator, p_night: float = 0.5
+    samples: list[Sample],
+    batch: int,
+    crop: int,
+    rng: np.random.Generator,
+    p_night: float = 0.5,
+    n_classes: int = 1,
+    extended_night: bool = False,
 ) -> dict[str, torch.Tensor]:
-    """Sample a training batch of augmented crops with their targets."""
-    imgs, heats, regs, wgts = [], [], [], []
+    """Sample a training batch of augmented crops with their targets.
+
+    ``cmask`` (B,C) marks the classes each crop's dataset labels (a LabelMeFacade crop says
+    nothing about signs, so its sign channel gets no loss)."""
+    imgs, heats, regs, wgts, cmask = [], [], [], [], []
     for _ in range(batch):
         s = samples[rng.integers(len(samples))]
-        img, boxes = random_crop(s, crop, rng)
+        img, boxes, classes = random_crop(s, crop, rng)
         if rng.random() < p_night:
-            img = night_augment(img, boxes, rng)
+            if extended_night:
+                img, keep = night_augment_extended(img, boxes, classes, rng)
+                boxes, classes = boxes[keep], classes[keep]
+            else:
+                img = night_augment(img, boxes, rng)
         else:
             img = day_jitter(img, rng)
-        t = make_targets(boxes, crop)
+        known = classes < n_classes  # a single-class detector learns windows only
+        boxes, classes = boxes[known], classes[known]
+        t = make_targets(boxes, crop, classes=classes, n_classes=n_classes)
         imgs.append(img.transpose(2, 0, 1))
         heats.append(t["heat"])
         regs.append(t["reg"])
         wgts.append(t["wgt"])
+        m = np.zeros(n_classes, np.float32)
+        m[[c for c in s.labelled if c < n_classes]] = 1.0
+        cmask.append(m)
+    heat = torch.from_numpy(np.stack(heats))
     return {
         "image": torch.from_numpy(np.stack(imgs)),
-        "heat": torch.from_numpy(np.stack(heats))[:, None],
+        "heat": heat[:, None] if n_classes == 1 else heat,
         "reg": torch.from_numpy(np.stack(regs)),
         "wgt": torch.from_numpy(np.stack(wgts))[:, None],
+        "cmask": torch.from_numpy(np.stack(cmask))[:, :, None, None],
     }
 
 
 def loss_fn(out: torch.Tensor, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """Penalty-reduced focal loss on the heatmap + weighted L1 on size and offset."""
-    logit = out[:, :1]
+    """Penalty-reduced focal loss on the class heatmaps (only the classes each crop's labels
+    annotate, ``cmask``) + weighted L1 on size and offset."""
     gt = batch["heat"]
+    nc = gt.shape[1]
+    logit = out[:, :nc]
+    cm = batch.get("cmask")
+    cm = torch.ones_like(gt[:, :, :1, :1]) if cm is None else cm
     p = torch.sigmoid(logit).clamp(1e-4, 1 - 1e-4)
-    pos = (gt >= 1.0).float()
+    pos = (gt >= 1.0).float() * cm
     npos = pos.sum().clamp(min=1.0)
     lpos = -(F.logsigmoid(logit)) * (1 - p) ** 2 * pos
-    lneg = -(F.logsigmoid(-logit)) * p**2 * (1 - gt) ** 4 * (1 - pos)
+    lneg = -(F.logsigmoid(-logit)) * p**2 * (1 - gt) ** 4 * (1 - pos) * cm
     heat_loss = (lpos.sum() + lneg.sum()) / npos
     w = batch["wgt"]
     wsum = w.sum().clamp(min=1e-3)
     reg = batch["reg"]
-    size_loss = ((out[:, 1:3] - reg[:, 0:2]).abs() * w).sum() / wsum
-    off_loss = ((out[:, 3:5] - reg[:, 2:4]).abs().clamp(max=3.0) * w).sum() / wsum
+    size_loss = ((out[:, nc : nc + 2] - reg[:, 0:2]).abs() * w).sum() / wsum
+    off_loss = ((out[:, nc + 2 : nc + 4] - reg[:, 2:4]).abs().clamp(max=3.0) * w).sum() / wsum
     total = heat_loss + size_loss + off_loss
     return {"total": total, "heat": heat_loss, "size": size_loss, "offset": off_loss}
 
 
 # ----------------------------------------------------------------------------- checkpoint
-def save_checkpoint(path: Path, model: torch.nn.Module, meta: dict) -> None:
-    """Save an fp16 state_dict + config + meta atomically (temp file + os.replace)."""
+def save_checkpoint(
+    path: Path, model: torch.nn.Module, meta: dict, classes: list[str] | None = None
+) -> None:
+    """Save an fp16 state_dict + config + meta (+ ``classes``, the heatmap channels' names)
+    atomically (temp file + os.replace)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     sd = {
-        k: (v.half() if v.is_floating_point() else v).clone() for k, v in model.state_dict().items()
+        k: (v.half() if v.is_floating_point() else v).cpu().clone()
+        for k, v in model.state_dict().items()
     }
     ckpt = {"state_dict": sd, "config": model.config, "meta": meta}
+    if classes is not None:
+        ckpt["classes"] = list(classes)
+    _atomic_save(ckpt, path)
+
+
+def _atomic_save(obj: dict, path: Path) -> None:
+    """torch.save through a temp file and os.replace."""
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(ckpt, tmp)
+    torch.save(obj, tmp)
     os.replace(tmp, path)
+
+
+def resume_path(out: Path) -> Path:
+    """The full training state file beside a checkpoint (``NAME.resume.pt``)."""
+    return Path(out).with_name(Path(out).name.replace(".pt", "") + ".resume.pt")
 
 
 class EMA:
@@ -244,14 +410,35 @@ class EMA:
 
 # ----------------------------------------------------------------------------- training
 def initial_model(
-    init: Path | None, config: dict | None, meta_extra: dict | None
+    init: Path | None, config: dict | None, meta_extra: dict | None, n_classes: int = 1
 ) -> tuple[torch.nn.Module, dict]:
-    """A fresh WindowNet, or the weights of an earlier checkpoint (recorded in the meta)."""
+    """A fresh WindowNet, or the weights of an earlier checkpoint (recorded in the meta).
+
+    A single-class (window) checkpoint warm-starts a multi-class one: the window heatmap and
+    box channels are copied, the other class channels start fresh."""
     if init is None:
-        return build_model(config or DEFAULT_CONFIG), dict(meta_extra or {})
+        cfg = dict(config or DEFAULT_CONFIG)
+        if n_classes != 1:
+            cfg["n_classes"] = n_classes
+        return build_model(cfg), dict(meta_extra or {})
     ckpt = torch.load(init, map_location="cpu", weights_only=False)
-    model = build_model(ckpt.get("config"))
-    model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
+    cfg = dict(ckpt.get("config") or DEFAULT_CONFIG)
+    old_nc = int(cfg.get("n_classes", 1))
+    cfg["n_classes"] = n_classes
+    if n_classes == 1:
+        cfg.pop("n_classes")
+    model = build_model(cfg)
+    sd = {k: v.float() for k, v in ckpt["state_dict"].items()}
+    if old_nc != n_classes:
+        fresh = model.state_dict()
+        for key in ("head.1.weight", "head.1.bias"):
+            old, new = sd[key], fresh[key].clone()
+            k = min(old_nc, n_classes)
+            new[:k] = old[:k]
+            new[n_classes:] = old[old_nc:]
+            sd[key] = new
+        logger.info("warm start: %d -> %d class channels", old_nc, n_classes)
+    model.load_state_dict(sd)
     prev = ckpt.get("meta", {})
     logger.info("Continuing from %s (%s steps)", init, prev.get("steps"))
     extra = {"init": str(init), "init_steps": prev.get("steps")}
@@ -290,22 +477,59 @@ def train(
     log_every: int = 20,
     meta_extra: dict | None = None,
     init: Path | None = None,
+    classes: list[str] | None = None,
+    resume: Path | None = None,
+    ckpt_steps: int | None = None,
+    deadline: float | None = None,
+    device: str | None = "cpu",
+    extended_night: bool = False,
+    p_night: float = 0.5,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
-    With ``init``, training continues from the weights of an earlier checkpoint.
+    With ``init``, training continues from the weights of an earlier checkpoint. ``classes``
+    (names from BOX_CLASSES, window first) makes a multi-class detector. Every checkpoint
+    also writes the full state (model, EMA, optimiser, RNG, step, elapsed time) to
+    ``resume_path(out)``; ``resume`` continues such a state where it stopped (same schedule).
+    ``deadline`` (epoch seconds) stops the run early with a checkpoint; ``ckpt_steps``
+    checkpoints every N steps besides every ``ckpt_minutes``.
     """
+    classes = list(classes or ["window"])
+    n_classes = len(classes) if classes != ["window"] else 1
+    dev = resolve_device(device)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    model, meta_extra = initial_model(init, config, meta_extra)
+    state = torch.load(resume, map_location="cpu", weights_only=False) if resume else None
+    if state is not None:
+        classes, n_classes = state["classes"], len(state["classes"])
+        n_classes = 1 if classes == ["window"] else n_classes
+        model = build_model(state["config"])
+        model.load_state_dict(state["model"])
+        meta_extra = {**state["meta_extra"], **(meta_extra or {})}
+        minutes, max_steps = state["minutes"], state["max_steps"]
+        lr, batch, crop = state["lr"], state["batch"], state["crop"]
+        logger.info("Resuming %s at step %d (%.1f min)", resume, state["step"],
+                    state["elapsed_s"] / 60)  # fmt: skip
+    else:
+        model, meta_extra = initial_model(init, config, meta_extra, n_classes)
+    model.to(dev)
     nparam = sum(p.numel() for p in model.parameters())
-    logger.info("WindowNet %s, %.2f M params", model.config, nparam / 1e6)
+    logger.info("WindowNet %s, %.2f M params, classes %s, on %s", model.config, nparam / 1e6,
+                classes, dev)  # fmt: skip
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
     ema = EMA(model)
     budget = minutes * 60.0
     t0 = last_ckpt = time.time()
     history: list[list[float]] = []
     step, run_loss = 0, None
+    if state is not None:
+        opt.load_state_dict(state["opt"])
+        ema.model.load_state_dict(state["ema"])
+        ema.n = state["ema_n"]
+        rng.bit_generator.state = state["rng"]
+        torch.set_rng_state(state["torch_rng"])
+        step, history, run_loss = state["step"], state["history"], state["run_loss"]
+        t0 -= state["elapsed_s"]  # the schedule continues on the total training time
 
     def meta(done: bool) -> dict:
         return {
@@ -319,17 +543,39 @@ def train(
             "final": done,
             "loss_history": history[-200:],
             "licence": "Trained on LabelMeFacade: non-commercial research use only.",
+            "classes": classes,
+            "extended_night": extended_night,
             **meta_extra,
         }
 
+    def checkpoint(done: bool) -> None:
+        save_checkpoint(out, ema.model, meta(done), classes)
+        full = {
+            "model": {k: v.cpu() for k, v in model.state_dict().items()},
+            "ema": {k: v.cpu() for k, v in ema.model.state_dict().items()},
+            "ema_n": ema.n, "opt": opt.state_dict(), "rng": rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(), "step": step, "history": history,
+            "run_loss": run_loss, "elapsed_s": time.time() - t0, "config": model.config,
+            "classes": classes, "meta_extra": meta_extra, "minutes": minutes,
+            "max_steps": max_steps, "lr": lr, "batch": batch, "crop": crop,
+        }  # fmt: skip
+        _atomic_save(full, resume_path(out))
+
+    def more() -> bool:
+        if deadline is not None and time.time() >= deadline:
+            return False
+        return (step < max_steps) if max_steps is not None else (time.time() - t0 < budget)
+
     model.train()
-    while (step < max_steps) if max_steps is not None else (time.time() - t0 < budget):
+    while more():
         elapsed = time.time() - t0
         frac = min(step / max_steps, 1.0) if max_steps else min(elapsed / budget, 1.0)
         cur_lr = learning_rate(lr, step, frac)
         for gparam in opt.param_groups:
             gparam["lr"] = cur_lr
-        losses = train_step(model, opt, ema, make_batch(samples, batch, crop, rng))
+        b = make_batch(samples, batch, crop, rng, p_night, n_classes, extended_night)
+        b = {k: v.to(dev) for k, v in b.items()}
+        losses = train_step(model, opt, ema, b)
         step += 1
         lv = losses["total"]
         run_loss = lv if run_loss is None else 0.95 * run_loss + 0.05 * lv
@@ -340,11 +586,11 @@ def train(
                 step, (time.time() - t0) / 60, cur_lr, lv, losses["heat"], losses["size"],
                 losses["offset"], run_loss,
             )  # fmt: skip
-        if time.time() - last_ckpt >= ckpt_minutes * 60:
-            save_checkpoint(out, ema.model, meta(False))
+        if time.time() - last_ckpt >= ckpt_minutes * 60 or (ckpt_steps and step % ckpt_steps == 0):
+            checkpoint(False)
             last_ckpt = time.time()
             logger.info("checkpoint -> %s (step %d)", out, step)
-    save_checkpoint(out, ema.model, meta(True))
+    checkpoint((step >= max_steps) if max_steps is not None else (time.time() - t0 >= budget))
     logger.info("final checkpoint -> %s (%d steps, %.1f min)", out, step, (time.time() - t0) / 60)
     return {"steps": step, "elapsed_s": time.time() - t0, "history": history}
 
@@ -406,10 +652,87 @@ def calibrate(
     return res
 
 
+def calibrate_sets(
+    weights: Path,
+    val_sets: list[tuple[Path, list[str], str]],
+    out_json: Path | None = None,
+    beta: float = 4.0,
+) -> dict:
+    """Choose the operating threshold on val sets (root, image stems, label format): max F_beta
+    of windows at IoU 0.5 pooled over the sets (×1+×2), stored in the checkpoint with per-set,
+    per-class AP50 / recall50 in its meta."""
+    from .datasets import label_file, read_labels
+    from .detector import WindowDetector, detect
+    from .evaluate import choose_threshold, evaluate_detections
+
+    det = WindowDetector.from_file(weights, flip_scales=())
+    preds, gts, tag = {}, {}, {}
+    t_total = 0.0
+    for root, stems, fmt in val_sets:
+        by_stem = {p.stem: p for p in (Path(root) / "images").iterdir()}
+        for st in stems:
+            img = read_rgb_file(by_stem[st])
+            b, c = read_labels(label_file(Path(root) / "labels", st, fmt), fmt, img.shape)
+            t = time.time()
+            pb, ps, pc = detect(img, det, (1.0, 2.0), score_threshold=0.02, return_classes=True)
+            t_total += time.time() - t
+            key = f"{Path(root).name}/{st}"
+            preds[key], gts[key], tag[key] = (pb, ps, pc), (b, c), Path(root).name
+    n = max(len(preds), 1)
+
+    def of_class(k: int) -> tuple[dict, dict]:
+        p = {key: (v[0][v[2] == k], v[1][v[2] == k]) for key, v in preds.items()}
+        g = {key: v[0][v[1] == k] for key, v in gts.items()}
+        return p, g
+
+    pw, gw = of_class(0)
+    thr = choose_threshold(pw, gw, beta=beta)
+    res: dict = {"score_threshold": thr, "beta": beta, "time_per_image_s": t_total / n}
+    for ds in sorted(set(tag.values())):
+        res[ds] = {}
+        for k, cname in enumerate(det.classes):
+            p, g = of_class(k)
+            keys = [key for key in gts if tag[key] == ds]
+            if not sum(len(g[key]) for key in keys):
+                continue
+            r = evaluate_detections({q: p[q] for q in keys}, {q: g[q] for q in keys}, thr)
+            res[ds][cname] = {"ap50": r["ap50"], "recall50": r["recall50"], "n_gt": r["n_gt"]}
+    ckpt = torch.load(weights, map_location="cpu", weights_only=False)
+    ckpt["score_threshold"] = thr
+    ckpt["flip_scales"] = []
+    ckpt["score_thresholds"] = {"plain": thr}
+    ckpt["meta"]["validation"] = res
+    _atomic_save(ckpt, Path(weights))
+    if out_json:
+        Path(out_json).write_text(json.dumps(res, indent=1))
+    logger.info("calibration: %s", json.dumps(res))
+    return res
+
+
+def read_rgb_file(path: Path) -> np.ndarray:
+    """Read an image as RGB uint8 (ValueError naming the file when unreadable)."""
+    from .labelme import read_rgb
+
+    return read_rgb(path)
+
+
 def main(argv: list[str] | None = None) -> None:
     """CLI entry point."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--data", type=Path, required=True, help="LabelMeFacade root")
+    ap.add_argument("--data", type=Path, default=None, help="LabelMeFacade root")
+    ap.add_argument("--spb", type=Path, default=None, help="SPB facades root (YOLO labels)")
+    ap.add_argument("--classes", default="window",
+                    help="comma list, a prefix of " + ",".join(BOX_CLASSES))  # fmt: skip
+    ap.add_argument("--resume", type=Path, default=None, help="continue a NAME.resume.pt state")
+    ap.add_argument("--ckpt-steps", type=int, default=None, help="also checkpoint every N steps")
+    ap.add_argument("--until", default=None, help="stop (with a checkpoint) at HH:MM UTC")
+    ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:0 ... (None: auto)")
+    ap.add_argument(
+        "--extended-night",
+        action="store_true",
+        help="water reflections, lamps, lit signs/shop fronts, dark windows",
+    )
+    ap.add_argument("--p-night", type=float, default=0.5)
     ap.add_argument("--out", type=Path, required=True, help="output checkpoint (.pt)")
     ap.add_argument("--minutes", type=float, default=65.0)
     ap.add_argument("--threads", type=int, default=1)
@@ -437,6 +760,14 @@ def main(argv: list[str] | None = None) -> None:
     flips = tuple(float(f) for f in args.flip_scales.split(",") if f.strip())
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(1)
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()]
+    if classes != list(BOX_CLASSES[: len(classes)]):
+        raise SystemExit(f"--classes must be a prefix of {','.join(BOX_CLASSES)}")
+    if args.spb is not None or classes != ["window"] or args.resume is not None:
+        _main_multi(args, classes)
+        return
+    if args.data is None:
+        raise SystemExit("--data (LabelMeFacade root) is required")
     split = load_split(args.split) if args.split else load_split()
     if not args.calibrate_only:
         names = split["train"][: args.max_images] if args.max_images else split["train"]
@@ -449,6 +780,49 @@ def main(argv: list[str] | None = None) -> None:
     if not args.no_calibrate:
         out_json = args.out.with_suffix(".val.json")
         calibrate(args.out, args.data, split["val"], out_json, args.beta, flips)
+
+
+def deadline_epoch(hhmm: str | None) -> float | None:
+    """Epoch seconds of the next HH:MM UTC (None passes through)."""
+    if hhmm is None:
+        return None
+    import datetime as dt
+
+    now = dt.datetime.now(dt.timezone.utc)
+    h, m = (int(x) for x in hhmm.split(":"))
+    t = now.replace(hour=h, minute=m, second=0, microsecond=0)
+    if t <= now:
+        t += dt.timedelta(days=1)
+    return t.timestamp()
+
+
+def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
+    """Multi-class training on the scene split of LabelMeFacade and/or SPB (val for calibration)."""
+    from .datasets import load_class_samples
+    from .scenes import load_scene_split
+
+    split = load_scene_split()
+    sets = [(args.data, "labelmefacade", "labelme"), (args.spb, "spb", "yolo")]
+    sets = [(root, key, fmt) for root, key, fmt in sets if root is not None]
+    if not sets:
+        raise SystemExit("give --data (LabelMeFacade) and/or --spb")
+    if not args.calibrate_only:
+        samples = []
+        for root, key, fmt in sets:
+            names = split[key]["train"][: args.max_images or None]
+            samples += load_class_samples(root, names, fmt, 640, f"loading {key}")
+        train(
+            samples, args.out, minutes=args.minutes, max_steps=args.steps, batch=args.batch,
+            crop=args.crop, lr=args.lr, seed=args.seed, ckpt_minutes=args.ckpt_minutes,
+            meta_extra={"n_train_images": len(samples), "threads": args.threads,
+                        "train_sets": [key for _, key, _ in sets]},
+            init=args.init, classes=classes, resume=args.resume, ckpt_steps=args.ckpt_steps,
+            deadline=deadline_epoch(args.until), device=args.device,
+            extended_night=args.extended_night, p_night=args.p_night,
+        )  # fmt: skip
+    if not args.no_calibrate:
+        val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
+        calibrate_sets(args.out, val, args.out.with_suffix(".val.json"), args.beta)
 
 
 if __name__ == "__main__":
