@@ -484,6 +484,7 @@ def train(
     device: str | None = "cpu",
     extended_night: bool = False,
     p_night: float = 0.5,
+    stop_step: int | None = None,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -492,7 +493,8 @@ def train(
     also writes the full state (model, EMA, optimiser, RNG, step, elapsed time) to
     ``resume_path(out)``; ``resume`` continues such a state where it stopped (same schedule).
     ``deadline`` (epoch seconds) stops the run early with a checkpoint; ``ckpt_steps``
-    checkpoints every N steps besides every ``ckpt_minutes``.
+    checkpoints every N steps besides every ``ckpt_minutes``; ``stop_step`` stops (with a
+    checkpoint) at that step without changing the schedule.
     """
     classes = list(classes or ["window"])
     n_classes = len(classes) if classes != ["window"] else 1
@@ -563,6 +565,8 @@ def train(
 
     def more() -> bool:
         if deadline is not None and time.time() >= deadline:
+            return False
+        if stop_step is not None and step >= stop_step:
             return False
         return (step < max_steps) if max_steps is not None else (time.time() - t0 < budget)
 

@@ -1,0 +1,226 @@
+"""Multi-class detection: YOLO labels, per-class targets/loss/decoding, warm start, resume,
+extended night augmentation and the per-class detection benchmark (CLI)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from ogul_hloc.benchmarks.detection import _class_metrics
+from ogul_hloc.detection.datasets import facade_mask, read_yolo_boxes
+from ogul_hloc.detection.detector import WindowDetector, detect
+from ogul_hloc.detection.labelme import Sample
+from ogul_hloc.detection.model import STRIDE, build_model, decode
+from ogul_hloc.detection.train import (
+    initial_model,
+    loss_fn,
+    make_batch,
+    make_targets,
+    night_augment_extended,
+    resume_path,
+    save_checkpoint,
+    train,
+    water_reflection,
+)
+from tests.test_detector import render_facade
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = {"widths": [8, 16, 24, 32, 48], "blocks": [0, 1, 1, 1, 1], "neck": 16}
+torch.set_num_threads(1)
+
+
+def write_yolo(path: Path, rows: list[tuple[int, float, float, float, float]]) -> None:
+    """A YOLO label file from (class, cx, cy, w, h) rows."""
+    path.write_text("".join(f"{c} {a} {b} {w} {h}\n" for c, a, b, w, h in rows))
+
+
+def test_read_yolo_boxes_maps_classes_and_pixels(tmp_path):
+    """Pixel boxes in the hloc convention; 0,4 -> window, 5 door, 3 sign, 2 arch, 1 dropped."""
+    p = tmp_path / "a.txt"
+    rows = [(0, 0.5, 0.5, 0.2, 0.4), (1, 0.3, 0.3, 0.1, 0.1), (4, 0.25, 0.75, 0.1, 0.1),
+            (5, 0.5, 0.9, 0.1, 0.2), (3, 0.1, 0.1, 0.2, 0.1), (2, 0.8, 0.8, 0.2, 0.2)]  # fmt: skip
+    write_yolo(p, rows)
+    boxes, cls = read_yolo_boxes(p, 200, 100)
+    assert cls.tolist() == [0, 0, 1, 2, 3]
+    np.testing.assert_allclose(boxes[0], [79.5, 29.5, 119.5, 69.5])
+    write_yolo(p, [(0, 0.5, 1.7, 0.2, 0.4)])
+    with pytest.raises(ValueError, match="a.txt"):
+        read_yolo_boxes(p, 200, 100)
+    p.write_text("0 0.5 x\n")
+    with pytest.raises(ValueError, match="a.txt"):
+        read_yolo_boxes(p, 200, 100)
+
+
+def test_targets_per_class_and_masked_loss():
+    """Each box's centre is 1 in its own class channel only; an unlabelled class gets no loss."""
+    boxes = np.array([[10, 10, 40, 50], [60, 20, 100, 60]], np.float32)
+    t = make_targets(boxes, 128, classes=np.array([0, 2]), n_classes=3)
+    assert t["heat"].shape == (3, 32, 32)
+    assert t["heat"][0].max() == 1 and t["heat"][2].max() == 1 and t["heat"][1].max() == 0
+    cy, cx = int((60 + 20) / 2 / STRIDE), int((60 + 100) / 2 / STRIDE)
+    assert t["heat"][2, cy, cx] > 0.9 and t["heat"][0, cy, cx] < 0.1
+    single = make_targets(boxes, 128)
+    np.testing.assert_array_equal(single["heat"], t["heat"].max(0))
+    model = build_model({**SMALL, "n_classes": 3})
+    img = np.zeros((256, 256, 3), np.uint8)
+    s = Sample("x", img, boxes * 2, 1.0, np.array([0, 2]), (0, 1))
+    batch = make_batch([s], 2, 128, np.random.default_rng(0), n_classes=3)
+    assert batch["cmask"][:, :, 0, 0].tolist() == [[1, 1, 0], [1, 1, 0]]
+    out = model(batch["image"]).detach().requires_grad_(True)
+    loss_fn(out, batch)["total"].backward()
+    assert out.grad[:, 2].abs().sum() == 0 and out.grad[:, 0].abs().sum() > 0
+
+
+def test_decode_and_per_class_nms_keep_overlapping_classes():
+    """Peaks of two classes at one cell give two boxes; NMS keeps both (different classes)."""
+    out = torch.full((6, 16, 16), -10.0)
+    out[0, 5, 7] = out[1, 5, 7] = 5.0
+    out[2:4] = np.log(3.0)
+    out[4:6] = 0.0
+    b, s, c = decode(out, 0.1, 10, with_classes=True)
+    assert sorted(c.tolist()) == [0, 1] and torch.allclose(b[0], b[1])
+    np.testing.assert_allclose(b[0].numpy(), [23.5, 15.5, 35.5, 27.5], atol=1e-5)
+
+    class Fixed:
+        classes = ("window", "door")
+        score_threshold = 0.1
+
+        def detect_single(self, image, scale, thr, with_classes=False):
+            return b.numpy(), s.numpy(), c.numpy()
+
+    img = np.random.default_rng(0).integers(0, 255, (64, 64, 3), np.uint8)
+    boxes, scores, cls = detect(img, Fixed(), scales=(1.0,), return_classes=True)
+    assert len(boxes) == 2 and sorted(cls.tolist()) == [0, 1]
+
+
+def test_warm_start_keeps_the_window_detector(tmp_path):
+    """A 4-class model warm-started from single-class weights gives the same window heat and
+    box channels; a single-class checkpoint (no ``classes`` key) still loads as one class."""
+    single = tmp_path / "single.pt"
+    save_checkpoint(single, build_model(SMALL), {"steps": 1})
+    assert "classes" not in torch.load(single, weights_only=False)
+    assert WindowDetector.from_file(single).classes == ("window",)
+    model, meta = initial_model(single, None, None, n_classes=4)
+    ref, _ = initial_model(single, None, None, n_classes=1)
+    x = torch.rand(1, 3, 64, 64)
+    with torch.no_grad():
+        a, r = model.eval()(x), ref.eval()(x)
+    assert a.shape[1] == 8 and r.shape[1] == 5
+    torch.testing.assert_close(a[:, 0], r[:, 0])
+    torch.testing.assert_close(a[:, 4:], r[:, 1:])
+    assert meta["init"] == str(single)
+    save_checkpoint(tmp_path / "m.pt", model, {"steps": 0}, ["window", "door", "sign", "arch"])
+    ck = torch.load(tmp_path / "m.pt", weights_only=False)
+    assert ck["classes"] == ["window", "door", "sign", "arch"] and ck["config"]["n_classes"] == 4
+    det = WindowDetector.from_file(tmp_path / "m.pt")
+    assert det.classes == ("window", "door", "sign", "arch")
+
+
+def test_resume_continues_exactly(tmp_path):
+    """2 steps, then resume for 2 more, equals 4 steps in one run (model, EMA, optimiser, RNG)."""
+    samples = []
+    for i in range(2):
+        img, bx = render_facade(i, (160, 200), rows=2, cols=3)
+        samples.append(Sample(f"f{i}", img, bx, 1.0, np.array([0, 1, 2, 0, 0, 0]), (0, 1, 2)))
+    cls = ["window", "door", "sign"]
+    kw = dict(batch=2, crop=96, config=SMALL, classes=cls, extended_night=True)
+    train(samples, tmp_path / "a.pt", max_steps=4, **kw)
+    train(samples, tmp_path / "b.pt", max_steps=4, deadline=0.0, **kw)  # stops at once
+    assert torch.load(resume_path(tmp_path / "b.pt"), weights_only=False)["step"] == 0
+    res = resume_path(tmp_path / "b.pt")
+    train(samples, tmp_path / "b.pt", resume=res, stop_step=2, **kw)
+    st = torch.load(res, weights_only=False)
+    assert (
+        st["step"] == 2 and not torch.load(tmp_path / "b.pt", weights_only=False)["meta"]["final"]
+    )
+    train(samples, tmp_path / "b.pt", resume=res, **kw)
+    a = torch.load(resume_path(tmp_path / "a.pt"), weights_only=False)
+    b = torch.load(resume_path(tmp_path / "b.pt"), weights_only=False)
+    assert a["step"] == b["step"] == 4
+    for k in a["model"]:
+        torch.testing.assert_close(a["model"][k], b["model"][k])
+        torch.testing.assert_close(a["ema"][k], b["ema"][k])
+    ck = torch.load(tmp_path / "b.pt", weights_only=False)
+    assert ck["classes"] == cls and ck["meta"]["final"]
+
+
+def test_extended_night_reflection_and_lit_signs():
+    """Water mirrors the facade below the horizon (boxes there are dropped); signs light up."""
+    img = np.full((100, 80, 3), 0.2, np.float32)
+    img[10:20, 30:50] = 1.0
+    out, yh = water_reflection(img, np.random.default_rng(3))
+    mirror = int(round(2 * yh - 15))
+    if 0 <= mirror < 100:
+        assert out[mirror, 35:45].mean() > out[mirror, :10].mean() + 0.1
+    assert np.all(out[: int(yh)] == img[: int(yh)])
+    boxes = np.array([[30, 10, 50, 20], [5, 60, 25, 70]], np.float32)
+    base = np.full((100, 80, 3), 0.5, np.float32)
+    for seed in range(20):
+        o, keep = night_augment_extended(base, boxes, np.array([2, 0]), np.random.default_rng(seed))
+        assert o.dtype == np.float32 and o.min() >= 0 and o.max() <= 1 and keep.shape == (2,)
+    lit = [night_augment_extended(base, boxes[:1], np.array([2]), np.random.default_rng(s))[0]
+           for s in range(20)]  # fmt: skip
+    brighter = [o[12:18, 32:48].mean() > o[40:50, 60:75].mean() + 0.1 for o in lit]
+    assert sum(brighter) >= 10
+
+
+def test_facade_precision_counts_only_detections_on_facades(tmp_path):
+    """A false positive off the facade hull lowers precision50 but not facade precision."""
+    p = tmp_path / "a.txt"
+    write_yolo(p, [(0, 0.25, 0.25, 0.1, 0.1), (0, 0.45, 0.45, 0.1, 0.1)])
+    gt_b, gt_c = read_yolo_boxes(p, 100, 100)
+    mask = facade_mask(p, "yolo", gt_b, (100, 100))
+    assert mask[35, 35] and not mask[90, 10]
+    pred = (np.vstack([gt_b, [[5, 85, 15, 95]]]), np.array([0.9, 0.8, 0.7]), np.zeros(3, int))
+    m = _class_metrics({"a": pred}, {"a": (gt_b, gt_c)}, {"a": mask}, 0, 0.5)
+    assert m["precision50"] == pytest.approx(2 / 3) and m["facade_precision50"] == 1.0
+    assert m["recall50"] == 1.0 and m["ap50"] == pytest.approx(1.0)
+
+
+def yolo_folder(root: Path) -> None:
+    """Rendered facades in YOLO layout: windows (class 0) and a cantilever (class 1)."""
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    for i in range(2):
+        img, boxes = render_facade(20 + i, (160, 220), rows=2, cols=3)
+        h, w = img.shape[:2]
+        rows = [(0, (b[0] + b[2] + 1) / 2 / w, (b[1] + b[3] + 1) / 2 / h,
+                 (b[2] - b[0]) / w, (b[3] - b[1]) / h) for b in boxes]  # fmt: skip
+        rows.append((1, 0.5, 0.05, 0.9, 0.05))
+        cv2.imwrite(str(root / "images" / f"img_{i}.jpg"), img[..., ::-1])
+        write_yolo(root / "labels" / f"img_{i}.txt", rows)
+
+
+def test_benchmark_detection_cli_yolo(tmp_path, capsys):
+    """`ogul benchmark detection --format yolo` reports per-class AP50/AP75/recall by day and
+    rendered night; a malformed label file is a one-line error naming it, exit status 2."""
+    yolo_folder(tmp_path / "d")
+    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
+    d = tmp_path / "d"
+    cmd = [sys.executable, "-m", "ogul_hloc.cli", "benchmark", "detection",
+           "--images", str(d / "images"), "--labels", str(d / "labels"), "--format", "yolo",
+           "--detectors", "windownet", "--out", str(tmp_path / "r.json")]  # fmt: skip
+    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    e = json.loads((tmp_path / "r.json").read_text())["detectors"]["windownet"]
+    for part in ("day", "night_render"):
+        w = e[part]["window"]
+        assert w["n_gt"] == 12 and w["n_images"] == 2
+        assert set(w) >= {"ap50", "ap75", "recall50", "facade_precision50"}
+        assert w["ap75"] <= w["ap50"] and 0 <= w["recall50"] <= 1
+    assert e["day"]["window"]["recall50"] >= 0.5
+    assert "AP75" in r.stdout and "night_render" in r.stdout
+    (tmp_path / "d" / "labels" / "img_1.txt").write_text("0 0.5 0.5 nan-ish\n")
+    from ogul_hloc.cli import main
+
+    assert main(cmd[3:]) == 2
+    err = capsys.readouterr().err
+    assert "img_1.txt" in err and len(err.strip().splitlines()) == 1
