@@ -199,6 +199,7 @@ def yolo_folder(root: Path) -> None:
         write_yolo(root / "labels" / f"img_{i}.txt", rows)
 
 
+@pytest.mark.slow
 def test_benchmark_detection_cli_yolo(tmp_path, capsys):
     """`ogul benchmark detection --format yolo` reports per-class AP50/AP75/recall by day and
     rendered night; a malformed label file is a one-line error naming it, exit status 2."""

@@ -6,6 +6,7 @@ import json
 
 import cv2
 import numpy as np
+import pytest
 
 from ogul_hloc.detection import scenes as S
 
@@ -50,6 +51,7 @@ def test_homography_inliers_links_a_warp_not_noise():
     assert S.homography_inliers(f[0], f[2]) < S.MIN_LINK_INLIERS
 
 
+@pytest.mark.shared
 def test_committed_split_disjoint_complete_no_straddle(shared):
     """The committed split covers every image of both sets once and keeps scenes whole."""
     d = json.loads(S.SCENE_SPLIT_PATH.read_text())
