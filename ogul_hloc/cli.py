@@ -31,6 +31,7 @@ BENCHMARKS = (
     "guided",
     "faults",
     "scale",
+    "homography",
 )
 # errors of the user's input: bad or missing files, refused resumes, locked stores
 USER_ERRORS = (ValueError, OSError)
