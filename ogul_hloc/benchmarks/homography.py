@@ -58,6 +58,7 @@ BASELINES = {
 SPLITS_DIR = Path(__file__).resolve().parents[1] / "detection" / "splits"
 MAX_SIDE = 512
 PAIRS_PER_SOURCE = 2  # pairs drawn from one source photo (sharing its image 0)
+SET_VERSION = 2  # bump when the pairs' generation changes: the cached set is then rebuilt
 THRESHOLDS = (3, 5, 10)  # homography recall thresholds (mean corner error, px)
 CORRECT_PX = 3.0  # a match is correct when its transfer error under the true H is below this
 GRID_STEP = 8  # px between the exact correspondences of the census
@@ -219,7 +220,7 @@ def relight_night(image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     x = image.astype(np.float32) / 255.0
     lin = x**2.2
     # saturating tone curve (not a gamma) after an exposure drop, Purkinje shift to blue
-    expo = float(np.exp(rng.uniform(np.log(0.01), np.log(0.08))))
+    expo = float(np.exp(rng.uniform(np.log(0.02), np.log(0.12))))
     k = rng.uniform(0.3, 1.0)
     y = (1 + k) * (lin * expo) / (lin * expo + k)
     luma = y @ np.array([0.2126, 0.7152, 0.0722], np.float32)
@@ -316,7 +317,9 @@ def build_set(
     photo's features and objects serve both (with ``--night half``, one by day, one by night).
     """
     sources = source_images(root)
-    key = hashlib.sha1(json.dumps([sources, MAX_SIDE, PAIRS_PER_SOURCE]).encode()).hexdigest()[:8]
+    key = hashlib.sha1(
+        json.dumps([sources, MAX_SIDE, PAIRS_PER_SOURCE, SET_VERSION]).encode()
+    ).hexdigest()[:8]
     image_dir = out / f"set-s{seed}-{night}-{key}"
     image_dir.mkdir(parents=True, exist_ok=True)
     order = np.random.default_rng(seed).permutation(len(sources))
