@@ -94,7 +94,7 @@ def test_pairs_and_relighting_are_deterministic_per_seed():
     a = hs.make_pair(img, seed=3, index=1, night="all")
     b = hs.make_pair(img, seed=3, index=1, night="all")
     c = hs.make_pair(img, seed=4, index=1, night="all")
-    assert a["night_side"] in (0, 1)
+    assert a["night_side"] == 1  # the warped query side
     np.testing.assert_array_equal(a["H"], b["H"])
     for x, y in zip(a["images"], b["images"]):
         np.testing.assert_array_equal(x, y)

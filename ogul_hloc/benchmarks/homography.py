@@ -10,18 +10,22 @@ LabelMeFacade not at all. LabelMeFacade's night photos (``barcelona_spain_night`
 Each pair is an image I (longest side ``MAX_SIDE``) and warp(I, H), with H a random realistic
 homography: a viewpoint change (the camera orbits a point of the facade plane: yaw, pitch), a
 scale in [0.5, 2], an in-plane rotation and a crop into a canvas of I's size; an H that keeps
-too little of I in view is drawn again. With ``--night half|all``, one side of a pair is relit
-to night by ``relight_night``, a rule unlike the detector's training augmentation
-(``detection.train.night_augment``): a saturating tone curve with a Purkinje shift instead of a
-gamma, lit regions found in the image's own dark blobs instead of its GT boxes, bloom of the
-lit pixels and Lorentzian lamp halos instead of one Gaussian glow, and raw-domain Poisson noise
-with column banding and JPEG compression. Everything is deterministic from ``--seed``.
+too little of I in view is drawn again. With ``--night half|all``, the warped side (image 1,
+the query) of a pair is relit to night by ``relight_night``, a rule unlike the detector's
+training augmentation (``detection.train.night_augment``): a saturating tone curve with a
+Purkinje shift instead of a gamma, lit regions found in the image's own dark blobs instead of
+its GT boxes, bloom of the lit pixels and Lorentzian lamp halos instead of one Gaussian glow,
+and raw-domain Poisson noise with column banding and JPEG compression. Everything is
+deterministic from ``--seed``.
 
 Per method (``methods.METHODS``, run through the WxBS benchmark's stage confs): the matches'
 transfer errors under the true H (correct: < ``CORRECT_PX``), and the mean corner error of an H
 that OpenCV's USAC (``cv2.UsacParams``, MAGSAC, a fixed ``randomGeneratorState``) fits to the
 matches, whose recall at 3 / 5 / 10 px is reported; for OGuL methods also the census of right
 box homographies (``wxbs_diagnose.hypothesis_census`` on a grid of exact correspondences).
+The set's images, the feature and object stores and each method's per-pair rows (keyed by the
+method's stage confs and the package's code) are cached under ``--out``: a rerun, or a run on
+more pairs, only computes what is new.
 """
 
 from __future__ import annotations
@@ -58,7 +62,7 @@ BASELINES = {
 SPLITS_DIR = Path(__file__).resolve().parents[1] / "detection" / "splits"
 MAX_SIDE = 512
 PAIRS_PER_SOURCE = 2  # pairs drawn from one source photo (sharing its image 0)
-SET_VERSION = 2  # bump when the pairs' generation changes: the cached set is then rebuilt
+SET_VERSION = 3  # bump when the pairs' generation changes: the cached set is then rebuilt
 THRESHOLDS = (3, 5, 10)  # homography recall thresholds (mean corner error, px)
 CORRECT_PX = 3.0  # a match is correct when its transfer error under the true H is below this
 GRID_STEP = 8  # px between the exact correspondences of the census
@@ -302,7 +306,7 @@ def make_pair(image: np.ndarray, seed: int, index: int, night: str) -> dict[str,
     images = [image, warp_image(image, H)]
     side = None
     if night == "all" or (night == "half" and index % 2 == 1):
-        side = int(rng.integers(2))
+        side = 1  # the query side: image 0, the day reference, is shared by a photo's pairs
         images[side] = relight_night(images[side], rng)
     return {"images": images, "H": H, "params": params, "night_side": side}
 
@@ -333,8 +337,6 @@ def build_set(
         rec = json.loads(meta.read_text()) if meta.exists() else None
         if rec is None or not all((image_dir / n).exists() for n in rec["names"]):
             pair = make_pair(load_source(root / src), seed, i, night)
-            if pair["night_side"] == 0:  # image 0 is shared: the relit side gets its own name
-                names[0] = f"{pid}_0.png"
             for n, im in zip(names, pair["images"]):
                 if not (n.startswith("src") and (image_dir / n).exists()):
                     cv2.imwrite(str(image_dir / n), im[..., ::-1])
@@ -427,10 +429,45 @@ def exact_correspondences(H: np.ndarray, w: int, h: int, step: int = GRID_STEP) 
 # ----------------------------------------------------------------------------- run
 
 
+def _code_hash() -> str:
+    """A hash of the package's Python sources: cached per-pair rows die with any code change."""
+    h = hashlib.sha1()
+    for f in sorted(Path(__file__).resolve().parents[1].rglob("*.py")):
+        h.update(f.read_bytes())
+    return h.hexdigest()
+
+
+# the matcher conf keys that the census reads (``wxbs_diagnose.hypothesis_census``)
+CENSUS_KEYS = (
+    "K",
+    "iou_threshold",
+    "lo_candidates",
+    "lo_iterations",
+    "max_condition",
+    "max_homographies",
+    "max_projections",
+    "max_scale",
+    "min_support",
+    "r_search",
+    "support_margin",
+    "support_margin_px",
+    "vp_constraint",
+    "vp_max_angle",
+    "vp_weight",
+)
+
+
 def run_method(
-    method: str, image_dir: Path, work: Path, records: list[dict], weights_dir: Path | None
+    method: str,
+    image_dir: Path,
+    work: Path,
+    records: list[dict],
+    weights_dir: Path | None,
+    census_cache: dict | None = None,
 ) -> dict[str, dict]:
-    """Per-pair metrics of one method ({pair id: {...}}), with the census for OGuL methods."""
+    """Per-pair metrics of one method ({pair id: {...}}), with the census for OGuL methods
+    (shared through ``census_cache`` by methods of one object store and census conf)."""
+    census_cache = {} if census_cache is None else census_cache
     confs = wxbs.method_stage_confs(method, weights_dir)
     fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
     images = sorted({n for r in records for n in r["names"]})
@@ -445,20 +482,32 @@ def run_method(
         mconf["model"].setdefault("images", str(image_dir))
     model = match_features.build_matcher(mconf)
     cache = match_features.FeatureCache()
+    key = hashlib.sha1(json.dumps([confs, USAC, CORRECT_PX], default=str).encode())
+    key.update(_code_hash().encode())
+    key = key.hexdigest()
+    rows_path = work / f"rows-{method.replace('+', '_')}-{key[:8]}.json"
+    done = json.loads(rows_path.read_text()) if rows_path.exists() else {}
     out = {}
-    for r in tqdm(records, desc=method, unit="pair"):
+    for j, r in enumerate(tqdm(records, desc=method, unit="pair")):
+        if r["id"] in done:
+            out[r["id"]] = done[r["id"]]
+            continue
         a, b = r["names"]
         w, h = r["size"]
         H = np.asarray(r["H"], np.float64)
         p0, p1, dt, _, data = wxbs.match_pair(model, cache, feats, a, b)
         row = {**match_metrics(p0, p1, H, w, h), "match_time_s": float(dt)}
         if oconf is not None:
-            obj0, obj1 = read_objects(objects, a), read_objects(objects, b)
-            census = wxbs_diagnose.hypothesis_census(
-                obj0, obj1, exact_correspondences(H, w, h), model.conf
-            )
-            row["census"] = census
+            ckey = (str(objects), r["id"], json.dumps([model.conf.get(k) for k in CENSUS_KEYS]))
+            if ckey not in census_cache:
+                obj0, obj1 = read_objects(objects, a), read_objects(objects, b)
+                census_cache[ckey] = wxbs_diagnose.hypothesis_census(
+                    obj0, obj1, exact_correspondences(H, w, h), model.conf
+                )
+            row["census"] = census_cache[ckey]
         out[r["id"]] = row
+        if j % 50 == 49 or j == len(records) - 1:
+            rows_path.write_text(json.dumps({**done, **out}))
     return out
 
 
@@ -491,10 +540,11 @@ def run(
         "pairs": records,
         "methods": {},
     }
+    census_cache: dict = {}
     for method in methods:
         t = time.perf_counter()
         result["methods"][method] = {
-            "pairs": run_method(method, image_dir, work, records, weights_dir)
+            "pairs": run_method(method, image_dir, work, records, weights_dir, census_cache)
         }
         result["methods"][method]["wall_s"] = time.perf_counter() - t
         path = out / "results.json"  # written after each method: a late failure keeps the rest
