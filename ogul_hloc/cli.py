@@ -39,6 +39,7 @@ BENCHMARKS = {
     "guided": "guided matching with a simulated box homography",
     "faults": "kill -9 and bad inputs: stores stay readable, errors one line",
     "scale": "the stages on 1, 2, ... Ray workers, Aachen projection",
+    "homography": "hundreds of real facade pairs under known homographies: H recall, safety",
 }
 # errors of the user's input: bad or missing files, refused resumes, locked stores
 USER_ERRORS = (ValueError, OSError)
