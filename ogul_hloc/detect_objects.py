@@ -30,10 +30,12 @@ from .geometry.planes import rectify_planes
 from .geometry.quads import boxes_to_quads, quad_areas, quad_iou, quads_to_boxes
 from .geometry.scene import analyze_image
 from .utils import io
+from .utils.classes import WINDOW
 from .utils.io import list_images
 
-# one box source: quads (M,4,2), scores (M,), source ids (M,), box VPs (M,2), planes (M,)
-_Part = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+# one box source: quads (M,4,2), scores (M,), source ids (M,), box VPs (M,2), planes (M,),
+# classes (M,) (indices into utils.classes.BOX_CLASSES)
+_Part = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]
 # detector conf keys that are options of detection.detector.detect
 _DETECT_OPTIONS = ("score_threshold", "nms_iou")
 
@@ -213,15 +215,17 @@ class ObjectPipeline:
         keys = ("score_threshold", "base_size", "flip_scales")
         return {k: getattr(self.detector, k) for k in keys if hasattr(self.detector, k)}
 
-    def _detect(self, image: np.ndarray, scales=None) -> tuple[np.ndarray, np.ndarray]:
-        """Detector boxes (M,4) and scores (M,) at the conf's scales (or the given ones)."""
+    def _detect(self, image: np.ndarray, scales=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Detector boxes (M,4), scores (M,) and classes (M,) at the conf's scales (or the
+        given ones)."""
         kwargs = {k: v for k, v in self.det_conf.items() if k in _DETECT_OPTIONS}
         if scales is None:
             scales = self.det_conf.get("scales", (1.0, 2.0))
-        boxes, scores = detect(image, self.detector, scales=tuple(scales), **kwargs)
-        boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
-        scores = np.asarray(scores, np.float32).reshape(-1)
-        return boxes, scores
+        out = detect(image, self.detector, scales=tuple(scales), return_classes=True, **kwargs)
+        boxes = np.asarray(out[0], np.float32).reshape(-1, 4)
+        scores = np.asarray(out[1], np.float32).reshape(-1)
+        classes = out[2] if len(out) > 2 else np.full(len(boxes), WINDOW)
+        return boxes, scores, np.asarray(classes, np.int8).reshape(-1)
 
     def process(
         self,
@@ -229,18 +233,25 @@ class ObjectPipeline:
         boxes: np.ndarray | None = None,
         scores: np.ndarray | None = None,
         name: str = "",
+        classes: np.ndarray | None = None,
     ) -> dict[str, np.ndarray]:
-        """All store datasets of one RGB image (given boxes replace the detector's O boxes)."""
+        """All store datasets of one RGB image (given boxes replace the detector's O boxes;
+        their ``classes`` None: windows)."""
         if boxes is None:
-            boxes, scores = self._detect(image)
+            boxes, scores, classes = self._detect(image)
         boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
         scores = (
             np.ones(len(boxes), np.float32) if scores is None else np.asarray(scores, np.float32)
         )
+        classes = (
+            np.full(len(boxes), WINDOW, np.int8)
+            if classes is None
+            else np.asarray(classes, np.int8).reshape(-1)
+        )
         geom, vps, vp_kinds = self._geometry(image, name)
         sources = list(self.geo_conf["sources"])
-        parts = self._source_o(boxes, scores, sources) + self._source_oa(
-            boxes, scores, geom, sources
+        parts = self._source_o(boxes, scores, classes, sources) + self._source_oa(
+            boxes, scores, classes, geom, sources
         )
         if ("R" in sources or "RA" in sources) and geom is not None and self.detector is not None:
             parts += self._sources_r(image, geom, name, sources)
@@ -261,16 +272,24 @@ class ObjectPipeline:
             return None, np.zeros((0, 3)), np.zeros(0, np.int8)
 
     @staticmethod
-    def _source_o(boxes: np.ndarray, scores: np.ndarray, sources: list[str]) -> list[_Part]:
+    def _source_o(
+        boxes: np.ndarray, scores: np.ndarray, classes: np.ndarray, sources: list[str]
+    ) -> list[_Part]:
         """O: the detector's axis-aligned boxes."""
         if "O" not in sources or len(boxes) == 0:
             return []
         none = -np.ones((len(boxes), 2), np.int16)
         src = np.full(len(boxes), 0, np.uint8)
-        return [(boxes_to_quads(boxes), scores, src, none, -np.ones(len(boxes), np.int16))]
+        plane = -np.ones(len(boxes), np.int16)
+        return [(boxes_to_quads(boxes), scores, src, none, plane, classes)]
 
     def _source_oa(
-        self, boxes: np.ndarray, scores: np.ndarray, geom: Any, sources: list[str]
+        self,
+        boxes: np.ndarray,
+        scores: np.ndarray,
+        classes: np.ndarray,
+        geom: Any,
+        sources: list[str],
     ) -> list[_Part]:
         """OA: the detector's boxes adjusted to the vanishing points.
 
@@ -281,24 +300,24 @@ class ObjectPipeline:
         q, v, ok = self._align(boxes, geom)
         src = np.where(ok, 1, 0).astype(np.uint8)
         keep = ok | ("O" not in sources)
-        return _nonempty([(q[keep], scores[keep], src[keep], v[keep], v[keep, 1])])
+        return _nonempty([(q[keep], scores[keep], src[keep], v[keep], v[keep, 1], classes[keep])])
 
     def _sources_r(self, image: np.ndarray, geom: Any, name: str, sources: list[str]):
         """R: boxes detected on the rectified planes, mapped back; RA: those adjusted again.
 
         RA boxes that could not be adjusted stay R unless R is also kept.
         """
-        rq, rs, rv = self._rectified(image, geom, name)
+        rq, rs, rv, rc = self._rectified(image, geom, name)
         parts: list[_Part] = []
         if "R" in sources:
-            parts.append((rq, rs, np.full(len(rq), 2, np.uint8), rv, rv[:, 1]))
+            parts.append((rq, rs, np.full(len(rq), 2, np.uint8), rv, rv[:, 1], rc))
         if "RA" in sources and len(rq):
             q, v, ok = self._align(quads_to_boxes(rq).astype(np.float32), geom)
             q = np.where(ok[:, None, None], q, rq)
             v = np.where(ok[:, None], v, rv)
             src = np.where(ok, 3, 2).astype(np.uint8)
             keep = ok | ("R" not in sources)
-            parts.append((q[keep], rs[keep], src[keep], v[keep], v[keep, 1]))
+            parts.append((q[keep], rs[keep], src[keep], v[keep], v[keep, 1], rc[keep]))
         return _nonempty(parts)
 
     def _fuse_and_describe(self, image: np.ndarray, parts: list[_Part]) -> dict[str, np.ndarray]:
@@ -311,6 +330,7 @@ class ObjectPipeline:
         src = np.concatenate([p[2] for p in parts]).astype(np.uint8)
         bvps = np.concatenate([p[3] for p in parts]).astype(np.int16)
         plane = np.concatenate([p[4] for p in parts]).astype(np.int16)
+        cls = np.concatenate([p[5] for p in parts]).astype(np.int8)
         h, w = image.shape[:2]
         valid = np.isfinite(quads).all((1, 2)) & (quad_areas(quads) >= self.geo_conf["min_area"])
         # Drop quads entirely outside the image (e.g. a rectification artefact).
@@ -345,6 +365,7 @@ class ObjectPipeline:
             "box_descriptors": desc,
             "box_vps": bvps[keep],
             "box_plane": plane[keep],
+            "box_class": cls[keep],
         }
 
     @staticmethod
@@ -362,15 +383,16 @@ class ObjectPipeline:
         return q, v, ok
 
     def _rectified(self, image: np.ndarray, geom, name: str):
-        """Quads, scores and plane VP ids of the boxes detected on each rectified plane."""
+        """Quads, scores, plane VP ids and classes of the boxes detected on each rectified
+        plane."""
         try:
             planes = rectify_planes(image, geom)
         except Exception as e:
             logger.warning("Rectification failed on image %s (%s); no R boxes", name, e)
             planes = []
-        qs, ss, vs = [], [], []
+        qs, ss, vs, cs = [], [], [], []
         for plane in planes:
-            b, s = self._detect(
+            b, s, c = self._detect(
                 np.ascontiguousarray(plane.image), self.geo_conf["rectified_scales"]
             )
             if len(b) == 0:
@@ -384,14 +406,17 @@ class ObjectPipeline:
             keep &= _in_plane_columns(q, cols, image.shape[1])
             qs.append(q[keep])
             ss.append(s[keep])
+            cs.append(c[keep])
             vs.append(np.broadcast_to(pv.astype(np.int16), (int(keep.sum()), 2)))
         if not qs:
             return (
                 np.zeros((0, 4, 2), np.float32),
                 np.zeros(0, np.float32),
                 np.zeros((0, 2), np.int16),
+                np.zeros(0, np.int8),
             )
-        return np.concatenate(qs), np.concatenate(ss), np.concatenate(vs).astype(np.int16)
+        vs_all = np.concatenate(vs).astype(np.int16)
+        return np.concatenate(qs), np.concatenate(ss), vs_all, np.concatenate(cs)
 
 
 def _nonempty(parts: list[_Part]) -> list[_Part]:
@@ -438,7 +463,7 @@ def run_pipeline(
     names: list[str],
     objects_path: Path,
     overwrite: bool = False,
-    detections: Mapping[str, tuple[np.ndarray, np.ndarray]] | None = None,
+    detections: Mapping[str, tuple[np.ndarray, ...]] | None = None,
     opts: parallel.RayOptions | None = None,
     worker_conf: Mapping[str, Any] | None = None,
 ) -> Path:
@@ -467,12 +492,13 @@ def run_pipeline(
                 logger.error("%s", e)
                 bad.append(f"{name} ({e})")
                 continue
-            boxes = scores = None
+            boxes = scores = classes = None
             if detections is not None:
-                boxes, scores = detections.get(
-                    name, (np.zeros((0, 4), np.float32), np.zeros(0, np.float32))
-                )
-            out = pipeline.process(image, boxes, scores, name=name)
+                det = detections.get(name, (np.zeros((0, 4), np.float32), np.zeros(0)))
+                boxes, scores = det[0], det[1]
+                classes = det[2] if len(det) > 2 else None
+            extra = {} if classes is None else {"classes": classes}
+            out = pipeline.process(image, boxes, scores, name=name, **extra)
             w.write(*_objects_item(name, out, attrs))
         total = len(w.done())
     if bad:
@@ -497,6 +523,7 @@ def _objects_item(name: str, out: dict, attrs: dict) -> tuple[str, dict, dict]:
         out["box_vps"],
         out["box_plane"],
         attrs,
+        box_class=out.get("box_class"),
     )
     return name, data, clean
 
@@ -602,7 +629,7 @@ def import_detections(
     conf["geometry"] = geo
     conf["detector"] = {"name": "external", "path": str(detections_path), "format": fmt}
     pipeline = ObjectPipeline(conf, need_detector=False)
-    n_boxes = sum(len(b) for b, _ in dets.values())
+    n_boxes = sum(len(d[0]) for d in dets.values())
     logger.info("Importing %d boxes on %d images from %s", n_boxes, len(dets), detections_path)
     return run_pipeline(
         pipeline, image_dir, sorted(dets), Path(objects_path), overwrite, detections=dets
@@ -612,12 +639,13 @@ def import_detections(
 def _finite_detections(dets: dict) -> dict:
     """The detections without boxes or scores holding NaN/Inf (dropped, with a count)."""
     out, dropped = {}, 0
-    for name, (boxes, scores) in dets.items():
-        boxes = np.asarray(boxes, np.float32).reshape(-1, 4)
-        scores = np.asarray(scores, np.float32).reshape(-1)
+    for name, det in dets.items():
+        boxes = np.asarray(det[0], np.float32).reshape(-1, 4)
+        scores = np.asarray(det[1], np.float32).reshape(-1)
+        classes = np.asarray(det[2] if len(det) > 2 else np.zeros(len(boxes)), np.int64)
         ok = np.isfinite(boxes).all(1) & np.isfinite(scores)
         dropped += int((~ok).sum())
-        out[name] = (boxes[ok], scores[ok])
+        out[name] = (boxes[ok], scores[ok], classes.reshape(-1)[ok])
     if dropped:
         logger.warning(
             "External detections: dropped %d boxes with NaN/Inf coordinates or scores", dropped

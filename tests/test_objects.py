@@ -87,7 +87,8 @@ def fake_detector(monkeypatch):
     """Install the stand-in detector in the object stage (its ``detect`` can be replaced)."""
     mod = fake_detector_module()
     monkeypatch.setattr(dobj, "get_detector", lambda name, **kw: mod.get_detector(name))
-    monkeypatch.setattr(dobj, "detect", lambda *a, **kw: mod.detect(*a, **kw))
+    # the stand-ins give boxes and scores only: windows (the object stage asks for classes)
+    monkeypatch.setattr(dobj, "detect", lambda *a, return_classes=False, **kw: mod.detect(*a, **kw))
     return mod
 
 

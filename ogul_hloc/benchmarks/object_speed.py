@@ -46,7 +46,7 @@ def time_image(
         res[f"{key}_cpu"] = time.process_time() - c0
         return out
 
-    boxes, _ = timed("detect", lambda: pipe._detect(image))
+    boxes = timed("detect", lambda: pipe._detect(image))[0]
     geom = timed("geometry", lambda: analyze_image(image))
     timed("align", lambda: pipe._align(boxes, geom))
     rq = timed("rectified_detect", lambda: pipe._rectified(image, geom, "bench"))[0]

@@ -15,7 +15,12 @@ import numpy as np
 from ..geometry.quads import is_valid_quad
 from ..ogul.guided import convex_hull, in_support
 from ..ogul.homography import fit_homography, project
-from ..ogul.object_matching import _greedy_one_to_one, _plausible_hypotheses, score_hypotheses
+from ..ogul.object_matching import (
+    _greedy_one_to_one,
+    _plausible_hypotheses,
+    box_classes,
+    score_hypotheses,
+)
 from ..ogul.verify import STATUS_NAMES
 
 
@@ -76,13 +81,13 @@ def diagnose_pair(
     return out
 
 
-def _supported_sets(H, q0, q1, conf, chunk: int = 1000):
+def _supported_sets(H, q0, q1, conf, chunk: int = 1000, classes=None):
     """One-to-one IoU support (box0 ids, box1 ids, summed IoU) of every homography H, in
-    chunks of H."""
+    chunks of H (same-class box pairs only, with ``classes``)."""
     out = []
     for s in range(0, len(H), chunk):
         part = H[s : s + chunk]
-        hyp, i0, i1, iou = score_hypotheses(part, q0, q1, conf["iou_threshold"])
+        hyp, i0, i1, iou = score_hypotheses(part, q0, q1, conf["iou_threshold"], classes=classes)
         keep = _greedy_one_to_one(hyp, i0, i1, iou, len(part), len(q0), len(q1))
         order = np.nonzero(keep)[0][np.argsort(hyp[keep], kind="stable")]
         hyp, i0, i1, iou = hyp[order], i0[order], i1[order], iou[order]
@@ -105,10 +110,11 @@ def hypothesis_census(
 ) -> dict[str, Any]:
     """Every box-pair homography of a pair judged on the GT inside its support (module doc).
 
-    Each plausible hypothesis (valid quads, ``homography_ok``) gets its one-to-one IoU support
-    on all boxes; a supported one (``min_support`` pairs or more) is refitted on its boxes and
-    judged as ``diagnose_pair`` judges a candidate (median transfer error of the GT inside the
-    dilated hull of its image-0 boxes < r_search), a single-box one on its own box.
+    Each plausible hypothesis (valid quads of one class, ``homography_ok``) gets its one-to-one
+    IoU support on all boxes, same-class pairs only; a supported one (``min_support`` pairs or
+    more) is refitted on its boxes and judged as ``diagnose_pair`` judges a candidate (median
+    transfer error of the GT inside the dilated hull of its image-0 boxes < r_search), a
+    single-box one on its own box.
     ``rank(b0s, b1s)``, e.g. ``OGuL.evidence_ranker(data)``, adds the evidence scores of the
     supported ones. Returns counts, the largest support of a right and of a wrong one, and the
     rank of the best right one by support (then summed IoU, as box matching orders them) and
@@ -121,10 +127,12 @@ def hypothesis_census(
     valid0, valid1 = is_valid_quad(q0), is_valid_quad(q1)
     q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
     d = [np.zeros((0, len(q))) for q in (q0, q1)]  # no descriptors: K = M1 takes every pair
-    pairs, H = _plausible_hypotheses(q0, q1, *d, valid0, valid1, {**conf, "K": len(q1)})
+    cls = box_classes(objects0, objects1)  # as box matching: same-class pairs only
+    conf_all = {**conf, "K": len(q1)}
+    pairs, H = _plausible_hypotheses(q0, q1, *d, valid0, valid1, conf_all, cls)
     ii = pairs[:, 0]
     out["plausible"] = int(len(H))
-    sets = _supported_sets(H, q0, q1, conf)
+    sets = _supported_sets(H, q0, q1, conf, classes=cls)
     margin = (conf["support_margin"], conf["support_margin_px"])
     r = float(conf["r_search"])
 

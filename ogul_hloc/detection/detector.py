@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from .. import logger
+from ..utils.classes import WINDOW
 from ..utils.device import resolve_device
 from ..utils.image import as_rgb, resize_to, unscale_boxes
 from .model import build_model, decode, fuse_batchnorm
@@ -149,29 +150,36 @@ def detect(
     scales: tuple[float, ...] = (1.0, 2.0),
     score_threshold: float | None = None,
     nms_iou: float = 0.5,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Detect windows at several scales, merge with NMS; boxes (M,4) xyxy f32, scores (M,) f32.
+    return_classes: bool = False,
+) -> tuple[np.ndarray, ...]:
+    """Detect objects at several scales, merge with NMS; boxes (M,4) xyxy f32, scores (M,) f32.
 
     `detector` is a detector object or a registry name ('windownet', 'mser');
     `score_threshold` None uses the detector's calibrated operating threshold.
+    ``return_classes``: also the classes (M,) int64, indices into ``utils.classes.BOX_CLASSES``
+    (a detector whose ``detect_single`` gives boxes and scores only finds windows, class 0).
     """
     if isinstance(detector, str):
         detector = get_detector(detector)
     image = as_rgb(image_rgb_uint8)
     thr = detector.score_threshold if score_threshold is None else float(score_threshold)
-    empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+    empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
     if min(image.shape[:2]) < 2 or image.max() == image.min():
-        return empty  # blank / degenerate image
-    all_b, all_s = [], []
+        return empty if return_classes else empty[:2]  # blank / degenerate image
+    all_b, all_s, all_c = [], [], []
     for s in scales:
-        b, sc = detector.detect_single(image, float(s), thr)
-        all_b.append(b)
-        all_s.append(sc)
+        out = detector.detect_single(image, float(s), thr)
+        all_b.append(out[0])
+        all_s.append(out[1])
+        all_c.append(out[2] if len(out) > 2 else np.full(len(out[0]), WINDOW, np.int64))
     boxes = np.concatenate(all_b).astype(np.float32).reshape(-1, 4)
     scores = np.concatenate(all_s).astype(np.float32)
+    classes = np.concatenate(all_c).astype(np.int64).reshape(-1)
     if len(boxes) == 0:
-        return empty
-    keep = nms(boxes, scores, nms_iou)
+        return empty if return_classes else empty[:2]
+    keep = nms(boxes, scores, nms_iou)  # across classes: one object, one box
+    if return_classes:
+        return boxes[keep], scores[keep], classes[keep]
     return boxes[keep], scores[keep]
 
 

@@ -98,10 +98,16 @@ def top_k_stable(sim: np.ndarray, k: int) -> np.ndarray:
 
 
 def box_hypotheses(
-    quads0: np.ndarray, quads1: np.ndarray, desc0: np.ndarray, desc1: np.ndarray, K: int
+    quads0: np.ndarray,
+    quads1: np.ndarray,
+    desc0: np.ndarray,
+    desc1: np.ndarray,
+    K: int,
+    classes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Hypotheses from each box of image 0 and its K most similar boxes of image 1 (cosine).
 
+    ``classes`` (class0 (M0,), class1 (M1,)): only boxes of the same class pair (None: all).
     Returns pairs (B, 2) [box0, box1], homographies (B, 3, 3) and ok (B,).
     """
     m0, m1 = len(quads0), len(quads1)
@@ -112,9 +118,15 @@ def box_hypotheses(
         sim = _normalize_desc(desc0).T @ _normalize_desc(desc1)
     else:
         sim = np.zeros((m0, m1))
+    same = None
+    if classes is not None:
+        same = np.asarray(classes[0])[:, None] == np.asarray(classes[1])[None]
+        sim = np.where(same, sim, -np.inf)  # the K most similar boxes of the same class
     top = top_k_stable(sim, k)
     pairs = np.stack([np.repeat(np.arange(m0), k), top.reshape(-1)], 1)
     H, ok = homography_from_quads(quads0[pairs[:, 0]], quads1[pairs[:, 1]])
+    if same is not None:
+        ok &= same[pairs[:, 0], pairs[:, 1]]
     return pairs, H, ok
 
 
@@ -200,6 +212,7 @@ def score_hypotheses(
     valid1: np.ndarray | None = None,
     max_neighbors: int = 4,
     index1: BoxIndex | None = None,
+    classes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """All (hypothesis, box0, box1) pairs with IoU(H box0, box1) > threshold, vectorized.
 
@@ -208,7 +221,8 @@ def score_hypotheses(
     with a ``BoxIndex`` of quads1, with the detected box under its centre (one gather).
 
     Returns flat arrays hyp, i0, i1, iou. Projected boxes that are flipped, non-convex or cross
-    the line at infinity cannot support.
+    the line at infinity cannot support; with ``classes`` (class0 (M0,), class1 (M1,)) a box
+    supports only onto a box of its own class.
     """
     nh, m0 = len(H), len(quads0)
     empty = (np.zeros(0, np.int64),) * 3 + (np.zeros(0),)
@@ -238,6 +252,10 @@ def score_hypotheses(
         return empty
     pq = proj[flat]
     r, j = _overlap_candidates(pq, quads1, idx1, valid1, max_neighbors, index1)
+    if classes is not None:
+        c0, c1 = np.asarray(classes[0]), np.asarray(classes[1])
+        same = c0[sel0[flat[r] % m0]] == c1[j]
+        r, j = r[same], j[same]
     area0, area1 = polygon_area(pq), polygon_area(quads1)
     keep = may_exceed_iou(b0[r], box1[j], area0[r], area1[j], iou_threshold)
     r, j = r[keep], j[keep]
@@ -256,10 +274,11 @@ class _LazyScores:
     their free subset support (plus their generating pair when it is not in the subset).
     """
 
-    def __init__(self, H, pairs, q0, q1, valid0, valid1, conf, index1):
+    def __init__(self, H, pairs, q0, q1, valid0, valid1, conf, index1, classes=None):
         self.H, self.gen = H, pairs
         self.args = (q0, q1, conf["iou_threshold"])
         self.valid0, self.valid1, self.index1 = valid0, valid1, index1
+        self.classes = classes
         nh, m0 = len(H), len(q0)
         self.budget = int(conf["max_projections"])
         self.scored = np.zeros(nh, bool)
@@ -271,7 +290,9 @@ class _LazyScores:
             sub = ids[np.linspace(0, len(ids) - 1, n_sub).round().astype(int)]
             mask = np.zeros(m0, bool)
             mask[sub] = True
-            self.sub = score_hypotheses(H, q0, q1, self.args[2], mask, valid1, index1=index1)
+            self.sub = score_hypotheses(
+                H, q0, q1, self.args[2], mask, valid1, index1=index1, classes=classes
+            )
             self.gen_outside = ~mask[pairs[:, 0]]
         else:
             self.ensure(np.arange(nh))
@@ -291,7 +312,14 @@ class _LazyScores:
             return
         q0, q1, thr = self.args
         hyp, i0, i1, iou = score_hypotheses(
-            self.H[ids], q0, q1, thr, self.valid0, self.valid1, index1=self.index1
+            self.H[ids],
+            q0,
+            q1,
+            thr,
+            self.valid0,
+            self.valid1,
+            index1=self.index1,
+            classes=self.classes,
         )
         self.parts.append((ids[hyp], i0, i1, iou))
         self.scored[ids] = True
@@ -379,6 +407,7 @@ def _local_optimization(
     free1: np.ndarray,
     conf: dict,
     index1: BoxIndex | None = None,
+    classes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """Per candidate (box0, box1, quality): refit on its support and re-score on the free boxes
     while the support grows. All candidates are scored together in one call per iteration."""
@@ -412,7 +441,7 @@ def _local_optimization(
             break
         fits = H_fit[ok]
         hyp, i0, i1, iou = score_hypotheses(
-            fits, q0, q1, conf["iou_threshold"], free0, free1, index1=index1
+            fits, q0, q1, conf["iou_threshold"], free0, free1, index1=index1, classes=classes
         )
         keep = _greedy_one_to_one(hyp, i0, i1, iou, len(fits), len(q0), len(q1))
         hyp, i0, i1, iou = hyp[keep], i0[keep], i1[keep], iou[keep]
@@ -427,9 +456,11 @@ def _local_optimization(
     return out
 
 
-def _plausible_hypotheses(q0, q1, d0, d1, valid0, valid1, conf) -> tuple[np.ndarray, np.ndarray]:
-    """Box-pair hypotheses of valid boxes whose homography is plausible: (pairs, H)."""
-    pairs, H, ok = box_hypotheses(q0, q1, d0, d1, conf["K"])
+def _plausible_hypotheses(
+    q0, q1, d0, d1, valid0, valid1, conf, classes=None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Box-pair hypotheses of valid (same-class) boxes whose homography is plausible."""
+    pairs, H, ok = box_hypotheses(q0, q1, d0, d1, conf["K"], classes)
     ok &= valid0[pairs[:, 0]] & valid1[pairs[:, 1]]
     lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}
     if ok.any():
@@ -461,7 +492,7 @@ def _round_candidates(lazy, alive_h, used0, used1, conf) -> tuple[np.ndarray, np
     return ranked, keep, (hyp, i0, i1, iou)
 
 
-def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank):
+def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank, classes=None):
     """The winning hypothesis of a greedy round and its box pairs after local optimisation.
 
     The top hypotheses are locally optimised; the largest refined support wins (a facade grid
@@ -473,7 +504,7 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
     for cand in ranked:
         sel = keep[hyp[keep] == cand]
         cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
-    los = _local_optimization(cands, q0, q1, free0, free1, conf, index1)
+    los = _local_optimization(cands, q0, q1, free0, free1, conf, index1, classes)
     key = [(len(lo[0]), lo[2]) for lo in los]
     if rank is not None and len(los) > 1:  # evidence first, box support breaks ties
         score = np.asarray(rank([lo[0] for lo in los], [lo[1] for lo in los]), np.float64)
@@ -483,12 +514,30 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
     return int(ranked[i_best]), (b0, b1)
 
 
+def box_classes(objects0: dict, objects1: dict) -> tuple[np.ndarray, np.ndarray] | None:
+    """The boxes' classes (``box_class``, absent: windows) of two images; None when every box
+    of both has one class, where pairing by class changes nothing."""
+    cls = []
+    for obj in (objects0, objects1):
+        m = len(np.asarray(obj["boxes"]).reshape(-1, 4, 2))
+        c = obj.get("box_class")
+        c = np.zeros(m, np.int64) if c is None else np.asarray(c, np.int64).reshape(-1)
+        if len(c) != m:
+            raise ValueError(f"{m} boxes but box_class has {len(c)} entries")
+        cls.append(c)
+    both = np.concatenate(cls)
+    if len(both) == 0 or (both == both[0]).all():
+        return None
+    return cls[0], cls[1]
+
+
 def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=None) -> BoxMatches:
     """Greedy object matching of the paper (Sec. 3.2) with a VP-constrained refit per homography.
 
-    ``rank(b0s, b1s) -> (C,)``, when given, scores the locally optimised candidates of a round
-    (image evidence, ``ogul.verify.EvidenceRanker``) and the best score wins instead of the
-    largest support.
+    Only boxes of the same class (``box_class``, absent: windows) pair, in the hypotheses and
+    in a homography's support. ``rank(b0s, b1s) -> (C,)``, when given, scores the locally
+    optimised candidates of a round (image evidence, ``ogul.verify.EvidenceRanker``) and the
+    best score wins instead of the largest support.
     """
     conf = {**BOX_MATCH_DEFAULTS, **(conf or {})}
     q0 = np.asarray(objects0["boxes"], np.float64).reshape(-1, 4, 2)
@@ -501,9 +550,10 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=N
     d0, d1 = d0.reshape(-1, m0), d1.reshape(-1, m1)
     valid0, valid1 = is_valid_quad(q0), is_valid_quad(q1)
     q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
-    pairs, H = _plausible_hypotheses(q0, q1, d0, d1, valid0, valid1, conf)
+    cls = box_classes(objects0, objects1)
+    pairs, H = _plausible_hypotheses(q0, q1, d0, d1, valid0, valid1, conf, cls)
     index1 = BoxIndex(q1, valid1)
-    lazy = _LazyScores(H, pairs, q0, q1, valid0, valid1, conf, index1)
+    lazy = _LazyScores(H, pairs, q0, q1, valid0, valid1, conf, index1, cls)
     logger.debug(f"Box matching: {m0}x{m1} boxes, {len(H)} hypotheses")
     used0, used1 = np.zeros(m0, bool), np.zeros(m1, bool)
     alive_h = np.ones(len(H), bool)
@@ -514,7 +564,7 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=N
             break
         free0, free1 = valid0 & ~used0, valid1 & ~used1
         best, (b0, b1) = _best_of_round(
-            ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank
+            ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank, cls
         )
         vp0 = vp1 = None  # the VP pairs matter only to the VP-constrained refit
         if conf["vp_constraint"]:

@@ -12,6 +12,7 @@ import h5py
 import numpy as np
 
 from .. import logger
+from .classes import BOX_CLASSES, WINDOW
 from .store import LEGACY_TMP, StoreError, StoreLocked, StoreReader, StoreWriter, store_id
 
 __all__ = ["StoreError", "StoreLocked", "StoreReader", "StoreWriter", "store_id", "InputError"]
@@ -469,6 +470,7 @@ OBJECT_KEYS = (
     "vp_kinds",
     "box_vps",
     "box_plane",
+    "box_class",
 )
 BOX_SOURCES = {"O": 0, "OA": 1, "R": 2, "RA": 3}
 
@@ -484,6 +486,7 @@ def empty_objects(descriptor_dim: int = 0) -> dict[str, np.ndarray]:
         "vp_kinds": np.zeros((0,), np.int8),
         "box_vps": np.zeros((0, 2), np.int16),
         "box_plane": np.zeros((0,), np.int16),
+        "box_class": np.zeros((0,), np.int8),
     }
 
 
@@ -491,7 +494,8 @@ def read_objects(path: str | Path, name: str) -> dict[str, np.ndarray]:
     """Boxes, box descriptors and vanishing points of one image from an object store.
 
     Boxes, box descriptors or VPs with NaN/Inf (which ``ogul detect`` never writes) are
-    refused with an error naming the image and the store.
+    refused with an error naming the image and the store. A store written before object
+    classes (no ``box_class``) reads as windows only.
     """
     with StoreReader(path) as f:
         grp = _get_group(f, name, "objects")
@@ -503,6 +507,7 @@ def read_objects(path: str | Path, name: str) -> dict[str, np.ndarray]:
         for k in OBJECT_KEYS:
             if k in grp:
                 out[k] = np.asarray(grp[k][()])
+        has_class = "box_class" in grp
         out["attrs"] = dict(grp.attrs)
     boxes = out["boxes"]
     if boxes.size % 8:
@@ -514,6 +519,15 @@ def read_objects(path: str | Path, name: str) -> dict[str, np.ndarray]:
             f"Image '{name}' in {path}: {m} boxes but box_descriptors has shape "
             f"{out['box_descriptors'].shape}"
         )
+    if not has_class:
+        out["box_class"] = np.full(m, WINDOW, np.int8)  # older stores: windows only
+    cls = np.asarray(out["box_class"]).reshape(-1)
+    if len(cls) != m or (m and (cls.min() < 0 or cls.max() >= len(BOX_CLASSES))):
+        raise StoreError(
+            f"Image '{name}' in {path}: box_class must hold one of 0..{len(BOX_CLASSES) - 1} "
+            f"({', '.join(BOX_CLASSES)}) per box; got {len(cls)} values for {m} boxes"
+        )
+    out["box_class"] = cls.astype(np.int8)
     for key, axis, what in (
         ("boxes", (1, 2), "boxes with NaN/Inf corners"),
         ("box_descriptors", 0, "boxes with NaN/Inf descriptors"),
@@ -534,7 +548,9 @@ def json_attr(value: Any) -> str:
     return json.dumps(value, sort_keys=True, default=str)
 
 
-def _finite_objects(name, quads, scores, sources, descriptors, box_vps, box_plane, vps, kinds):
+def _finite_objects(
+    name, quads, scores, sources, descriptors, box_vps, box_plane, vps, kinds, box_class
+):
     """Drop boxes and VPs holding NaN/Inf (warnings count them; box VP ids follow the VPs)."""
     m = len(quads)
     ok = np.isfinite(quads).all((1, 2)) & np.isfinite(scores) & np.isfinite(descriptors).all(0)
@@ -547,6 +563,7 @@ def _finite_objects(name, quads, scores, sources, descriptors, box_vps, box_plan
         )
         quads, scores, sources = quads[ok], scores[ok], sources[ok]
         descriptors, box_vps, box_plane = descriptors[:, ok], box_vps[ok], box_plane[ok]
+        box_class = box_class[ok]
     vp_ok = np.isfinite(vps).all(1)
     if not vp_ok.all():
         logger.warning("Objects of '%s': dropped %d VPs with NaN/Inf", name, int((~vp_ok).sum()))
@@ -555,7 +572,7 @@ def _finite_objects(name, quads, scores, sources, descriptors, box_vps, box_plan
         box_vps = np.where(box_vps >= 0, remap[np.clip(box_vps, 0, len(vps))], -1)
         box_plane = np.where(box_plane >= 0, remap[np.clip(box_plane, 0, len(vps))], -1)
         vps, kinds = vps[vp_ok], kinds[vp_ok]
-    return quads, scores, sources, descriptors, box_vps, box_plane, vps, kinds
+    return quads, scores, sources, descriptors, box_vps, box_plane, vps, kinds, box_class
 
 
 def objects_item(
@@ -569,11 +586,13 @@ def objects_item(
     box_vps: np.ndarray | None = None,
     box_plane: np.ndarray | None = None,
     attrs: Mapping[str, Any] | None = None,
+    box_class: np.ndarray | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
     """Validate and cast one image's objects to the DESIGN.md dtypes: (datasets, attrs).
 
     Boxes whose corners, score or descriptor are NaN/Inf are dropped with a warning that
     counts them; VPs with NaN/Inf are dropped (and the boxes' VP ids that pointed to them).
+    ``box_class`` (M,) indexes ``utils.classes.BOX_CLASSES`` (None: all windows).
     """
     quads = np.asarray(quads, np.float32).reshape(-1, 4, 2)
     m = len(quads)
@@ -591,11 +610,15 @@ def objects_item(
     vp_kinds = np.zeros(len(vps), np.int8) if vp_kinds is None else np.asarray(vp_kinds)
     box_vps = -np.ones((m, 2)) if box_vps is None else np.asarray(box_vps).reshape(-1, 2)
     box_plane = -np.ones(m) if box_plane is None else np.asarray(box_plane).reshape(-1)
+    box_class = (
+        np.full(m, WINDOW, np.int64) if box_class is None else np.asarray(box_class).reshape(-1)
+    )
     for key, arr in (
         ("box_scores", scores),
         ("box_source", sources),
         ("box_vps", box_vps),
         ("box_plane", box_plane),
+        ("box_class", box_class),
     ):
         if len(arr) != m:
             raise InputError(f"Objects of '{name}': {m} boxes but {key} has {len(arr)} entries")
@@ -608,9 +631,17 @@ def objects_item(
         raise InputError(f"Objects of '{name}': {len(vps)} VPs but {len(vp_kinds)} VP kinds")
     if m and (sources > 3).any():
         raise InputError(f"Objects of '{name}': box_source must be in 0..3 (O, OA, R, RA)")
+    if m and (box_class.min() < 0 or box_class.max() >= len(BOX_CLASSES)):
+        raise InputError(
+            f"Objects of '{name}': box_class must be in 0..{len(BOX_CLASSES) - 1} "
+            f"({', '.join(BOX_CLASSES)})"
+        )
     box_vps, box_plane = box_vps.astype(np.int16), box_plane.astype(np.int16)
-    quads, scores, sources, descriptors, box_vps, box_plane, vps, vp_kinds = _finite_objects(
-        name, quads, scores, sources, descriptors, box_vps, box_plane, vps, vp_kinds
+    box_class = box_class.astype(np.int8)
+    quads, scores, sources, descriptors, box_vps, box_plane, vps, vp_kinds, box_class = (
+        _finite_objects(
+            name, quads, scores, sources, descriptors, box_vps, box_plane, vps, vp_kinds, box_class
+        )
     )
     data = {
         "boxes": quads,
@@ -621,6 +652,7 @@ def objects_item(
         "vp_kinds": np.asarray(vp_kinds).astype(np.int8),
         "box_vps": box_vps.astype(np.int16),
         "box_plane": box_plane.astype(np.int16),
+        "box_class": box_class.astype(np.int8),
     }
     clean = {
         k: (v if isinstance(v, (str, int, float)) else json_attr(v))
@@ -642,9 +674,20 @@ def write_objects(
     box_plane: np.ndarray | None = None,
     attrs: Mapping[str, Any] | None = None,
     overwrite: bool = True,
+    box_class: np.ndarray | None = None,
 ) -> None:
     """Validate, cast to the DESIGN.md dtypes and write one image's objects atomically."""
     data, clean = objects_item(
-        name, quads, scores, sources, descriptors, vps, vp_kinds, box_vps, box_plane, attrs
+        name,
+        quads,
+        scores,
+        sources,
+        descriptors,
+        vps,
+        vp_kinds,
+        box_vps,
+        box_plane,
+        attrs,
+        box_class=box_class,
     )
     write_group(path, name, data, clean, overwrite=overwrite)
