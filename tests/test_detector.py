@@ -13,9 +13,11 @@ import torch
 from ogul_hloc.detection.detector import (
     WEIGHTS_PATH,
     WindowDetector,
+    checkpoint_classes,
     detect,
     get_detector,
     load_window_detector,
+    mirror_output,
     nms,
 )
 from ogul_hloc.detection.evaluate import (
@@ -33,6 +35,7 @@ from ogul_hloc.detection.labelme import (
     load_split,
     read_rgb,
 )
+from ogul_hloc.detection.model import WindowNet
 from ogul_hloc.geometry.quads import boxes_to_quads, quad_iou
 from ogul_hloc.synth import generate_city, tiny_conf
 
@@ -205,6 +208,40 @@ def test_committed_weights_detect_drawn_facade():
         b, s = detect(img, det)
         assert recall50(b, boxes) >= 0.8
         assert np.all(s >= det.score_threshold)
+
+
+def test_checkpoint_classes_reach_the_detections(tmp_path):
+    """A checkpoint's class names map its heatmap channels onto BOX_CLASSES; without any the
+    detector finds windows only (the committed weights)."""
+    assert load_window_detector().classes.tolist() == [0]
+    assert checkpoint_classes({"config": {}}) == (0,)
+    assert checkpoint_classes({"config": {"num_classes": 2}}) == (0, 1)
+    with pytest.raises(ValueError, match="ck.pt.*tree"):
+        checkpoint_classes({"config": {"num_classes": 2}, "classes": ["window", "tree"]}, "ck.pt")
+    with pytest.raises(ValueError, match="2 class names for a model of 3"):
+        checkpoint_classes({"config": {"num_classes": 3}, "classes": ["window", "door"]})
+    net = WindowNet(widths=(8, 8, 8, 8, 8), blocks=(0, 0, 0, 0, 0), neck=8, num_classes=3)
+    path = tmp_path / "ck.pt"
+    ckpt = {"state_dict": net.state_dict(), "config": net.config, "meta": {}}
+    torch.save({**ckpt, "classes": ["window", "sign", "door"]}, path)
+    det = WindowDetector.from_file(path, base_size=None, device="cpu")
+    assert det.classes.tolist() == [0, 2, 1]  # window, sign, door in BOX_CLASSES
+    # a stub network: a sign peak at cell (10, 12), a window peak at (3, 4), boxes 5x3 cells
+    out = torch.zeros((1, 7, 32, 32))
+    out[0, :3] = -10.0
+    out[0, 1, 10, 12], out[0, 0, 3, 4] = 4.0, 2.0
+    out[0, 3], out[0, 4] = float(np.log(5.0)), float(np.log(3.0))
+    det.model = lambda x: out
+    img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), np.uint8)
+    boxes, scores, classes = detect(
+        img, det, scales=(1.0,), score_threshold=0.5, return_classes=True
+    )
+    np.testing.assert_array_equal(classes, [2, 0])  # sign first (higher score), then window
+    np.testing.assert_allclose(boxes[0], [12 * 4 + 1.5 - 10, 10 * 4 + 1.5 - 6, 59.5, 47.5])
+    assert len(detect(img, det, scales=(1.0,), score_threshold=0.5)) == 2  # boxes, scores
+    # mirroring negates the x offset, the channel after the log sizes
+    mo = mirror_output(torch.arange(7 * 2 * 4, dtype=torch.float32).reshape(7, 2, 4))
+    assert mo[5, 0, 0] == -(5 * 8 + 3) and mo[4, 0, 0] == 4 * 8 + 3 and mo[6, 0, 0] == 6 * 8 + 3
 
 
 def test_mirrored_inference_is_mirror_equivariant():

@@ -160,6 +160,53 @@ def test_write_objects_roundtrip(tmp_path):
         io.write_objects(path, "bad", quads, np.ones(m), np.zeros(m), desc[:, :3])
 
 
+def test_box_class_roundtrip_and_stores_without_it(tmp_path):
+    """box_class round-trips; a store written without it, or before it existed, reads as
+    windows; classes outside BOX_CLASSES are refused naming the image."""
+    rng = np.random.default_rng(1)
+    m, d = 4, 19
+    quads = boxes_to_quads(rng.uniform(0, 100, (m, 4)))
+    desc = rng.normal(size=(d, m)).astype(np.float32)
+    path = tmp_path / "objects.h5"
+    args = (quads, rng.uniform(size=m), np.zeros(m), desc)
+    io.write_objects(path, "a.png", *args, box_class=np.array([0, 1, 2, 3]))
+    out = io.read_objects(path, "a.png")
+    assert out["box_class"].dtype == np.int8
+    np.testing.assert_array_equal(out["box_class"], [0, 1, 2, 3])
+    io.write_objects(path, "b.png", *args)  # written without the field: windows
+    np.testing.assert_array_equal(io.read_objects(path, "b.png")["box_class"], np.zeros(m))
+    io.write_objects(path, "c.png", *args, box_class=np.array([1, 1, 2, 0]))
+    with h5py.File(path, "a") as f:  # a store from before object classes
+        del f["c.png"]["box_class"]
+    old = io.read_objects(path, "c.png")
+    np.testing.assert_array_equal(old["box_class"], np.zeros(m))
+    np.testing.assert_allclose(old["boxes"], quads)
+    with pytest.raises(ValueError, match="bad.png.*box_class"):
+        io.write_objects(path, "bad.png", *args, box_class=np.array([0, 1, 4, 0]))
+    with pytest.raises(ValueError, match="bad.png.*box_class"):
+        io.write_objects(path, "bad.png", *args, box_class=np.array([0, 1]))
+
+
+def test_import_detections_keeps_classes(tmp_path):
+    """Class names in external detections reach the store's box_class (none given: window)."""
+    images = tmp_path / "images"
+    names = write_images(images, 1)
+    _, gt = facade_image(0)
+    cls = ["window", "door", "sign", "", "window", "arch"]
+    lines = [f"{names[0]} {b[0]} {b[1]} {b[2]} {b[3]} 0.9 {c}".strip() for b, c in zip(gt, cls)]
+    tpath = tmp_path / "dets.txt"
+    tpath.write_text("\n".join(lines) + "\n")
+    conf = {**RAW_CONF, "geometry": {"sources": ["O"]}}
+    out = io.read_objects(dobj.import_detections(tpath, images, tmp_path / "o.h5", conf), names[0])
+    iou = quad_iou(boxes_to_quads(gt), out["boxes"])
+    assert (iou.max(1) > 0.9).all()
+    np.testing.assert_array_equal(out["box_class"][iou.argmax(1)], [0, 1, 2, 0, 0, 3])
+    bad = tmp_path / "bad.txt"
+    bad.write_text(f"{names[0]} 1 2 30 40 0.5 tree\n")
+    with pytest.raises(ValueError, match="bad.txt:1.*tree"):
+        external.read_detections(bad)
+
+
 def test_pipeline_resumes_and_skips(tmp_path, fake_detector, monkeypatch):
     images = tmp_path / "images"
     names = write_images(images, 3)

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from .. import logger
-from ..utils.classes import WINDOW
+from ..utils.classes import BOX_CLASSES, WINDOW, class_index
 from ..utils.device import resolve_device
 from ..utils.image import as_rgb, resize_to, unscale_boxes
 from .model import build_model, decode, fuse_batchnorm
@@ -55,10 +55,32 @@ def inference_mode(flip_scales: tuple[float, ...] | list[float]) -> str:
 
 
 def mirror_output(out: torch.Tensor) -> torch.Tensor:
-    """Map a (5, h, w) WindowNet output of the mirrored input back onto the input's grid."""
+    """Map a (C+4, h, w) WindowNet output of the mirrored input back onto the input's grid."""
     out = out.flip(-1).clone()
-    out[3] = -out[3]  # the x offset changes sign; the padded width is a multiple of the stride
+    dx = out.shape[0] - 2  # the x offset changes sign; the padded width is a multiple of stride
+    out[dx] = -out[dx]
     return out
+
+
+def checkpoint_classes(ckpt: dict, path: Path | str = "") -> tuple[int, ...]:
+    """The BOX_CLASSES index of each heatmap channel of a checkpoint (default: windows only).
+
+    Names come from ``ckpt["classes"]`` (or ``ckpt["meta"]["classes"]``); a checkpoint with a
+    ``num_classes`` config but no names takes the first BOX_CLASSES.
+    """
+    names = ckpt.get("classes") or (ckpt.get("meta") or {}).get("classes")
+    n = int((ckpt.get("config") or {}).get("num_classes", 1))
+    if not names:
+        if n > len(BOX_CLASSES):
+            raise ValueError(f"{path}: {n} classes but no class names")
+        return tuple(range(n))
+    try:
+        idx = tuple(class_index(str(c)) for c in names)
+    except ValueError as e:
+        raise ValueError(f"{path}: {e}") from None
+    if len(idx) != n:
+        raise ValueError(f"{path}: {len(idx)} class names for a model of {n} classes")
+    return idx
 
 
 class WindowDetector:
@@ -75,8 +97,11 @@ class WindowDetector:
         meta: dict | None = None,
         flip_scales: tuple[float, ...] = (),
         device: str | torch.device | None = None,
+        classes: tuple[int, ...] = (WINDOW,),
     ):
         self.device = resolve_device(device)
+        # BOX_CLASSES index of each heatmap channel of the model
+        self.classes = np.asarray(classes, np.int64)
         self.model = model.eval().to(self.device)
         self.score_threshold = float(score_threshold)
         self.base_size = base_size
@@ -102,6 +127,7 @@ class WindowDetector:
             model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"cannot load window detector weights {path}: {e}") from e
+        classes = checkpoint_classes(ckpt, path)
         thr = ckpt.get("score_threshold", DEFAULT_WINDOWNET_THRESHOLD)
         if flip_scales is None:
             flip_scales = tuple(ckpt.get("flip_scales", ()))
@@ -113,13 +139,15 @@ class WindowDetector:
         elif tuple(flip_scales) != tuple(ckpt.get("flip_scales", ())):
             logger.warning(f"{path}: no threshold calibrated for {mode}; using {thr:.3f}")
         model = fuse_batchnorm(model.eval())
-        return cls(model, thr, base_size, ckpt.get("meta", {}), flip_scales, device)
+        meta = ckpt.get("meta", {})
+        return cls(model, thr, base_size, meta, flip_scales, device, classes)
 
     @torch.no_grad()
     def detect_single(
         self, image: np.ndarray, scale: float, min_score: float
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Detections of one scale in input-image pixels (before cross-scale NMS)."""
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Boxes, scores and classes of one scale in input-image pixels (before cross-scale
+        NMS)."""
         h, w = image.shape[:2]
         long_side = None if self.base_size is None else self.base_size * scale
         if self.base_size is None and scale != 1.0:
@@ -127,7 +155,7 @@ class WindowDetector:
         img, _ = resize_to(image, long_side)
         ih, iw = img.shape[:2]
         if min(ih, iw) < MIN_SIDE:
-            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
         fx, fy = iw / w, ih / h
         ph, pw = -ih % 32, -iw % 32
         x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
@@ -135,13 +163,13 @@ class WindowDetector:
         out = self.model(x[None])[0]
         if scale in self.flip_scales:
             out = (out + mirror_output(self.model(x.flip(-1)[None])[0])) / 2
-        boxes, scores = decode(out, score_threshold=min_score, topk=1000)
-        boxes, scores = boxes.cpu(), scores.cpu()
+        boxes, scores, head = decode(out, score_threshold=min_score, topk=1000, return_classes=True)
+        boxes, scores, classes = boxes.cpu(), scores.cpu(), self.classes[head.cpu().numpy()]
         boxes = unscale_boxes(boxes.numpy(), fx, fy)
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, w - 0.5)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, h - 0.5)
         ok = ((boxes[:, 2] - boxes[:, 0]) >= 1) & ((boxes[:, 3] - boxes[:, 1]) >= 1)
-        return boxes[ok], scores.numpy().astype(np.float32)[ok]
+        return boxes[ok], scores.numpy().astype(np.float32)[ok], classes[ok]
 
 
 def detect(
