@@ -558,3 +558,82 @@ def test_distance_weight_prefers_the_keypoint_at_the_projection():
         assert (m0 >= 0).all()
         right[w] = float(np.mean(m0 == np.arange(n)))
     assert right[0.0] == 0.0 and right[0.3] == 1.0
+
+
+def _grid_tie_pair(scene: str, perm_seed: int) -> tuple[dict, dict, np.ndarray, np.ndarray]:
+    """Two views of a window grid whose truth and its one-column shift tie on windows alone.
+
+    Facade cells are 100 px; windows 50 x 60, a ground-floor door 50 x 60 ("same", with
+    windows beside it) or 50 x 80 ("anchor", alone). Image 0 sees columns 0-3, image 1 one more
+    ("same": 0-4, 3 rows; "anchor": 1-4, 1 row): the shift by one column then supports as many
+    boxes as the truth. Returns objects0, objects1 (boxes in shuffled order), H_true, points.
+    """
+    rng = np.random.default_rng(perm_seed)
+    G0 = np.array([[1.1, 0.05, 60.0], [0.02, 1.05, 40.0], [1e-4, 0.0, 1.0]])
+    G1 = np.array([[0.9, -0.04, 30.0], [0.0, 0.95, 70.0], [-1e-4, 2e-5, 1.0]])
+
+    def rect(c: int, r: int, h: float) -> np.ndarray:
+        return _square(0, 0, 1) * [50, h] + [100 * c + 25, 100 * r + 20]
+
+    def objects(G: np.ndarray, cols: range) -> dict:
+        if scene == "same":  # rows 0, 1 windows; row 2 windows and the door at column 2
+            items = [(rect(c, r, 60), 0) for r in (0, 1) for c in cols]
+            items += [(rect(c, 2, 60), 1 if c == 2 else 0) for c in cols]
+        else:  # one row of windows, the door below column 2
+            items = [(rect(c, 0, 60), 0) for c in cols] + [(rect(2, 1, 80), 1)]
+        order = rng.permutation(len(items))
+        q = np.stack([project(G, items[i][0])[0] for i in order])
+        m = len(q)
+        return {
+            "boxes": q.astype(np.float32),
+            "box_descriptors": np.ones((8, m), np.float32),
+            "box_class": np.array([items[i][1] for i in order], np.int8),
+        }
+
+    cols1 = range(0, 5) if scene == "same" else range(1, 5)
+    o0, o1 = objects(G0, range(0, 4)), objects(G1, cols1)
+    H = G1 @ np.linalg.inv(G0)
+    pts = project(G0, _square(0, 0, 1) * [400, 300])[0]
+    return o0, o1, H / H[2, 2], pts
+
+
+@pytest.mark.parametrize("scene", ["same", "anchor"])
+def test_a_door_breaks_the_window_grid_tie(scene, monkeypatch):
+    """Where windows alone tie a grid with its one-column shift, the door ranks the truth
+    first ("same": by support, the door pairs only with the door; "anchor": supports tie and
+    the distinct anchor class breaks it); boxes of different classes are never paired."""
+    import ogul_hloc.ogul.object_matching as om
+
+    conf = {"K": 20}
+    picked_shift = np.zeros(2, int)  # as windows only, without the tie-break
+    for seed in range(6):
+        o0, o1, H, pts = _grid_tie_pair(scene, seed)
+        res = match_boxes(o0, o1, conf)
+        assert corner_error(res.homographies[0], H, pts) < 1e-3, (scene, seed)
+        c0, c1 = o0["box_class"][res.box_pairs[:, 0]], o1["box_class"][res.box_pairs[:, 1]]
+        np.testing.assert_array_equal(c0, c1)
+        assert (c0 == 1).sum() == 1  # the door pairs with the door
+        # the tie is real: as windows only, or without the class tie-break, the shift wins
+        # on some box orders
+        wins = [match_boxes({**o0, "box_class": None}, {**o1, "box_class": None}, conf)]
+        with monkeypatch.context() as mp:
+            mp.setattr(om, "anchor_classes", lambda hyp, i0, classes, n: np.zeros(n, np.int64))
+            wins.append(match_boxes(o0, o1, conf))
+        picked_shift += [corner_error(w.homographies[0], H, pts) > 50 for w in wins]
+    assert picked_shift[0] >= 1
+    if scene == "anchor":  # equal support with classes: the tie-break alone picks the truth
+        assert picked_shift[1] >= 1
+
+
+def test_every_box_a_window_matches_as_before():
+    """box_class absent, all windows, or all one other class: the same box matches."""
+    for seed, grid in ((0, (4, 6)), (1, (5, 9)), (2, (3, 4))):
+        s = make_facade_pair(seed, grid=grid, n_distractors=6)
+        ref = match_boxes(s["objects0"], s["objects1"])
+        assert len(ref) >= 1
+        for c in (0, 2):
+            o0 = {**s["objects0"], "box_class": np.full(len(s["objects0"]["boxes"]), c)}
+            o1 = {**s["objects1"], "box_class": np.full(len(s["objects1"]["boxes"]), c)}
+            res = match_boxes(o0, o1)
+            np.testing.assert_array_equal(res.box_pairs, ref.box_pairs)
+            np.testing.assert_array_equal(res.homographies, ref.homographies)

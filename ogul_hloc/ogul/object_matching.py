@@ -15,6 +15,7 @@ from ..geometry.quads import (
     quad_iou_pairs,
     quads_to_boxes,
 )
+from ..utils.classes import WINDOW
 from .box_index import BoxIndex
 from .homography import (
     fit_homographies,
@@ -468,8 +469,27 @@ def _plausible_hypotheses(
     return pairs[ok], H[ok]
 
 
+def anchor_classes(
+    hyp: np.ndarray, i0: np.ndarray, classes: tuple[np.ndarray, np.ndarray] | None, n: int
+) -> np.ndarray:
+    """Per hypothesis (n,), how many distinct non-window classes its box pairs (hyp, i0) match.
+
+    Doors, signs and arches occur once on a facade: they break the tie between a window grid
+    and the same grid shifted by one window, which windows alone cannot.
+    """
+    if classes is None or len(hyp) == 0:
+        return np.zeros(n, np.int64)
+    c = np.asarray(classes[0], np.int64)[i0]
+    anchor = c != WINDOW
+    if not anchor.any():
+        return np.zeros(n, np.int64)
+    hc = np.unique(np.asarray(hyp, np.int64)[anchor] * (int(c.max()) + 1) + c[anchor])
+    return np.bincount(hc // (int(c.max()) + 1), minlength=n)
+
+
 def _round_candidates(lazy, alive_h, used0, used1, conf) -> tuple[np.ndarray, np.ndarray, tuple]:
-    """One greedy round: the top alive hypotheses by one-to-one support, their kept IoU pairs.
+    """One greedy round: the top alive hypotheses by one-to-one support (then distinct anchor
+    classes, then summed IoU), their kept IoU pairs.
 
     Returns (ranked hypotheses, kept pair indices, (hyp, i0, i1, iou)); none ranked when no
     hypothesis reaches ``min_support``.
@@ -487,7 +507,8 @@ def _round_candidates(lazy, alive_h, used0, used1, conf) -> tuple[np.ndarray, np
     support = np.bincount(hyp[keep], minlength=nh)
     quality = np.bincount(hyp[keep], weights=iou[keep], minlength=nh)
     support[~alive_h] = 0
-    ranked = np.lexsort((-quality, -support))[: max(1, int(n_lo))]
+    anchors = anchor_classes(hyp[keep], i0[keep], lazy.classes, nh)
+    ranked = np.lexsort((-quality, -anchors, -support))[: max(1, int(n_lo))]
     ranked = ranked[support[ranked] >= conf["min_support"]]
     return ranked, keep, (hyp, i0, i1, iou)
 
@@ -496,8 +517,9 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
     """The winning hypothesis of a greedy round and its box pairs after local optimisation.
 
     The top hypotheses are locally optimised; the largest refined support wins (a facade grid
-    shifted by one window scores almost as well as the truth before it), or the best evidence
-    ``rank`` when given, support breaking ties.
+    shifted by one window scores almost as well as the truth before it), then the most distinct
+    anchor classes (``anchor_classes``), then summed IoU; or the best evidence ``rank`` when
+    given, that key breaking ties.
     """
     hyp, i0, i1, iou = scored
     cands = []
@@ -505,7 +527,8 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
         sel = keep[hyp[keep] == cand]
         cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
     los = _local_optimization(cands, q0, q1, free0, free1, conf, index1, classes)
-    key = [(len(lo[0]), lo[2]) for lo in los]
+    anchors = [int(anchor_classes(np.zeros(len(lo[0])), lo[0], classes, 1)[0]) for lo in los]
+    key = [(len(lo[0]), a, lo[2]) for lo, a in zip(los, anchors)]
     if rank is not None and len(los) > 1:  # evidence first, box support breaks ties
         score = np.asarray(rank([lo[0] for lo in los], [lo[1] for lo in los]), np.float64)
         key = [(sc, *k) for sc, k in zip(np.nan_to_num(score, nan=-np.inf), key)]
