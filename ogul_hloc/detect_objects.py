@@ -30,7 +30,7 @@ from .geometry.planes import rectify_planes
 from .geometry.quads import boxes_to_quads, quad_areas, quad_iou, quads_to_boxes
 from .geometry.scene import analyze_image
 from .utils import io
-from .utils.classes import WINDOW
+from .utils.classes import WINDOW, class_index
 from .utils.io import list_images
 
 # one box source: quads (M,4,2), scores (M,), source ids (M,), box VPs (M,2), planes (M,),
@@ -184,6 +184,7 @@ class ObjectPipeline:
             if name == "windownet":
                 options.setdefault("device", self.device)
             self.detector = get_detector(name, **options)
+        self.class_lut = _class_lut(self.detector)
         self.backbone = self._make_backbone()
 
     def _make_backbone(self) -> DenseBackbone:
@@ -224,8 +225,8 @@ class ObjectPipeline:
         out = detect(image, self.detector, scales=tuple(scales), return_classes=True, **kwargs)
         boxes = np.asarray(out[0], np.float32).reshape(-1, 4)
         scores = np.asarray(out[1], np.float32).reshape(-1)
-        classes = out[2] if len(out) > 2 else np.full(len(boxes), WINDOW)
-        return boxes, scores, np.asarray(classes, np.int8).reshape(-1)
+        head = np.asarray(out[2], np.int64).reshape(-1) if len(out) > 2 else np.zeros(len(boxes))
+        return boxes, scores, self.class_lut[head.astype(np.int64)]
 
     def process(
         self,
@@ -417,6 +418,15 @@ class ObjectPipeline:
             )
         vs_all = np.concatenate(vs).astype(np.int16)
         return np.concatenate(qs), np.concatenate(ss), vs_all, np.concatenate(cs)
+
+
+def _class_lut(detector: Any) -> np.ndarray:
+    """BOX_CLASSES index of each of a detector's classes (``classes`` names; none: windows)."""
+    names = getattr(detector, "classes", None) or ("window",)
+    try:
+        return np.array([class_index(str(n)) for n in names], np.int8)
+    except ValueError as e:
+        raise ValueError(f"detector {getattr(detector, 'name', detector)!r}: {e}") from None
 
 
 def _nonempty(parts: list[_Part]) -> list[_Part]:

@@ -13,7 +13,6 @@ import torch
 from ogul_hloc.detection.detector import (
     WEIGHTS_PATH,
     WindowDetector,
-    checkpoint_classes,
     detect,
     get_detector,
     load_window_detector,
@@ -211,33 +210,27 @@ def test_committed_weights_detect_drawn_facade():
 
 
 def test_checkpoint_classes_reach_the_detections(tmp_path):
-    """A checkpoint's class names map its heatmap channels onto BOX_CLASSES; without any the
-    detector finds windows only (the committed weights)."""
-    assert load_window_detector().classes.tolist() == [0]
-    assert checkpoint_classes({"config": {}}) == (0,)
-    assert checkpoint_classes({"config": {"num_classes": 2}}) == (0, 1)
-    with pytest.raises(ValueError, match="ck.pt.*tree"):
-        checkpoint_classes({"config": {"num_classes": 2}, "classes": ["window", "tree"]}, "ck.pt")
-    with pytest.raises(ValueError, match="2 class names for a model of 3"):
-        checkpoint_classes({"config": {"num_classes": 3}, "classes": ["window", "door"]})
-    net = WindowNet(widths=(8, 8, 8, 8, 8), blocks=(0, 0, 0, 0, 0), neck=8, num_classes=3)
+    """A checkpoint's class names name its heatmap channels; without any the detector finds
+    windows only (the committed weights); NMS runs per class."""
+    assert load_window_detector().classes == ("window",)
+    net = WindowNet(widths=(8, 8, 8, 8, 8), blocks=(0, 0, 0, 0, 0), neck=8, n_classes=3)
     path = tmp_path / "ck.pt"
     ckpt = {"state_dict": net.state_dict(), "config": net.config, "meta": {}}
     torch.save({**ckpt, "classes": ["window", "sign", "door"]}, path)
     det = WindowDetector.from_file(path, base_size=None, device="cpu")
-    assert det.classes.tolist() == [0, 2, 1]  # window, sign, door in BOX_CLASSES
-    # a stub network: a sign peak at cell (10, 12), a window peak at (3, 4), boxes 5x3 cells
+    assert det.classes == ("window", "sign", "door")
+    # a stub network: a sign peak at cell (10, 12), a window peak at (3, 4) and a door peak on
+    # the window's cell (another class: NMS keeps it), boxes 5 x 3 cells
     out = torch.zeros((1, 7, 32, 32))
     out[0, :3] = -10.0
-    out[0, 1, 10, 12], out[0, 0, 3, 4] = 4.0, 2.0
+    out[0, 1, 10, 12], out[0, 0, 3, 4], out[0, 2, 3, 4] = 4.0, 2.0, 1.0
     out[0, 3], out[0, 4] = float(np.log(5.0)), float(np.log(3.0))
     det.model = lambda x: out
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), np.uint8)
-    boxes, scores, classes = detect(
-        img, det, scales=(1.0,), score_threshold=0.5, return_classes=True
-    )
-    np.testing.assert_array_equal(classes, [2, 0])  # sign first (higher score), then window
+    boxes, _, cls = detect(img, det, scales=(1.0,), score_threshold=0.5, return_classes=True)
+    np.testing.assert_array_equal(cls, [1, 0, 2])  # by score: sign, window, door
     np.testing.assert_allclose(boxes[0], [12 * 4 + 1.5 - 10, 10 * 4 + 1.5 - 6, 59.5, 47.5])
+    np.testing.assert_allclose(boxes[1], boxes[2])
     assert len(detect(img, det, scales=(1.0,), score_threshold=0.5)) == 2  # boxes, scores
     # mirroring negates the x offset, the channel after the log sizes
     mo = mirror_output(torch.arange(7 * 2 * 4, dtype=torch.float32).reshape(7, 2, 4))

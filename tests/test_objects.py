@@ -187,6 +187,35 @@ def test_box_class_roundtrip_and_stores_without_it(tmp_path):
         io.write_objects(path, "bad.png", *args, box_class=np.array([0, 1]))
 
 
+def test_detector_classes_reach_the_store(tmp_path, monkeypatch):
+    """A multi-class detector's class names map onto BOX_CLASSES in the store; a class the
+    store does not know is refused naming the detector."""
+    mod = fake_detector_module()
+    multi = types.SimpleNamespace(name="multi", classes=("window", "sign", "door"))
+
+    def detect(image, detector, scales=(1.0,), return_classes=False, **kw):
+        boxes, scores = mod.detect(image, detector, scales)
+        order = np.lexsort((boxes[:, 1], boxes[:, 0]))  # left to right: classes 0, 1, 2, 0, ...
+        cls = np.empty(len(boxes), np.int64)
+        cls[order] = np.arange(len(boxes)) % 3
+        return (boxes, scores, cls) if return_classes else (boxes, scores)
+
+    monkeypatch.setattr(dobj, "get_detector", lambda name, **kw: multi)
+    monkeypatch.setattr(dobj, "detect", detect)
+    images = tmp_path / "images"
+    names = write_images(images, 1)
+    conf = {**RAW_CONF, "geometry": {"sources": ["O"]}}
+    out = io.read_objects(dobj.main(conf, images, objects_path=tmp_path / "o.h5"), names[0])
+    _, gt = facade_image(0)
+    order = np.lexsort((gt[:, 1], gt[:, 0]))
+    iou = quad_iou(boxes_to_quads(gt[order]), out["boxes"])
+    assert (iou.max(1) > 0.8).all()
+    np.testing.assert_array_equal(out["box_class"][iou.argmax(1)], [0, 2, 1, 0, 2, 1])
+    multi.classes = ("window", "tree")
+    with pytest.raises(ValueError, match="multi.*tree"):
+        dobj.ObjectPipeline(conf)
+
+
 def test_import_detections_keeps_classes(tmp_path):
     """Class names in external detections reach the store's box_class (none given: window)."""
     images = tmp_path / "images"

@@ -15,7 +15,6 @@ import numpy as np
 import torch
 
 from .. import logger
-from ..utils.classes import BOX_CLASSES, WINDOW, class_index
 from ..utils.device import resolve_device
 from ..utils.image import as_rgb, resize_to, unscale_boxes
 from .model import build_model, decode, fuse_batchnorm
@@ -57,30 +56,8 @@ def inference_mode(flip_scales: tuple[float, ...] | list[float]) -> str:
 def mirror_output(out: torch.Tensor) -> torch.Tensor:
     """Map a (C+4, h, w) WindowNet output of the mirrored input back onto the input's grid."""
     out = out.flip(-1).clone()
-    dx = out.shape[0] - 2  # the x offset changes sign; the padded width is a multiple of stride
-    out[dx] = -out[dx]
+    out[-2] = -out[-2]  # the x offset changes sign; the padded width is a multiple of the stride
     return out
-
-
-def checkpoint_classes(ckpt: dict, path: Path | str = "") -> tuple[int, ...]:
-    """The BOX_CLASSES index of each heatmap channel of a checkpoint (default: windows only).
-
-    Names come from ``ckpt["classes"]`` (or ``ckpt["meta"]["classes"]``); a checkpoint with a
-    ``num_classes`` config but no names takes the first BOX_CLASSES.
-    """
-    names = ckpt.get("classes") or (ckpt.get("meta") or {}).get("classes")
-    n = int((ckpt.get("config") or {}).get("num_classes", 1))
-    if not names:
-        if n > len(BOX_CLASSES):
-            raise ValueError(f"{path}: {n} classes but no class names")
-        return tuple(range(n))
-    try:
-        idx = tuple(class_index(str(c)) for c in names)
-    except ValueError as e:
-        raise ValueError(f"{path}: {e}") from None
-    if len(idx) != n:
-        raise ValueError(f"{path}: {len(idx)} class names for a model of {n} classes")
-    return idx
 
 
 class WindowDetector:
@@ -97,11 +74,10 @@ class WindowDetector:
         meta: dict | None = None,
         flip_scales: tuple[float, ...] = (),
         device: str | torch.device | None = None,
-        classes: tuple[int, ...] = (WINDOW,),
+        classes: tuple[str, ...] = ("window",),
     ):
         self.device = resolve_device(device)
-        # BOX_CLASSES index of each heatmap channel of the model
-        self.classes = np.asarray(classes, np.int64)
+        self.classes = tuple(classes)  # names of the heatmap channels
         self.model = model.eval().to(self.device)
         self.score_threshold = float(score_threshold)
         self.base_size = base_size
@@ -127,7 +103,6 @@ class WindowDetector:
             model.load_state_dict({k: v.float() for k, v in ckpt["state_dict"].items()})
         except Exception as e:  # noqa: BLE001
             raise ValueError(f"cannot load window detector weights {path}: {e}") from e
-        classes = checkpoint_classes(ckpt, path)
         thr = ckpt.get("score_threshold", DEFAULT_WINDOWNET_THRESHOLD)
         if flip_scales is None:
             flip_scales = tuple(ckpt.get("flip_scales", ()))
@@ -139,15 +114,15 @@ class WindowDetector:
         elif tuple(flip_scales) != tuple(ckpt.get("flip_scales", ())):
             logger.warning(f"{path}: no threshold calibrated for {mode}; using {thr:.3f}")
         model = fuse_batchnorm(model.eval())
-        meta = ckpt.get("meta", {})
-        return cls(model, thr, base_size, meta, flip_scales, device, classes)
+        classes = tuple(ckpt.get("classes", ("window",)))  # names, one per heatmap channel
+        return cls(model, thr, base_size, ckpt.get("meta", {}), flip_scales, device, classes)
 
     @torch.no_grad()
     def detect_single(
-        self, image: np.ndarray, scale: float, min_score: float
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Boxes, scores and classes of one scale in input-image pixels (before cross-scale
-        NMS)."""
+        self, image: np.ndarray, scale: float, min_score: float, with_classes: bool = False
+    ) -> tuple[np.ndarray, ...]:
+        """Detections of one scale in input-image pixels (before cross-scale NMS); with
+        ``with_classes`` the class indices (into ``self.classes``) come third."""
         h, w = image.shape[:2]
         long_side = None if self.base_size is None else self.base_size * scale
         if self.base_size is None and scale != 1.0:
@@ -155,7 +130,8 @@ class WindowDetector:
         img, _ = resize_to(image, long_side)
         ih, iw = img.shape[:2]
         if min(ih, iw) < MIN_SIDE:
-            return np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
+            empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+            return (*empty, np.zeros(0, np.int64)) if with_classes else empty
         fx, fy = iw / w, ih / h
         ph, pw = -ih % 32, -iw % 32
         x = torch.from_numpy(np.ascontiguousarray(img)).permute(2, 0, 1).float() / 255.0
@@ -163,13 +139,16 @@ class WindowDetector:
         out = self.model(x[None])[0]
         if scale in self.flip_scales:
             out = (out + mirror_output(self.model(x.flip(-1)[None])[0])) / 2
-        boxes, scores, head = decode(out, score_threshold=min_score, topk=1000, return_classes=True)
-        boxes, scores, classes = boxes.cpu(), scores.cpu(), self.classes[head.cpu().numpy()]
+        boxes, scores, cls = decode(out, score_threshold=min_score, topk=1000, with_classes=True)
+        boxes, scores, cls = boxes.cpu(), scores.cpu(), cls.cpu().numpy()
         boxes = unscale_boxes(boxes.numpy(), fx, fy)
         boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(-0.5, w - 0.5)
         boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(-0.5, h - 0.5)
         ok = ((boxes[:, 2] - boxes[:, 0]) >= 1) & ((boxes[:, 3] - boxes[:, 1]) >= 1)
-        return boxes[ok], scores.numpy().astype(np.float32)[ok], classes[ok]
+        scores = scores.numpy().astype(np.float32)
+        if with_classes:
+            return boxes[ok], scores[ok], cls[ok]
+        return boxes[ok], scores[ok]
 
 
 def detect(
@@ -183,31 +162,40 @@ def detect(
     """Detect objects at several scales, merge with NMS; boxes (M,4) xyxy f32, scores (M,) f32.
 
     `detector` is a detector object or a registry name ('windownet', 'mser');
-    `score_threshold` None uses the detector's calibrated operating threshold.
-    ``return_classes``: also the classes (M,) int64, indices into ``utils.classes.BOX_CLASSES``
-    (a detector whose ``detect_single`` gives boxes and scores only finds windows, class 0).
+    `score_threshold` None uses the detector's calibrated operating threshold. NMS runs per
+    class; ``return_classes`` adds the class index (M,) int64 into ``detector.classes``
+    (0 for single-class detectors).
     """
     if isinstance(detector, str):
         detector = get_detector(detector)
     image = as_rgb(image_rgb_uint8)
     thr = detector.score_threshold if score_threshold is None else float(score_threshold)
-    empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32), np.zeros(0, np.int64)
+    empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
+    if return_classes:
+        empty = (*empty, np.zeros(0, np.int64))
     if min(image.shape[:2]) < 2 or image.max() == image.min():
-        return empty if return_classes else empty[:2]  # blank / degenerate image
+        return empty  # blank / degenerate image
+    multi = len(getattr(detector, "classes", ("window",))) > 1
     all_b, all_s, all_c = [], [], []
     for s in scales:
-        out = detector.detect_single(image, float(s), thr)
-        all_b.append(out[0])
-        all_s.append(out[1])
-        all_c.append(out[2] if len(out) > 2 else np.full(len(out[0]), WINDOW, np.int64))
+        if multi:
+            b, sc, c = detector.detect_single(image, float(s), thr, with_classes=True)
+        else:
+            b, sc = detector.detect_single(image, float(s), thr)
+            c = np.zeros(len(sc), np.int64)
+        all_b.append(b)
+        all_s.append(sc)
+        all_c.append(c)
     boxes = np.concatenate(all_b).astype(np.float32).reshape(-1, 4)
     scores = np.concatenate(all_s).astype(np.float32)
-    classes = np.concatenate(all_c).astype(np.int64).reshape(-1)
+    cls = np.concatenate(all_c).astype(np.int64)
     if len(boxes) == 0:
-        return empty if return_classes else empty[:2]
-    keep = nms(boxes, scores, nms_iou)  # across classes: one object, one box
+        return empty
+    # per-class NMS: each class's boxes moved far from the others' so that none overlap
+    offset = (cls * (4.0 * float(max(image.shape[:2])) + 16.0))[:, None]
+    keep = nms(boxes + offset, scores, nms_iou)
     if return_classes:
-        return boxes[keep], scores[keep], classes[keep]
+        return boxes[keep], scores[keep], cls[keep]
     return boxes[keep], scores[keep]
 
 

@@ -1,8 +1,8 @@
 """WindowNet: a small CenterNet-style window detector in plain torch (no torchvision).
 
-Outputs at stride 4: a centre heatmap per class (logits, C channels, C = 1: windows), log
-width/height (2 channels, in units of output cells) and the sub-cell centre offset (2 channels,
-in cells). A config's ``num_classes`` (absent: 1) sets C.
+Outputs at stride 4: a centre heatmap per class (logits, ``n_classes`` channels, 1 for the
+window-only checkpoints), log width/height (2 channels, in units of output cells) and the
+sub-cell centre offset (2 channels, in cells), shared by the classes.
 """
 
 from __future__ import annotations
@@ -44,13 +44,13 @@ class WindowNet(nn.Module):
         widths: tuple[int, ...] = (24, 48, 96, 144, 192),
         blocks: tuple[int, ...] = (0, 1, 2, 2, 1),
         neck: int = 64,
-        num_classes: int = 1,
+        n_classes: int = 1,
     ):
         super().__init__()
+        self.n_classes = int(n_classes)
         self.config = {"widths": list(widths), "blocks": list(blocks), "neck": neck}
-        if num_classes != 1:
-            self.config["num_classes"] = int(num_classes)
-        self.num_classes = int(num_classes)
+        if self.n_classes != 1:
+            self.config["n_classes"] = self.n_classes
         stages = []
         cin = 3
         for w, b in zip(widths, blocks):
@@ -61,13 +61,13 @@ class WindowNet(nn.Module):
         # lateral 1x1 convs for strides 4, 8, 16, 32
         self.lateral = nn.ModuleList([nn.Conv2d(w, neck, 1) for w in widths[1:]])
         self.smooth = nn.ModuleList([conv_bn(neck, neck) for _ in widths[1:-1]])
-        self.head = nn.Sequential(conv_bn(neck, neck), nn.Conv2d(neck, num_classes + 4, 1))
+        self.head = nn.Sequential(conv_bn(neck, neck), nn.Conv2d(neck, self.n_classes + 4, 1))
         nn.init.constant_(self.head[-1].bias, 0.0)
         with torch.no_grad():
-            self.head[-1].bias[:num_classes] = -4.6  # prior 0.01 for the heatmap logits
+            self.head[-1].bias[: self.n_classes] = -4.6  # prior 0.01 for the heatmap logits
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,3,H,W) float in [0,1] -> (B,C+4,H/4,W/4): C heat logits, log w, log h, dx, dy."""
+        """(B,3,H,W) in [0,1] -> (B,C+4,H/4,W/4): C heat logits, log w, log h, dx, dy."""
         x = (x - 0.45) / 0.25
         feats = []
         for s in self.stages:
@@ -86,27 +86,33 @@ def build_model(config: dict | None = None) -> WindowNet:
     """WindowNet from a config dict (as stored in checkpoints) or the default."""
     if not config:
         return WindowNet()
-    widths, blocks = tuple(config["widths"]), tuple(config["blocks"])
-    return WindowNet(widths, blocks, int(config["neck"]), int(config.get("num_classes", 1)))
+    return WindowNet(
+        tuple(config["widths"]),
+        tuple(config["blocks"]),
+        int(config["neck"]),
+        int(config.get("n_classes", 1)),
+    )
 
 
 def decode(
-    out: torch.Tensor, score_threshold: float = 0.05, topk: int = 500, return_classes: bool = False
+    out: torch.Tensor, score_threshold: float = 0.05, topk: int = 500, with_classes: bool = False
 ) -> tuple[torch.Tensor, ...]:
-    """Decode one output map (C+4,h,w) into boxes (M,4) xyxy in input pixels and scores (M,)
-    (and the head's class index (M,) of each, with ``return_classes``)."""
+    """Decode one output map (C+4,h,w) into boxes (M,4) xyxy in input pixels and scores (M,).
+
+    Peaks are taken per class channel; with ``with_classes`` the channel index (M,) comes third.
+    """
     nc = out.shape[0] - 4
     heat = torch.sigmoid(out[:nc])
     peaks = F.max_pool2d(heat[None], 3, 1, 1)[0]
     heat = torch.where(peaks == heat, heat, torch.zeros_like(heat))
     h, w = heat.shape[-2:]
     flat = heat.flatten()
-    k = min(topk, flat.numel())
+    k = min(topk * nc, flat.numel())
     scores, idx = torch.topk(flat, k)
     keep = scores >= score_threshold
     scores, idx = scores[keep], idx[keep]
     cls = torch.div(idx, h * w, rounding_mode="floor")
-    idx = idx - cls * (h * w)
+    idx = idx - cls * h * w
     ys = torch.div(idx, w, rounding_mode="floor")
     xs = idx - ys * w
     lw = out[nc].flatten()[idx].clamp(-3.0, 6.0)
@@ -119,9 +125,7 @@ def decode(
     bw = torch.exp(lw) * STRIDE
     bh = torch.exp(lh) * STRIDE
     boxes = torch.stack([cx - bw / 2, cy - bh / 2, cx + bw / 2, cy + bh / 2], dim=1)
-    if return_classes:
-        return boxes, scores, cls
-    return boxes, scores
+    return (boxes, scores, cls) if with_classes else (boxes, scores)
 
 
 @torch.no_grad()
