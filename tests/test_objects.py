@@ -87,7 +87,8 @@ def fake_detector(monkeypatch):
     """Install the stand-in detector in the object stage (its ``detect`` can be replaced)."""
     mod = fake_detector_module()
     monkeypatch.setattr(dobj, "get_detector", lambda name, **kw: mod.get_detector(name))
-    monkeypatch.setattr(dobj, "detect", lambda *a, **kw: mod.detect(*a, **kw))
+    # the stand-ins give boxes and scores only: windows (the object stage asks for classes)
+    monkeypatch.setattr(dobj, "detect", lambda *a, return_classes=False, **kw: mod.detect(*a, **kw))
     return mod
 
 
@@ -157,6 +158,82 @@ def test_write_objects_roundtrip(tmp_path):
     assert io.names_in_store(path) == {"db/0001.png"}
     with pytest.raises(ValueError, match="descriptors"):
         io.write_objects(path, "bad", quads, np.ones(m), np.zeros(m), desc[:, :3])
+
+
+def test_box_class_roundtrip_and_stores_without_it(tmp_path):
+    """box_class round-trips; a store written without it, or before it existed, reads as
+    windows; classes outside BOX_CLASSES are refused naming the image."""
+    rng = np.random.default_rng(1)
+    m, d = 4, 19
+    quads = boxes_to_quads(rng.uniform(0, 100, (m, 4)))
+    desc = rng.normal(size=(d, m)).astype(np.float32)
+    path = tmp_path / "objects.h5"
+    args = (quads, rng.uniform(size=m), np.zeros(m), desc)
+    io.write_objects(path, "a.png", *args, box_class=np.array([0, 1, 2, 3]))
+    out = io.read_objects(path, "a.png")
+    assert out["box_class"].dtype == np.int8
+    np.testing.assert_array_equal(out["box_class"], [0, 1, 2, 3])
+    io.write_objects(path, "b.png", *args)  # written without the field: windows
+    np.testing.assert_array_equal(io.read_objects(path, "b.png")["box_class"], np.zeros(m))
+    io.write_objects(path, "c.png", *args, box_class=np.array([1, 1, 2, 0]))
+    with h5py.File(path, "a") as f:  # a store from before object classes
+        del f["c.png"]["box_class"]
+    old = io.read_objects(path, "c.png")
+    np.testing.assert_array_equal(old["box_class"], np.zeros(m))
+    np.testing.assert_allclose(old["boxes"], quads)
+    with pytest.raises(ValueError, match="bad.png.*box_class"):
+        io.write_objects(path, "bad.png", *args, box_class=np.array([0, 1, 4, 0]))
+    with pytest.raises(ValueError, match="bad.png.*box_class"):
+        io.write_objects(path, "bad.png", *args, box_class=np.array([0, 1]))
+
+
+def test_detector_classes_reach_the_store(tmp_path, monkeypatch):
+    """A multi-class detector's class names map onto BOX_CLASSES in the store; a class the
+    store does not know is refused naming the detector."""
+    mod = fake_detector_module()
+    multi = types.SimpleNamespace(name="multi", classes=("window", "sign", "door"))
+
+    def detect(image, detector, scales=(1.0,), return_classes=False, **kw):
+        boxes, scores = mod.detect(image, detector, scales)
+        order = np.lexsort((boxes[:, 1], boxes[:, 0]))  # left to right: classes 0, 1, 2, 0, ...
+        cls = np.empty(len(boxes), np.int64)
+        cls[order] = np.arange(len(boxes)) % 3
+        return (boxes, scores, cls) if return_classes else (boxes, scores)
+
+    monkeypatch.setattr(dobj, "get_detector", lambda name, **kw: multi)
+    monkeypatch.setattr(dobj, "detect", detect)
+    images = tmp_path / "images"
+    names = write_images(images, 1)
+    conf = {**RAW_CONF, "geometry": {"sources": ["O"]}}
+    out = io.read_objects(dobj.main(conf, images, objects_path=tmp_path / "o.h5"), names[0])
+    _, gt = facade_image(0)
+    order = np.lexsort((gt[:, 1], gt[:, 0]))
+    iou = quad_iou(boxes_to_quads(gt[order]), out["boxes"])
+    assert (iou.max(1) > 0.8).all()
+    np.testing.assert_array_equal(out["box_class"][iou.argmax(1)], [0, 2, 1, 0, 2, 1])
+    multi.classes = ("window", "tree")
+    with pytest.raises(ValueError, match="multi.*tree"):
+        dobj.ObjectPipeline(conf)
+
+
+def test_import_detections_keeps_classes(tmp_path):
+    """Class names in external detections reach the store's box_class (none given: window)."""
+    images = tmp_path / "images"
+    names = write_images(images, 1)
+    _, gt = facade_image(0)
+    cls = ["window", "door", "sign", "", "window", "arch"]
+    lines = [f"{names[0]} {b[0]} {b[1]} {b[2]} {b[3]} 0.9 {c}".strip() for b, c in zip(gt, cls)]
+    tpath = tmp_path / "dets.txt"
+    tpath.write_text("\n".join(lines) + "\n")
+    conf = {**RAW_CONF, "geometry": {"sources": ["O"]}}
+    out = io.read_objects(dobj.import_detections(tpath, images, tmp_path / "o.h5", conf), names[0])
+    iou = quad_iou(boxes_to_quads(gt), out["boxes"])
+    assert (iou.max(1) > 0.9).all()
+    np.testing.assert_array_equal(out["box_class"][iou.argmax(1)], [0, 1, 2, 0, 0, 3])
+    bad = tmp_path / "bad.txt"
+    bad.write_text(f"{names[0]} 1 2 30 40 0.5 tree\n")
+    with pytest.raises(ValueError, match="bad.txt:1.*tree"):
+        external.read_detections(bad)
 
 
 def test_pipeline_resumes_and_skips(tmp_path, fake_detector, monkeypatch):
