@@ -46,8 +46,8 @@ def code_blocks(path: Path) -> list[tuple[str, str, str | None, int]]:
     ]
 
 
-def run_blocks(path: Path, work: Path, monkeypatch) -> int:
-    """Run a file's bash and python blocks in work, in order; the number run."""
+def run_blocks(path: Path, work: Path, monkeypatch) -> list[str]:
+    """Run a file's bash and python blocks in work, in order; each bash block's stdout."""
     weights = SHARED / "weights"
     have_weights = (weights / "aliked").is_dir()
     shim = work / ".bin"
@@ -65,7 +65,7 @@ def run_blocks(path: Path, work: Path, monkeypatch) -> int:
         monkeypatch.setenv("OGUL_WEIGHTS_DIR", str(weights))
     monkeypatch.chdir(work)
     namespace: dict = {"__name__": f"docs_{path.stem}"}
-    ran = 0
+    outputs = []
     for lang, code, tag, line in code_blocks(path):
         where = f"{path.relative_to(ROOT)}:{line}"
         if lang not in ("bash", "python") or tag == "no-test":
@@ -84,17 +84,24 @@ def run_blocks(path: Path, work: Path, monkeypatch) -> int:
             assert proc.returncode == 0, (
                 f"{where} failed:\n{proc.stdout[-2000:]}{proc.stderr[-3000:]}"
             )
+            outputs.append(proc.stdout)
         else:
             exec(compile(code, where, "exec"), namespace)  # noqa: S102
-        ran += 1
-    return ran
+    return outputs
 
 
+@pytest.mark.slow
 def test_readme_commands_and_snippets_run(tmp_path, monkeypatch):
-    """The README's quick start on the tiny city: the demo, the CLI stages, the Python ones."""
-    ran = run_blocks(ROOT / "README.md", tmp_path, monkeypatch)
-    assert ran >= 3
-    # the demo wrote its table, and the Python quick start its evaluation
+    """The README's quick start on the tiny city: the demo, the CLI stages, the Python ones.
+
+    About 55 s of CPU on the 2-core machine: the object stage runs twice (the demo's
+    weight-free boxes, then ``ogul run --conf sift-ogul``'s ALIKED ones); every later stage
+    resumes from those stores.
+    """
+    outputs = run_blocks(ROOT / "README.md", tmp_path, monkeypatch)
+    demo = outputs[0]
+    assert "sift+ogul" in demo and "night" in demo  # the recall table
+    assert "--city tiny is a smoke test" in demo.splitlines()[-1]  # and what it is worth
     assert (tmp_path / "outputs" / "tiny" / "results.json").is_file()
 
 
