@@ -31,16 +31,20 @@ def run_city(
     """
     from .synth import generate_city
 
+    confs = {}
+    for method in methods:
+        conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
+        conf["pairs"] = {"query": pairs}
+        conf["verbose"] = verbose
+        pipeline.check_weights(pipeline.resolve(conf))  # every method's, before any work
+        confs[method] = conf
     city_dir = out / "city"
     t = time.time()
     if not (city_dir / "scene.json").exists():
         generate_city(city_dir, city_conf)
     logger.info("City ready in %.1f s: %s", time.time() - t, city_dir)
     summaries = {}
-    for method in methods:
-        conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
-        conf["pairs"] = {"query": pairs}
-        conf["verbose"] = verbose
+    for method, conf in confs.items():
         logger.info("=== %s ===", method)
         summaries[method] = pipeline.run(conf, city_dir, out / "outputs")
     return summaries

@@ -153,6 +153,15 @@ def test_run_fails_on_weights_before_any_stage(photos, no_weights, tmp_path):
     assert not outputs.exists() or not any(outputs.rglob("*.bin"))
 
 
+def test_demo_checks_every_methods_weights_before_the_city(no_weights, tmp_path):
+    empty, env = no_weights
+    methods = "sift+nn-mutual,aliked+nn-mutual"
+    out = tmp_path / "demo"
+    argv = ["--city", "tiny", "--out", str(out), "--methods", methods, "--weights-dir", str(empty)]
+    assert_weights_error(ogul("demo", *argv, env=env))
+    assert not (out / "city").exists()  # not even the city was generated
+
+
 def test_wxbs_checks_every_methods_weights_before_the_first(wxbs_root, no_weights, tmp_path):
     empty, env = no_weights
     out = tmp_path / "res" / "wxbs.json"
