@@ -102,6 +102,13 @@ def test_help_lists_every_command_with_a_description():
     assert all(len(text.split()) >= 3 for text in listed.values())
 
 
+def test_the_command_line_starts_without_torch():
+    """`ogul --help`, pairs-poses and evaluate stay fast: the CLI module imports no torch."""
+    code = "import sys, ogul_hloc.cli; sys.exit('torch' in sys.modules)"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    assert subprocess.run([sys.executable, "-c", code], env=env, timeout=60).returncode == 0
+
+
 def test_benchmark_help_and_unknown_command(capsys):
     assert cli.main(["benchmark", "--help"]) == 0
     text = capsys.readouterr().out

@@ -16,8 +16,6 @@ import os
 import warnings
 from pathlib import Path
 
-import torch
-
 WEIGHTS_DIR_ENV = "OGUL_WEIGHTS_DIR"
 ALIKED_MODELS = ("aliked-t16", "aliked-n16", "aliked-n16rot", "aliked-n32")
 
@@ -61,6 +59,7 @@ def weights_file(kind: str, filename: str, weights: str | Path | None = None) ->
 def load_aliked(model_name: str, weights: str | Path | None = None, **kwargs):
     """kornia's ALIKED in eval mode, from a local file when one is given or configured, else
     downloaded by kornia's pretrained loader."""
+    import torch
     from kornia.feature import ALIKED
 
     if model_name not in ALIKED_MODELS:
@@ -101,6 +100,8 @@ def check_aliked(model_name: str, weights: str | Path | None = None) -> None:
         raise ValueError(f"Unknown ALIKED model {model_name}; expected one of {ALIKED_MODELS}")
     if weights_file("aliked", f"{model_name}.pth", weights) is not None:
         return
+    import torch  # only here: the CLI imports this module for its option alone
+
     if (Path(torch.hub.get_dir()) / "checkpoints" / f"{model_name}.pth").is_file():
         return
     load_aliked(model_name)
