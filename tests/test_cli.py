@@ -102,6 +102,13 @@ def test_help_lists_every_command_with_a_description():
     assert all(len(text.split()) >= 3 for text in listed.values())
 
 
+def test_the_command_line_starts_without_torch():
+    """`ogul --help`, pairs-poses and evaluate stay fast: the CLI module imports no torch."""
+    code = "import sys, ogul_hloc.cli; sys.exit('torch' in sys.modules)"
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    assert subprocess.run([sys.executable, "-c", code], env=env, timeout=60).returncode == 0
+
+
 def test_benchmark_help_and_unknown_command(capsys):
     assert cli.main(["benchmark", "--help"]) == 0
     text = capsys.readouterr().out
@@ -151,6 +158,15 @@ def test_run_fails_on_weights_before_any_stage(photos, no_weights, tmp_path):
     # nothing was extracted, matched or reconstructed
     assert not outputs.exists() or not any(outputs.rglob("*.h5"))
     assert not outputs.exists() or not any(outputs.rglob("*.bin"))
+
+
+def test_demo_checks_every_methods_weights_before_the_city(no_weights, tmp_path):
+    empty, env = no_weights
+    methods = "sift+nn-mutual,aliked+nn-mutual"
+    out = tmp_path / "demo"
+    argv = ["--city", "tiny", "--out", str(out), "--methods", methods, "--weights-dir", str(empty)]
+    assert_weights_error(ogul("demo", *argv, env=env))
+    assert not (out / "city").exists()  # not even the city was generated
 
 
 def test_wxbs_checks_every_methods_weights_before_the_first(wxbs_root, no_weights, tmp_path):
