@@ -284,6 +284,29 @@ def test_hypothesis_census_on_a_facade_with_known_homography():
     assert none["rank_by_support"] is None and none["rank_by_evidence"] is None
 
 
+def test_anchor_pair_ground_truth_and_census():
+    """The generated door/sign facade: exact GT box pairs of one class each; on a pair whose
+    grid shift out-supports the truth as windows, the door and sign rank the truth first."""
+    from ogul_hloc.benchmarks.anchors import anchor_census
+    from ogul_hloc.geometry.quads import quad_iou
+    from ogul_hloc.synth.facade_pair import make_anchor_pair
+
+    s = make_anchor_pair(4, corner_noise=0.0)
+    assert np.bincount(s["classes"]).tolist()[1:] == [1, 1]  # one door, one sign
+    g = s["box_gt"]
+    q0, q1 = s["objects0"]["boxes"][g[:, 0]], s["objects1"]["boxes"][g[:, 1]]
+    pq = project(s["H"], q0.reshape(-1, 2))[0].reshape(-1, 4, 2)
+    np.testing.assert_allclose(np.diag(quad_iou(pq, q1)), 1.0, atol=1e-3)
+    np.testing.assert_array_equal(
+        s["objects0"]["box_class"][g[:, 0]], s["objects1"]["box_class"][g[:, 1]]
+    )
+    c = anchor_census(1, seed=4, corner_noise=0.0)["counts"]
+    assert c["windows_right_supported"] == c["classes_right_supported"] == 1
+    assert c["windows_ranked_first"] == 0 and c["classes_ranked_first"] == 1
+    assert c["fixed_by_classes"] == 1 and c["broken_by_classes"] == 0
+    assert c["windows_match_first_right"] == 0 and c["classes_match_first_right"] == 1
+
+
 def test_preemptive_scoring_recovers_a_large_facade():
     s = make_facade_pair(1, grid=(8, 12), n_distractors=10, n_points=10, n_clutter=10)
     full = match_boxes(s["objects0"], s["objects1"], {"max_projections": 10**9})

@@ -18,10 +18,12 @@ from ..ogul.homography import fit_homography, project
 from ..ogul.object_matching import (
     _greedy_one_to_one,
     _plausible_hypotheses,
+    anchor_classes,
     box_classes,
     score_hypotheses,
 )
 from ..ogul.verify import STATUS_NAMES
+from ..utils.classes import BOX_CLASSES
 
 
 def transfer_errors(H: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
@@ -143,7 +145,7 @@ def hypothesis_census(
         return float(np.median(transfer_errors(Hj, corrs[inside, :2], corrs[inside, 2:])))
 
     single = correct_single = 0
-    sup, iou_sum, err, b0s, b1s = [], [], [], [], []
+    sup, iou_sum, err, b0s, b1s, anchors = [], [], [], [], [], []
     for h, (b0, b1, q) in enumerate(sets):
         if len(b0) < conf["min_support"]:
             single += 1
@@ -157,10 +159,16 @@ def hypothesis_census(
         err.append(np.nan if e is None else e)
         b0s.append(b0)
         b1s.append(b1)
+        anchors.append(int(anchor_classes(np.zeros(len(b0), np.int64), b0, cls, 1)[0]))
     err = np.array(err, np.float64)
     sup = np.array(sup, np.int64)
     right = np.nan_to_num(err, nan=np.inf) < r
     wrong = np.nan_to_num(err, nan=-np.inf) >= r
+    # support first, then distinct anchor classes, summed IoU breaking ties (each < 1)
+    frac = np.array(iou_sum) / (sup.max(initial=0) + 1.0)
+    anchors = np.array(anchors, np.int64)
+    if anchors.any():  # at most len(BOX_CLASSES) - 1 distinct anchor classes
+        frac = (anchors + frac) / len(BOX_CLASSES)
     out.update(
         {
             "single_box": single,
@@ -170,10 +178,8 @@ def hypothesis_census(
             "correct": int(right.sum()),
             "max_support_correct": int(sup[right].max()) if right.any() else None,
             "max_support_wrong": int(sup[wrong].max()) if wrong.any() else None,
-            # support first, summed IoU breaking ties (< support, so < max support + 1)
-            "rank_by_support": _rank_of_best(
-                sup + np.array(iou_sum) / (sup.max(initial=0) + 1.0), right
-            ),
+            "rank_by_support": _rank_of_best(sup + frac, right),
+            "anchor_classes_correct": int(anchors[right].max()) if right.any() else None,
         }
     )
     if rank is not None:

@@ -209,3 +209,89 @@ def recall_precision(matches0: np.ndarray, gt: np.ndarray) -> tuple[float, float
     correct = matches0[gt[:, 0]] == gt[:, 1]
     n = int((matches0 >= 0).sum())
     return float(correct.mean()) if len(gt) else 0.0, float(correct.sum() / max(n, 1))
+
+
+def make_anchor_pair(
+    seed: int = 0,
+    image_size: tuple[int, int] = (1024, 768),
+    corner_noise: float = 1.0,
+    miss_rate: float = 0.1,
+    n_distractors: int = 3,
+    box_desc_noise: float = 0.3,
+    perspective: float = 0.06,
+) -> dict:
+    """A window grid with a door and a shop sign on its ground floor, seen partly by two views.
+
+    Each view sees all columns or all but one at an end (a one-column shift of the grid then
+    supports about as many windows as the truth), misses each box with ``miss_rate``,
+    and adds distractor windows; window descriptors are alike (a facade's windows look alike),
+    the door's and the sign's their own. Returns H (image 0 to 1), objects0/1 with
+    ``box_class`` (utils.classes indices), box_gt (M,2) true box pairs and facade_pts0 (GT
+    points of the facade in image 0 for transfer errors), as ``make_facade_pair``.
+    """
+    rng = np.random.default_rng(seed)
+    rows, cols = int(rng.integers(2, 5)), int(rng.integers(5, 10))
+    door, sign = rng.choice(cols, 2, replace=False)
+    # facade units: a cell is 1 x 1 of a (cols x rows+1) facade; the ground floor is row `rows`
+    items = [((c + 0.25, r + 0.2, 0.5, 0.55), 0) for r in range(rows) for c in range(cols)]
+    items += [((c + 0.25, rows + 0.35, 0.5, 0.5), 0) for c in range(cols) if c not in (door, sign)]
+    items += [((door + 0.3, rows + 0.15, 0.4, 0.85), 1), ((sign + 0.05, rows + 0.05, 0.9, 0.2), 2)]
+    items += [((sign + 0.2, rows + 0.4, 0.6, 0.5), 0)]  # the shop window under the sign
+    rect = np.array([[[u, v], [u + w, v], [u + w, v + h], [u, v + h]] for (u, v, w, h), _ in items])
+    cls = np.array([c for _, c in items], np.int8)
+    e = _unit(rng.normal(size=(64, 3)))  # one look per class, each box a noisy copy
+    out: dict = {"classes": cls}
+    views = []
+    for _ in range(2):
+        width = cols - int(rng.integers(0, 2))  # all columns, or all but the first or last
+        start = int(rng.integers(0, cols - width + 1))
+        # the facade part seen maps onto most of the image
+        G = _facade_to_image(rng, image_size, perspective)
+        S = np.array([[1 / width, 0, -start / width], [0, 1 / (rows + 1), 0], [0, 0, 1]])
+        G = G @ S
+        seen = (rect[:, :, 0].min(1) >= start) & (rect[:, :, 0].max(1) <= start + width)
+        seen &= rng.random(len(rect)) >= miss_rate
+        ids = np.nonzero(seen)[0]
+        q = project(G, rect[ids].reshape(-1, 2))[0].reshape(-1, 4, 2)
+        q = q + rng.normal(0, corner_noise, q.shape)
+        d = _unit(e[:, cls[ids]] + box_desc_noise * _unit(rng.normal(size=(64, len(ids)))))
+        c = rng.uniform([80, 80], [image_size[0] - 80, image_size[1] - 80], (n_distractors, 1, 2))
+        sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)[None]
+        q = np.concatenate([q, c + rng.uniform(15, 40, (n_distractors, 1, 1)) * sq])
+        d = np.concatenate([d, _unit(e[:, [0] * n_distractors])], 1)
+        ids = np.concatenate([ids, -1 - np.arange(n_distractors)])
+        perm = rng.permutation(len(q))
+        q, d, ids = q[perm], d[:, perm], ids[perm]
+        n = len(q)
+        views.append(
+            (
+                G,
+                ids,
+                (start, start + width),
+                {
+                    "boxes": q.astype(np.float32),
+                    "box_scores": np.ones(n, np.float32),
+                    "box_source": np.zeros(n, np.uint8),
+                    "box_descriptors": d.astype(np.float32),
+                    "box_class": np.where(ids >= 0, cls[np.maximum(ids, 0)], 0).astype(np.int8),
+                },
+            )
+        )
+    (G0, ids0, span0, o0), (G1, ids1, span1, o1) = views
+    H = G1 @ np.linalg.inv(G0)
+    pos1 = {int(i): j for j, i in enumerate(ids1) if i >= 0}
+    gt = [(i, pos1[int(b)]) for i, b in enumerate(ids0) if b >= 0 and int(b) in pos1]
+    # GT points: the facade part both views see
+    lo, hi = max(span0[0], span1[0]), min(span0[1], span1[1])
+    fp = np.c_[rng.uniform(lo, max(hi, lo + 1e-3), 200), rng.uniform(0, rows + 1, 200)]
+    out.update(
+        {
+            "H": H / H[2, 2],
+            "objects0": o0,
+            "objects1": o1,
+            "box_gt": np.array(gt, np.int64).reshape(-1, 2),
+            "facade_pts0": project(G0, fp)[0],
+            "image_size": image_size,
+        }
+    )
+    return out
