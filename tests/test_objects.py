@@ -234,6 +234,25 @@ def test_import_detections_keeps_classes(tmp_path):
     bad.write_text(f"{names[0]} 1 2 30 40 0.5 tree\n")
     with pytest.raises(ValueError, match="bad.txt:1.*tree"):
         external.read_detections(bad)
+    coco = {
+        "images": [{"id": 1, "file_name": "a.png"}],
+        "categories": [{"id": 7, "name": "door"}, {"id": 9, "name": "window"}],
+        "annotations": [
+            {"image_id": 1, "bbox": [0, 0, 5, 9], "category_id": 7},
+            {"image_id": 1, "bbox": [9, 0, 5, 5], "category_id": 9},
+            {"image_id": 1, "bbox": [20, 0, 5, 5], "category": "sign", "score": 0.5},
+            {"image_id": 1, "bbox": [30, 0, 5, 5]},
+        ],
+    }
+    cpath = tmp_path / "c.json"
+    cpath.write_text(json.dumps(coco))
+    boxes, scores, classes = external.read_detections(cpath)["a.png"]
+    np.testing.assert_array_equal(classes, [1, 0, 2, 0])
+    np.testing.assert_allclose(boxes[0], [0, 0, 5, 9])
+    coco["annotations"][0]["category_id"] = 8
+    cpath.write_text(json.dumps(coco))
+    with pytest.raises(ValueError, match="c.json.*category_id"):
+        external.read_detections(cpath)
 
 
 def test_pipeline_resumes_and_skips(tmp_path, fake_detector, monkeypatch):
