@@ -229,7 +229,9 @@ def test_checkpoint_classes_reach_the_detections(tmp_path):
     img = np.random.default_rng(0).integers(0, 255, (128, 128, 3), np.uint8)
     boxes, _, cls = detect(img, det, scales=(1.0,), score_threshold=0.5, return_classes=True)
     np.testing.assert_array_equal(cls, [1, 0, 2])  # by score: sign, window, door
-    np.testing.assert_allclose(boxes[0], [12 * 4 + 1.5 - 10, 10 * 4 + 1.5 - 6, 59.5, 47.5])
+    # the map is rounded to detector.MAP_STEP before decoding: sizes move by well under 0.01 px
+    expected = [12 * 4 + 1.5 - 10, 10 * 4 + 1.5 - 6, 59.5, 47.5]
+    np.testing.assert_allclose(boxes[0], expected, atol=0.01)
     np.testing.assert_allclose(boxes[1], boxes[2])
     assert len(detect(img, det, scales=(1.0,), score_threshold=0.5)) == 2  # boxes, scores
     # mirroring negates the x offset, the channel after the log sizes
