@@ -225,3 +225,17 @@ def test_benchmark_detection_cli_yolo(tmp_path, capsys):
     assert main(cmd[3:]) == 2
     err = capsys.readouterr().err
     assert "img_1.txt" in err and len(err.strip().splitlines()) == 1
+
+
+def test_pairs_keep_stems_with_dots(tmp_path):
+    """Split names are stems that may contain dots (LabelMeFacade 'img-10.21op3-p-016t000')."""
+    from ogul_hloc.benchmarks.detection import _pairs
+
+    (tmp_path / "images").mkdir()
+    (tmp_path / "labels").mkdir()
+    for stem in ("img-10.21op3-p-016t000", "plain"):
+        (tmp_path / "images" / f"{stem}.jpg").write_bytes(b"x")
+        write_yolo(tmp_path / "labels" / f"{stem}.txt", [(0, 0.5, 0.5, 0.1, 0.1)])
+    stems = ["img-10.21op3-p-016t000", "plain.jpg"]
+    got = _pairs(tmp_path / "images", tmp_path / "labels", None, "yolo", stems)
+    assert [n for n, _ in got] == ["img-10.21op3-p-016t000.jpg", "plain.jpg"]

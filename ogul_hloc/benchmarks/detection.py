@@ -49,7 +49,8 @@ def _pairs(
     for d in (images_dir, labels_dir):
         if not d.is_dir():
             raise FileNotFoundError(f"benchmark folder not found: {d}")
-    want = None if stems is None else {Path(s).stem for s in stems}
+    # names may be stems ("a.21op7-p-139t000") or file names: strip image extensions only
+    want = None if stems is None else {_stem(s) for s in stems}
     out = []
     for p in sorted(images_dir.iterdir()):
         lab = label_file(labels_dir, p.stem, fmt)
@@ -58,6 +59,12 @@ def _pairs(
     if not out:
         raise ValueError(f"no image/label pairs ({fmt}) in {images_dir} and {labels_dir}")
     return out[:max_images] if max_images else out
+
+
+def _stem(name: str) -> str:
+    """A name without its image extension (stems may contain dots)."""
+    suffix = Path(name).suffix
+    return name[: -len(suffix)] if suffix.lower() in IMAGE_EXTS else name
 
 
 def render_night(img: np.ndarray, name: str) -> np.ndarray:
