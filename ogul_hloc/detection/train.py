@@ -6,9 +6,9 @@ python -m ogul_hloc.detection.train --data ../shared/data/labelmefacade \
     --until 17:00 --threads 1
 python -m ogul_hloc.detection.train ... --resume /work/train-ckpt/multi.pt.resume.pt
 
-Without ``--spb`` and ``--classes`` it trains the single-class window detector on LabelMeFacade
-as before. Splits come from ``splits/scene_split.json`` (``--split`` names an older
-LabelMeFacade-only split file instead). Validation (the operating threshold) uses val only.
+Without ``--spb``, ``--classes`` and ``--resume`` it trains the single-class window detector
+on LabelMeFacade as before (``labelmefacade_split.json`` or ``--split``); otherwise the splits
+come from ``splits/scene_split.json``. Validation (the operating threshold) uses val only.
 """
 
 from __future__ import annotations
