@@ -57,6 +57,11 @@ METHODS: dict[str, dict[str, Any]] = {
     "sift+ogul-s2": _matcher_ablation(
         "s2", unverified="drop", fallback_ratio_threshold=0.8, nn=NN_RATIO
     ),
+    # no verified homography -> exactly the fallback NN (mutual, ratio 0.95)
+    "sift+ogul-s4": _matcher_ablation("s4", nn_below_evidence=True),
+    # an unverified homography adds matches only at evidence z >= 2 (verified: 2.5); a pair
+    # with none left: exactly the fallback NN
+    "sift+ogul-s5": _matcher_ablation("s5", evidence_level=2.0),
     "sift+ogul-s3": _matcher_ablation("s3", unverified="drop", fallback_ratio_threshold=0.8),
     "aliked+ogul-s2": _ogul(
         features="aliked-n16",

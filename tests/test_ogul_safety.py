@@ -42,3 +42,20 @@ def test_verified_homographies_still_guide(night_pair):
     ref = NearestNeighbor({"ratio_threshold": 0.8})(data)
     assert len(out["diagnostics"]["homographies"]) > 0
     assert (out["matches0"] >= 0).sum() > (ref["matches0"] >= 0).sum()
+
+
+@pytest.fixture(scope="module")
+def dusk_pair() -> dict:
+    return make_facade_pair(1, grid=(3, 4), n_points=1500, n_clutter=1000, desc_noise1=2.0)
+
+
+@pytest.mark.parametrize("keep_mutual", [False, True])
+def test_every_nn_match_is_kept(dusk_pair, keep_mutual):
+    """OGuL's output holds every NN-ratio match (SIFT conf) / every mutual NN match
+    (``keep_mutual_nn``, the ALIKED conf), with homographies guiding the rest."""
+    data = matcher_data(dusk_pair, True)
+    out = OGuL({"keep_mutual_nn": keep_mutual})(data)["matches0"][0]
+    ref = NearestNeighbor({"ratio_threshold": None if keep_mutual else 0.8})(data)["matches0"][0]
+    kept = ref >= 0
+    assert kept.sum() >= 10 and torch.equal(out[kept], ref[kept])
+    assert (out >= 0).sum() > kept.sum()  # and guided matches beyond them

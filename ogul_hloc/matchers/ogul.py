@@ -94,6 +94,9 @@ class OGuL(BaseModel):
         # a pair where no homography is verified gets exactly the fallback NN matches (the
         # unverified homographies add nothing there)
         "nn_below_evidence": False,
+        # an unverified homography whose evidence z-score is below this level adds nothing (None:
+        # every unverified one may add); a pair left without homographies gets the fallback NN
+        "evidence_level": None,
         # add the ``diagnostics`` arrays to the output
         "return_diagnostics": True,
         # where the descriptor similarity runs (None: CUDA when available); the rest is CPU
@@ -160,6 +163,8 @@ class OGuL(BaseModel):
         chk = self._check_candidates(data, cand, obj0, obj1, kp0, kp1, sim, clock)
         if self.conf["nn_below_evidence"] and not chk["trusted"].any():
             chk = _without_homographies(chk)
+        elif self.conf["evidence_level"] is not None:
+            chk = _above_evidence(chk, float(self.conf["evidence_level"]))
         st = _PairMatches.empty(len(kp0), chk["boxes"].homographies)
         r_cand = np.full(len(cand), np.nan)
         if len(chk["boxes"]):
@@ -429,17 +434,30 @@ def _check_box_descriptors(obj0: dict, obj1: dict, name0, name1) -> None:
 
 def _without_homographies(chk: dict) -> dict:
     """``chk`` with no kept homography (the unverified ones dropped): the pair gets NN."""
-    drop = chk["kept_ids"]
+    return _kept_subset(chk, np.zeros(len(chk["kept_ids"]), bool))
+
+
+def _above_evidence(chk: dict, level: float) -> dict:
+    """``chk`` without the unverified homographies whose evidence z-score is below ``level``."""
+    z = np.nan_to_num(np.asarray(chk["score"], np.float64)[chk["kept_ids"]], nan=-np.inf)
+    return _kept_subset(chk, chk["trusted"] | (z >= level))
+
+
+def _kept_subset(chk: dict, keep: np.ndarray) -> dict:
+    """``chk`` with only the kept homographies where ``keep`` (the others become rejected)."""
+    if keep.all():
+        return chk
+    ids = np.nonzero(keep)[0]
+    drop = chk["kept_ids"][~keep]
     status = chk["status"].copy()
-    status[drop[status[drop] == STATUS_UNVERIFIED]] = STATUS_REJECTED
-    none = np.zeros(0, np.int64)
+    status[drop] = STATUS_REJECTED
     return {
         **chk,
-        "boxes": _subset_boxes(chk["boxes"], none),
-        "hulls": [],
-        "kept_ids": none,
+        "boxes": _subset_boxes(chk["boxes"], ids),
+        "hulls": [chk["hulls"][i] for i in ids],
+        "kept_ids": chk["kept_ids"][ids],
         "status": status,
-        "trusted": np.zeros(0, bool),
+        "trusted": chk["trusted"][ids],
     }
 
 
