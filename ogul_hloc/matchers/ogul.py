@@ -63,7 +63,13 @@ class OGuL(BaseModel):
     ``r_search_refined``. Guided matches of verified homographies may replace NN matches;
     unverified ones only add matches to features NN left unmatched (``unverified``). NN
     matching fills in the rest (a pair with no kept homography: NN with the ratio test
-    ``fallback_ratio_threshold``). Conf keys are documented where they are defined
+    ``fallback_ratio_threshold``). Guarantee (issue 24): OGuL's matches always contain every
+    NN-ratio match (mutual, ratio 0.8; with ``keep_mutual_nn``, the ALIKED conf, every mutual NN
+    match), and a pair on which no box homography is kept gets exactly NN's matches (mutual;
+    ratio ``fallback_ratio_threshold``: 0.95 SIFT, none ALIKED), so a wrong homography can add
+    matches but never take one of those away. ``nn_below_evidence`` / ``evidence_level``
+    (off: measured, not kept) make a pair without a verified / supported homography NN.
+    Conf keys are documented where they are defined
     (``ogul.object_matching.BOX_MATCH_DEFAULTS``, ``ogul.guided.GUIDED_DEFAULTS``,
     ``ogul.verify.VERIFY_DEFAULTS``, ``ogul.refine.REFINE_DEFAULTS``, and below).
     ``timings``: seconds per stage of the call (similarity, boxes, verification, top-k,
