@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from .. import detect_objects, extract_features, logger, match_features
+from .. import logger
 from ..methods import METHODS
 from ..utils.io import read_image, read_objects
 from . import wxbs, wxbs_diagnose
@@ -468,20 +468,10 @@ def run_method(
     """Per-pair metrics of one method ({pair id: {...}}), with the census for OGuL methods
     (shared through ``census_cache`` by methods of one object store and census conf)."""
     census_cache = {} if census_cache is None else census_cache
-    confs = wxbs.method_stage_confs(method, weights_dir)
-    fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
     images = sorted({n for r in records for n in r["names"]})
-    feats = extract_features.main(
-        fconf, image_dir, image_list=images, feature_path=work / f"{fconf['output']}.h5"
-    )
-    if oconf is not None:
-        objects = detect_objects.main(
-            oconf, image_dir, image_list=images, objects_path=work / f"{oconf['output']}.h5"
-        )
-        mconf["model"]["objects"] = str(objects)
-        mconf["model"].setdefault("images", str(image_dir))
-    model = match_features.build_matcher(mconf)
-    cache = match_features.FeatureCache()
+    prepared = wxbs.prepare_method(method, image_dir, work, images, weights_dir)
+    confs, feats, objects, model, cache = prepared
+    oconf = confs["objects"]
     key = hashlib.sha1(json.dumps([confs, USAC, CORRECT_PX], default=str).encode())
     key.update(_code_hash().encode())
     key = key.hexdigest()

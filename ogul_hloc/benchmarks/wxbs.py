@@ -160,6 +160,27 @@ def match_pair(model, cache, feats: Path, a: str, b: str):
     return f0["keypoints"][idx], f1["keypoints"][m0[idx]], dt, diagnostics, data
 
 
+def prepare_method(
+    method: str, root: Path, work: Path, images: list[str], weights_dir: Path | None
+) -> tuple[dict, Path, Path | None, Any, Any]:
+    """A method's stores for ``images`` under ``work`` (features, objects where it has them),
+    its matcher and a feature cache: ``(confs, features, objects or None, matcher, cache)``."""
+    confs = method_stage_confs(method, weights_dir)
+    fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
+    objects = None
+    feats = extract_features.main(
+        fconf, root, image_list=images, feature_path=work / f"{fconf['output']}.h5"
+    )
+    if oconf is not None:
+        objects = detect_objects.main(
+            oconf, root, image_list=images, objects_path=work / f"{oconf['output']}.h5"
+        )
+        mconf["model"]["objects"] = str(objects)
+        mconf["model"].setdefault("images", str(root))
+    model = match_features.build_matcher(mconf)
+    return confs, feats, objects, model, match_features.FeatureCache()
+
+
 def run_method(
     method: str,
     root: Path,
@@ -172,20 +193,9 @@ def run_method(
     """Per-pair recall (mean and spread over the RANSAC states), match count and time of one
     method ({pair id: {...}}); with diagnose, an OGuL pair also gets ``"homographies"`` and
     ``"hypotheses"`` (``wxbs_diagnose``)."""
-    confs = method_stage_confs(method, weights_dir)
-    fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
     images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
-    feats = extract_features.main(
-        fconf, root, image_list=images, feature_path=work / f"{fconf['output']}.h5"
-    )
-    if oconf is not None:
-        objects = detect_objects.main(
-            oconf, root, image_list=images, objects_path=work / f"{oconf['output']}.h5"
-        )
-        mconf["model"]["objects"] = str(objects)
-        mconf["model"].setdefault("images", str(root))
-    model = match_features.build_matcher(mconf)
-    cache = match_features.FeatureCache()
+    confs, feats, objects, model, cache = prepare_method(method, root, work, images, weights_dir)
+    oconf = confs["objects"]
     per_pair = {}
     for pid, a, b, corrs_path in pairs:
         p0, p1, dt, diagnostics, data = match_pair(model, cache, feats, a, b)
