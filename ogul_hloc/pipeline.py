@@ -399,7 +399,7 @@ def _run_photos(
         verbose=verbose,
     )
     if sfm is None:
-        raise RuntimeError(f"No model could be reconstructed from the photos in {images}")
+        raise ValueError(f"no model could be reconstructed from the photos in {images}")
     feats = extract_features.main(
         fconf,
         root,

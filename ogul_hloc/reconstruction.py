@@ -511,7 +511,7 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
     if feature_conf["model"].get("name") == "aliked" and a.weights_dir is not None:
         feature_conf["model"].setdefault("weights", str(a.weights_dir / "aliked"))
     extract_features.check_weights(feature_conf)
-    return run_from_images(
+    rec = run_from_images(
         a.images,
         a.outputs,
         feature_conf,
@@ -523,6 +523,9 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
         verbose=a.verbose,
         overwrite=a.overwrite,
     )
+    if rec is None:  # a user error (photos that do not overlap enough), not a success
+        raise ValueError(f"no model could be reconstructed from the photos in {a.images}")
+    return rec
 
 
 if __name__ == "__main__":

@@ -118,3 +118,14 @@ def test_demo_as_a_process(tmp_path):
     _ogul("demo", "--out", tmp_path, "--city", "tiny", "--methods", "sift+nn-mutual", cwd=tmp_path)
     res = json.loads((tmp_path / "results.json").read_text())
     assert "sift+nn-mutual" in res["methods"]
+
+
+def test_reconstruct_without_a_model_is_a_one_line_error(city):
+    photos = city / "city" / "images" / "db"  # 6 small views: too few verified matches
+    argv = [sys.executable, "-m", "ogul_hloc.cli", "reconstruct", "--images", str(photos)]
+    argv += ["--outputs", str(city / "rec-none"), "--features", "sift", "--matcher", "NN-mutual"]
+    p = subprocess.run(argv, env=ENV, cwd=city, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 2, p.stderr[-2000:]
+    last = p.stderr.strip().splitlines()[-1]
+    assert "no model could be reconstructed" in last and str(photos) in last
+    assert (city / "rec-none" / "feats-sift.h5").exists()  # what was written is kept
