@@ -363,17 +363,16 @@ def estimate_homography(p0: np.ndarray, p1: np.ndarray, state: int = 0) -> np.nd
     None with < 4 matches or when OpenCV fails on them."""
     if len(p0) < 4:
         return None
-    params = cv2.UsacParams()
-    params.threshold = USAC["threshold"]
-    params.confidence = USAC["confidence"]
-    params.maxIterations = USAC["max_iterations"]
-    params.score = cv2.SCORE_METHOD_MAGSAC
-    params.loMethod = cv2.LOCAL_OPTIM_SIGMA
-    params.loIterations = 10
-    params.loSampleSize = 50
-    params.sampler = cv2.SAMPLING_UNIFORM
-    params.randomGeneratorState = int(state)
-    params.isParallel = False
+    params = wxbs.usac_params(
+        state,
+        threshold=USAC["threshold"],
+        confidence=USAC["confidence"],
+        maxIterations=USAC["max_iterations"],
+        loIterations=10,
+        loSampleSize=50,
+        sampler=cv2.SAMPLING_UNIFORM,
+        isParallel=False,
+    )
     try:
         H, _ = cv2.findHomography(
             np.ascontiguousarray(p0, np.float64), np.ascontiguousarray(p1, np.float64), params

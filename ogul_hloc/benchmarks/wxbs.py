@@ -91,9 +91,10 @@ def symmetric_epipolar_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -
     return np.sqrt(d)
 
 
-def usac_params(state: int = 0) -> cv2.UsacParams:
+def usac_params(state: int = 0, **settings: Any) -> cv2.UsacParams:
     """The benchmark's USAC settings (MAGSAC score, sigma LO, 0.25 px, 0.999, 100000
-    iterations) at one random state (``cv2.setRNGSeed`` does not reach the USAC flags)."""
+    iterations) at one random state (``cv2.setRNGSeed`` does not reach the USAC flags);
+    ``settings`` override ``cv2.UsacParams`` attributes by name."""
     p = cv2.UsacParams()
     p.score = cv2.SCORE_METHOD_MAGSAC
     p.loMethod = cv2.LOCAL_OPTIM_SIGMA
@@ -101,6 +102,8 @@ def usac_params(state: int = 0) -> cv2.UsacParams:
     p.confidence = 0.999
     p.maxIterations = 100000
     p.randomGeneratorState = int(state)
+    for name, value in settings.items():
+        setattr(p, name, value)
     return p
 
 
