@@ -202,7 +202,8 @@ def run_method(
     per_pair = {}
     for pid, a, b, corrs_path in pairs:
         p0, p1, dt, diagnostics, data = match_pair(model, cache, feats, a, b)
-        rec = state_recalls(p0, p1, load_corrs(corrs_path), ransac_states)
+        corrs = load_corrs(corrs_path)
+        rec = state_recalls(p0, p1, corrs, ransac_states)
         if len(p0) >= 8 and not rec.any():
             logger.warning("%s, %s: recall 0 at every state from %d matches", method, pid, len(p0))
         per_pair[pid] = {
@@ -214,7 +215,6 @@ def run_method(
         }
         if diagnose and oconf is not None:
             obj0, obj1 = read_objects(objects, a), read_objects(objects, b)
-            corrs = load_corrs(corrs_path)
             per_pair[pid]["homographies"] = wxbs_diagnose.diagnose_pair(
                 diagnostics, obj0["boxes"], corrs, model.conf
             )
