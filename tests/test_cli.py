@@ -21,20 +21,14 @@ from PIL import Image
 from ogul_hloc import cli
 from ogul_hloc.benchmarks import wxbs
 
+from .conftest import run_ogul
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def ogul(*args: str, env: dict[str, str] | None = None, timeout: float = 120):
     """Run ``python -m ogul_hloc.cli ARGS`` on this checkout; the completed process."""
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1", **(env or {})}
-    return subprocess.run(
-        [sys.executable, "-m", "ogul_hloc.cli", *args],
-        env=env,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        cwd=ROOT,
-    )
+    return run_ogul(*args, cwd=ROOT, env=env, timeout=timeout)
 
 
 def _texture(seed: int, size: tuple[int, int] = (160, 200)) -> np.ndarray:

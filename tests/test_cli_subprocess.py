@@ -8,21 +8,16 @@ from __future__ import annotations
 import json
 import os
 import subprocess
-import sys
 from pathlib import Path
 
 import h5py
 import pytest
 
-from .conftest import shared_path
-
-ROOT = Path(__file__).resolve().parents[1]
-ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
+from .conftest import run_ogul, shared_path
 
 
 def _ogul(*args: object, cwd: Path) -> subprocess.CompletedProcess:
-    argv = [sys.executable, "-m", "ogul_hloc.cli", *map(str, args)]
-    p = subprocess.run(argv, env=ENV, cwd=cwd, capture_output=True, text=True, timeout=600)
+    p = run_ogul(*args, cwd=cwd)
     assert p.returncode == 0, f"ogul {args[0]}: exit {p.returncode}\n{p.stderr[-3000:]}"
     return p
 
@@ -122,9 +117,8 @@ def test_demo_as_a_process(tmp_path):
 
 def test_reconstruct_without_a_model_is_a_one_line_error(city):
     photos = city / "city" / "images" / "db"  # 6 small views: too few verified matches
-    argv = [sys.executable, "-m", "ogul_hloc.cli", "reconstruct", "--images", str(photos)]
-    argv += ["--outputs", str(city / "rec-none"), "--features", "sift", "--matcher", "NN-mutual"]
-    p = subprocess.run(argv, env=ENV, cwd=city, capture_output=True, text=True, timeout=600)
+    p = run_ogul("reconstruct", "--images", photos, "--outputs", city / "rec-none",
+                 "--features", "sift", "--matcher", "NN-mutual", cwd=city)  # fmt: skip
     assert p.returncode == 2, p.stderr[-2000:]
     last = p.stderr.strip().splitlines()[-1]
     assert "no model could be reconstructed" in last and str(photos) in last

@@ -4,9 +4,6 @@ extended night augmentation and the per-class detection benchmark (CLI)."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 from pathlib import Path
 
 import cv2
@@ -30,6 +27,7 @@ from ogul_hloc.detection.train import (
     train,
     water_reflection,
 )
+from tests.conftest import run_ogul
 from tests.test_detector import render_facade
 
 REPO = Path(__file__).resolve().parents[1]
@@ -204,12 +202,11 @@ def test_benchmark_detection_cli_yolo(tmp_path, capsys):
     """`ogul benchmark detection --format yolo` reports per-class AP50/AP75/recall by day and
     rendered night; a malformed label file is a one-line error naming it, exit status 2."""
     yolo_folder(tmp_path / "d")
-    env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": "1"}
     d = tmp_path / "d"
-    cmd = [sys.executable, "-m", "ogul_hloc.cli", "benchmark", "detection",
-           "--images", str(d / "images"), "--labels", str(d / "labels"), "--format", "yolo",
-           "--detectors", "windownet", "--out", str(tmp_path / "r.json")]  # fmt: skip
-    r = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    args = ["benchmark", "detection", "--images", str(d / "images"), "--labels",
+            str(d / "labels"), "--format", "yolo", "--detectors", "windownet",
+            "--out", str(tmp_path / "r.json")]  # fmt: skip
+    r = run_ogul(*args, timeout=300)
     assert r.returncode == 0, r.stderr
     e = json.loads((tmp_path / "r.json").read_text())["detectors"]["windownet"]
     for part in ("day", "night_render"):
@@ -222,7 +219,7 @@ def test_benchmark_detection_cli_yolo(tmp_path, capsys):
     (tmp_path / "d" / "labels" / "img_1.txt").write_text("0 0.5 0.5 nan-ish\n")
     from ogul_hloc.cli import main
 
-    assert main(cmd[3:]) == 2
+    assert main(args) == 2
     err = capsys.readouterr().err
     assert "img_1.txt" in err and len(err.strip().splitlines()) == 1
 

@@ -4,9 +4,7 @@ homographies and the night relighting, and the command end to end on a tiny set.
 from __future__ import annotations
 
 import json
-import os
 import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +12,7 @@ import pytest
 
 from ogul_hloc.benchmarks import homography as hs
 
-from .conftest import shared_path
+from .conftest import run_ogul, shared_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -134,9 +132,7 @@ def test_sources_exclude_the_detector_training_images():
 
 
 def _cli(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
-    argv = [sys.executable, "-m", "ogul_hloc.cli", "benchmark", "homography", *args]
-    return subprocess.run(argv, env=env, capture_output=True, text=True, timeout=300)
+    return run_ogul("benchmark", "homography", *args, timeout=300)
 
 
 def test_cli_bad_root_is_a_one_line_error(tmp_path):

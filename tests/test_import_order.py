@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from .conftest import shared_path
+from .conftest import run_ogul, shared_path
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg"}
@@ -75,8 +75,7 @@ def _whole_png(path: Path) -> None:
 
 
 def _ogul(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    argv = [sys.executable, "-m", "ogul_hloc.cli", *args]
-    return subprocess.run(argv, env=ENV, cwd=cwd, capture_output=True, text=True, timeout=900)
+    return run_ogul(*args, cwd=cwd, timeout=900)
 
 
 def test_generate_city_writes_whole_pictures(tmp_path):
