@@ -123,3 +123,14 @@ def test_reconstruct_without_a_model_is_a_one_line_error(city):
     last = p.stderr.strip().splitlines()[-1]
     assert "no model could be reconstructed" in last and str(photos) in last
     assert (city / "rec-none" / "feats-sift.h5").exists()  # what was written is kept
+
+
+@pytest.mark.shared
+def test_object_speed_benchmark_as_a_process(city):
+    weights = shared_path("weights")
+    p = _ogul("benchmark", "object-speed", "--images", city / "city" / "images" / "db",
+              "--num", 1, "--long-side", 320, "--weights-dir", weights, cwd=city)  # fmt: skip
+    rows = [line for line in p.stdout.splitlines() if "total_cpu=" in line]
+    assert len(rows) == 1
+    fields = dict(f.split("=") for f in rows[0].split()[1:])
+    assert float(fields["boxes"]) > 0 and float(fields["total_cpu"]) > 0
