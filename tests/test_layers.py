@@ -201,3 +201,63 @@ def test_no_import_cycles_between_modules():
 def test_cycle_finder_finds_a_loop():
     assert cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert cycles({"a": {"b"}, "b": set()}) == []
+
+
+def _is_private(name: str) -> bool:
+    """A ``_name`` (dunder names such as ``__version__`` are public)."""
+    return name.startswith("_") and not name.startswith("__")
+
+
+def private_uses(module: str, source: str) -> list[str]:
+    """Private names a module (dotted name) takes from another ogul_hloc module: ``from x
+    import _name`` and ``x._name`` where ``x`` is an imported ogul_hloc module."""
+    package = module.split(".")[:-1]
+    modules: set[str] = set()  # local names bound to ogul_hloc modules
+    bad = []
+    tree = ast.parse(source)
+    for node in ast.walk(tree):
+        if isinstance(node, ast.ImportFrom):
+            base = package[: len(package) - node.level + 1] if node.level else []
+            mod = ".".join(base + ([node.module] if node.module else []))
+            if not mod.startswith("ogul_hloc"):
+                continue
+            for a in node.names:
+                if _is_private(a.name):
+                    bad.append(f"{module}:{node.lineno} imports {a.name} from {mod}")
+                elif _module_or_parent(mod, a.name) != mod:
+                    modules.add(a.asname or a.name)
+        elif isinstance(node, ast.Import):
+            for a in node.names:
+                if a.name.startswith("ogul_hloc"):
+                    modules.add(a.asname or a.name.split(".")[0])
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute) and _is_private(node.attr):
+            root = node.value
+            while isinstance(root, ast.Attribute):
+                root = root.value
+            if isinstance(root, ast.Name) and root.id in modules:
+                bad.append(f"{module}:{node.lineno} uses {ast.unparse(node)}")
+    return bad
+
+
+def test_no_private_name_crosses_modules():
+    """No module of the package imports or reads another module's ``_private`` name."""
+    bad = []
+    for name, source in package_modules():
+        bad += private_uses(name, source)
+    assert not bad, "\n".join(bad)
+
+
+def test_private_uses_are_caught():
+    """The scanner finds private imports and attribute reads, relative and absolute."""
+    src = (
+        "from .verify import project, _translation\n"
+        "from .. import pipeline\n"
+        "import ogul_hloc.ogul.guided as g\n"
+        "import os\n\n"
+        "def f():\n    os._exit(0)\n    return pipeline._run, g._x, pipeline.run\n"
+    )
+    bad = private_uses("ogul_hloc.ogul.refine", src)
+    assert len(bad) == 3, bad
+    assert "_translation" in bad[0] and "pipeline._run" in bad[1] and "g._x" in bad[2]
+    assert private_uses("ogul_hloc.ogul.refine", "from .verify import __all__, project\n") == []

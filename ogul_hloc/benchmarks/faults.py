@@ -562,13 +562,13 @@ def two_writers(runner: Runner, inputs: dict, work: Path, reference: dict) -> di
 def _writer_while_locked(runner: Runner, inputs: dict, work: Path, reference: dict) -> dict:
     """A match run while this process holds the store's lock (the other writer, however fast
     the child starts): refused at once, nothing written; then a run completes it."""
-    from ..utils.store import _Lock
+    from ..utils.store import StoreLock
 
     store = work / "locked.h5"
     for p in work.glob(f"{store.name}*"):
         p.unlink()
     argv = stage_argv("match", inputs, store)
-    lock = _Lock(store, 0.0)
+    lock = StoreLock(store, 0.0)
     lock.acquire()
     try:
         rc = runner.start(argv, work / "locked.log", {WAIT_ENV: "0"}).wait()

@@ -16,10 +16,10 @@ from ..geometry.quads import is_valid_quad
 from ..ogul.guided import convex_hull, in_support
 from ..ogul.homography import fit_homography, project
 from ..ogul.object_matching import (
-    _greedy_one_to_one,
-    _plausible_hypotheses,
     anchor_classes,
     box_classes,
+    greedy_one_to_one,
+    plausible_hypotheses,
     score_hypotheses,
 )
 from ..ogul.verify import STATUS_NAMES
@@ -90,7 +90,7 @@ def _supported_sets(H, q0, q1, conf, chunk: int = 1000, classes=None):
     for s in range(0, len(H), chunk):
         part = H[s : s + chunk]
         hyp, i0, i1, iou = score_hypotheses(part, q0, q1, conf["iou_threshold"], classes=classes)
-        keep = _greedy_one_to_one(hyp, i0, i1, iou, len(part), len(q0), len(q1))
+        keep = greedy_one_to_one(hyp, i0, i1, iou, len(part), len(q0), len(q1))
         order = np.nonzero(keep)[0][np.argsort(hyp[keep], kind="stable")]
         hyp, i0, i1, iou = hyp[order], i0[order], i1[order], iou[order]
         cuts = np.searchsorted(hyp, np.arange(len(part) + 1))
@@ -131,7 +131,7 @@ def hypothesis_census(
     d = [np.zeros((0, len(q))) for q in (q0, q1)]  # no descriptors: K = M1 takes every pair
     cls = box_classes(objects0, objects1)  # as box matching: same-class pairs only
     conf_all = {**conf, "K": len(q1)}
-    pairs, H = _plausible_hypotheses(q0, q1, *d, valid0, valid1, conf_all, cls)
+    pairs, H = plausible_hypotheses(q0, q1, *d, valid0, valid1, conf_all, cls)
     ii = pairs[:, 0]
     out["plausible"] = int(len(H))
     sets = _supported_sets(H, q0, q1, conf, classes=cls)

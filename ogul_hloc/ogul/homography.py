@@ -18,6 +18,11 @@ def project(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x[..., :2] / safe[..., None], w
 
 
+def translation(d: np.ndarray) -> np.ndarray:
+    """The 3x3 homography of the translation by d (2,)."""
+    return np.array([[1.0, 0, d[0]], [0, 1.0, d[1]], [0, 0, 1.0]])
+
+
 def normalization_transform(pts: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
     """(..., 3, 3) Hartley transforms: centroid to origin, mean distance sqrt(2).
 

@@ -131,7 +131,7 @@ def box_hypotheses(
     return pairs, H, ok
 
 
-def _greedy_one_to_one(
+def greedy_one_to_one(
     hyp: np.ndarray, i0: np.ndarray, i1: np.ndarray, iou: np.ndarray, n_hyp: int, m0: int, m1: int
 ) -> np.ndarray:
     """Per hypothesis, one-to-one box pairs greedily by IoU (iterated mutual best, exact)."""
@@ -444,7 +444,7 @@ def _local_optimization(
         hyp, i0, i1, iou = score_hypotheses(
             fits, q0, q1, conf["iou_threshold"], free0, free1, index1=index1, classes=classes
         )
-        keep = _greedy_one_to_one(hyp, i0, i1, iou, len(fits), len(q0), len(q1))
+        keep = greedy_one_to_one(hyp, i0, i1, iou, len(fits), len(q0), len(q1))
         hyp, i0, i1, iou = hyp[keep], i0[keep], i1[keep], iou[keep]
         active = []
         for h, c in enumerate(ids):
@@ -457,7 +457,7 @@ def _local_optimization(
     return out
 
 
-def _plausible_hypotheses(
+def plausible_hypotheses(
     q0, q1, d0, d1, valid0, valid1, conf, classes=None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Box-pair hypotheses of valid (same-class) boxes whose homography is plausible."""
@@ -503,7 +503,7 @@ def _round_candidates(lazy, alive_h, used0, used1, conf) -> tuple[np.ndarray, np
     hyp, i0, i1, iou = lazy.pairs()
     live = alive_h[hyp] & ~used0[i0] & ~used1[i1]
     idx = np.nonzero(live)[0]
-    keep = idx[_greedy_one_to_one(hyp[idx], i0[idx], i1[idx], iou[idx], nh, m0, m1)]
+    keep = idx[greedy_one_to_one(hyp[idx], i0[idx], i1[idx], iou[idx], nh, m0, m1)]
     support = np.bincount(hyp[keep], minlength=nh)
     quality = np.bincount(hyp[keep], weights=iou[keep], minlength=nh)
     support[~alive_h] = 0
@@ -574,7 +574,7 @@ def match_boxes(objects0: dict, objects1: dict, conf: dict | None = None, rank=N
     valid0, valid1 = is_valid_quad(q0), is_valid_quad(q1)
     q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
     cls = box_classes(objects0, objects1)
-    pairs, H = _plausible_hypotheses(q0, q1, d0, d1, valid0, valid1, conf, cls)
+    pairs, H = plausible_hypotheses(q0, q1, d0, d1, valid0, valid1, conf, cls)
     index1 = BoxIndex(q1, valid1)
     lazy = _LazyScores(H, pairs, q0, q1, valid0, valid1, conf, index1, cls)
     logger.debug(f"Box matching: {m0}x{m1} boxes, {len(H)} hypotheses")

@@ -14,8 +14,8 @@ import cv2
 import numpy as np
 
 from .. import logger
-from .homography import homography_ok, project
-from .verify import ImageEvidence, _translation, orientation_field, orientation_scores
+from .homography import homography_ok, project, translation
+from .verify import ImageEvidence, orientation_field, orientation_scores
 
 REFINE_DEFAULTS = {
     # refinement of verified homographies: "ecc" (direct alignment, needs images) or None
@@ -69,7 +69,7 @@ def ecc_refine(
     if mask.sum() < 256:
         return None
     # ECC's warp maps template pixels to input pixels: the inverse of H between the crops
-    W = S @ _translation(-lo0) @ np.linalg.inv(H) @ _translation(lo1) @ np.linalg.inv(S)
+    W = S @ translation(-lo0) @ np.linalg.inv(H) @ translation(lo1) @ np.linalg.inv(S)
     W = (W / W[2, 2]).astype(np.float32)
     crit = (
         cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
@@ -92,7 +92,7 @@ def ecc_refine(
     if not np.isfinite(W).all():
         return None
     W = np.linalg.inv(S) @ W.astype(np.float64) @ S
-    H_new = _translation(lo1) @ np.linalg.inv(W) @ _translation(-lo0)
+    H_new = translation(lo1) @ np.linalg.inv(W) @ translation(-lo0)
     return H_new / H_new[2, 2] if abs(H_new[2, 2]) > 1e-12 else None
 
 

@@ -18,7 +18,7 @@ from scipy.spatial import cKDTree
 from .. import logger
 from ..geometry.quads import cross2d, polygon_area
 from .guided import in_support
-from .homography import project
+from .homography import project, translation
 
 VERIFY_DEFAULTS = {
     # image root (like ``objects``): images add orientation evidence; None: features only
@@ -173,10 +173,6 @@ def dilated_polygon(hull: np.ndarray, margin_rel: float, margin_px: float) -> np
     return ap + t[:, None] * dp
 
 
-def _translation(d: np.ndarray) -> np.ndarray:
-    return np.array([[1.0, 0, d[0]], [0, 1.0, d[1]], [0, 0, 1.0]])
-
-
 def orientation_scores(
     ev0: ImageEvidence, ev1: ImageEvidence, H: np.ndarray, poly0: np.ndarray, shifts: np.ndarray
 ) -> np.ndarray:
@@ -198,7 +194,7 @@ def orientation_scores(
     if (hi - lo < 4).any():
         return out
     size = (int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1))
-    Tt = _translation(-lo) @ Hs
+    Tt = translation(-lo) @ Hs
     h0, w0 = ev0.gray.shape
     mask0 = np.zeros((h0, w0), np.uint8)
     cv2.fillPoly(mask0, [np.round(np.asarray(poly0) * s).astype(np.int32)], 1)

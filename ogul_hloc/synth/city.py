@@ -22,7 +22,7 @@ from .render import Lighting, PlaneTex, build_id_mips, build_mips, render_view, 
 from .scene import (
     Plane,
     Window,
-    _box_planes,
+    box_planes,
     camera_pose,
     db_cameras,
     ground_planes,
@@ -140,7 +140,7 @@ def build_scene(conf: dict) -> dict:
     windows: list[Window] = []
     for b in buildings:
         for e in b.faces:
-            p = _box_planes(
+            p = box_planes(
                 b.corners, 0.0, b.height, len(planes), "facade", "", tpm, b.id, edges=[e]
             )[0]
             p.tex = f"facade{p.id}"

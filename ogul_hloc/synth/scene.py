@@ -113,7 +113,7 @@ class Window:
     uv: tuple[float, float, float, float]  # u0, v0, u1, v1 in plane metres (outer frame)
 
 
-def _box_planes(
+def box_planes(
     corners2d: np.ndarray,
     z0: float,
     z1: float,
@@ -261,7 +261,7 @@ def lamp_planes(lamps: list[dict], first_id: int, tpm: float) -> list[Plane]:
         b = np.asarray(lamp["base"])
         r = 0.08
         sq = b + np.array([[-r, -r], [r, -r], [r, r], [-r, r]])
-        out += _box_planes(sq, 0.0, lamp["height"], first_id + len(out), "pole", "pole", tpm)
+        out += box_planes(sq, 0.0, lamp["height"], first_id + len(out), "pole", "pole", tpm)
         c = np.asarray(lamp["position"][:2])
         h = lamp["heading"]
         d = np.array([np.cos(h), np.sin(h)])
@@ -277,7 +277,7 @@ def lamp_planes(lamps: list[dict], first_id: int, tpm: float) -> list[Plane]:
         )
         z1 = lamp["height"]
         z0 = z1 - 0.15
-        out += _box_planes(fp, z0, z1, first_id + len(out), "pole", "pole", tpm)
+        out += box_planes(fp, z0, z1, first_id + len(out), "pole", "pole", tpm)
         # bottom face, normal -z: ex along d, ey along +lf gives ey x ex = -z
         ex = np.r_[d, 0.0]
         ey = np.r_[lf, 0.0]

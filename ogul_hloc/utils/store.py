@@ -485,7 +485,7 @@ class _H5Writer:
             gid.close()
 
 
-class _Lock:
+class StoreLock:
     """An exclusive advisory lock on PATH.lock (fcntl.flock), waited for up to wait_s."""
 
     def __init__(self, store: Path, wait_s: float):
@@ -574,7 +574,7 @@ class StoreWriter:
         self.commit_fraction = commit_fraction
         if wait_s is None:
             wait_s = float(os.environ.get(WAIT_ENV) or DEFAULT_WAIT_S)
-        self._lock = _Lock(self.path, wait_s)
+        self._lock = StoreLock(self.path, wait_s)
         self.meta: dict = {}
         self._listed: set[str] | None = None  # names in the main file, listed once
         self._written: set[str] = set()  # names written by this writer
