@@ -13,39 +13,11 @@ from .. import logger
 from ..geometry.quads import polygon_area
 from ..utils.device import resolve_device
 from ..utils.nn import normalize_descriptors, select_matches, topk_rows_cols
+from .conf import stage_defaults
 from .homography import homography_ok, project
 
-GUIDED_DEFAULTS = {
-    # search radius (px) around a feature's projection by the homography
-    "r_search": 10.0,
-    # ratio test among the in-radius candidates (None: off)
-    "guided_ratio_threshold": None,
-    # the matched keypoint, projected back by H^-1, must find the same feature as its best
-    "guided_mutual": False,
-    # beyond the paper: rank the candidates by similarity - w·(d / r_search)², d their distance
-    # to the projection (0: the paper's rule, the most similar within the radius)
-    "guided_distance_weight": 0.0,
-    # most candidates per feature (nearest first)
-    "max_candidates": 32,
-    # the support of a homography: the convex hull of its image-0 boxes dilated by
-    # support_margin·sqrt(hull area) + support_margin_px
-    "support_margin": 0.25,
-    "support_margin_px": 10.0,
-    # refit each homography on its own guided matches (USAC MAGSAC, refine_threshold px) and
-    # match again within r_search_refined; accepted with refine_min_inliers inliers (of at least
-    # refine_min_matches matches), sane, support corners moved by < refine_max_shift·r_search,
-    # and refine_significance times the inliers matches spread uniformly over the disc would give
-    "refine_guided": False,
-    "r_search_refined": 5.0,
-    "refine_threshold": 4.0,
-    "refine_min_matches": 12,
-    "refine_min_inliers": 10,
-    "refine_max_shift": 2.0,
-    "refine_significance": 3.0,
-    # degenerate-homography limits (as in box matching)
-    "max_scale": 8.0,
-    "max_condition": 50.0,
-}
+# guided matching's defaults (keys documented in ``ogul.conf.default_conf``)
+GUIDED_DEFAULTS = stage_defaults("guided", "homography")
 
 
 def similarity_matrix(

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .conf import default_conf
+
+LIMITS = default_conf["homography"]  # max_scale, max_condition
+
 
 def to_homogeneous(pts: np.ndarray) -> np.ndarray:
     """Append a column of ones to (..., 2) points."""
@@ -170,8 +174,8 @@ def jacobian_det(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray
 def homography_ok(
     H: np.ndarray,
     pts0: np.ndarray,
-    max_scale: float = 8.0,
-    max_condition: float = 50.0,
+    max_scale: float = LIMITS["max_scale"],
+    max_condition: float = LIMITS["max_condition"],
 ) -> np.ndarray:
     """(B,) sanity of (B,3,3) homographies over their (B,N,2) image-0 support points.
 

@@ -17,6 +17,7 @@ from ..geometry.quads import (
 )
 from ..utils.classes import WINDOW
 from .box_index import BoxIndex
+from .conf import stage_defaults
 from .homography import (
     fit_homographies,
     fit_homography,
@@ -25,35 +26,8 @@ from .homography import (
     project,
 )
 
-BOX_MATCH_DEFAULTS = {
-    # candidate boxes of image 1 per box of image 0, by box-descriptor cosine similarity
-    "K": 5,
-    # IoU of a projected and a detected box for the pair to support a homography
-    "iou_threshold": 0.5,
-    # box pairs (the generating pair included) a homography needs to be kept
-    "min_support": 2,
-    # refit each homography on its boxes with the plane's vertical / horizontal VP pairs as
-    # homogeneous correspondences (the paper's refit); vp_weight: one VP relative to one corner;
-    # a VP pair is used only if the box-only fit predicts it within vp_max_angle degrees
-    "vp_constraint": False,
-    "vp_weight": 4.0,
-    "vp_max_angle": 10.0,
-    # degenerate-homography limits: linear scale anywhere on the support within
-    # [1/max_scale, max_scale], condition number in normalised frames (flips and the line at
-    # infinity crossing the support are always rejected)
-    "max_scale": 8.0,
-    "max_condition": 50.0,
-    # stop after that many homographies
-    "max_homographies": 20,
-    # beyond the paper: the lo_candidates best hypotheses are refitted on their support and
-    # re-scored on the free boxes while the support grows (up to lo_iterations times); the
-    # largest refined support wins, so noisy single-box hypotheses do not split a facade
-    "lo_iterations": 3,
-    "lo_candidates": 10,
-    # most box projections scored at once: beyond, hypotheses are first scored on a subset of
-    # the image-0 boxes and only the most promising ones on all boxes (preemptive scoring)
-    "max_projections": 5000,
-}
+# box matching's defaults (keys documented in ``ogul.conf.default_conf``)
+BOX_MATCH_DEFAULTS = stage_defaults("boxes", "homography")
 
 
 @dataclass

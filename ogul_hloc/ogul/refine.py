@@ -14,22 +14,12 @@ import cv2
 import numpy as np
 
 from .. import logger
+from .conf import stage_defaults
 from .homography import homography_ok, project, translation
 from .verify import ImageEvidence, orientation_field, orientation_scores
 
-REFINE_DEFAULTS = {
-    # refinement of verified homographies: "ecc" (direct alignment, needs images) or None
-    "refine": "ecc",
-    # ECC iterations and convergence (parameter change) at the evidence scale
-    "ecc_iterations": 50,
-    "ecc_eps": 1e-4,
-    # Gaussian pre-filter of ECC's images (odd size in px)
-    "ecc_blur": 3,
-    # larger supports are aligned on crops downscaled to about this many pixels
-    "ecc_max_pixels": 100000,
-    # a refined homography's support grows by this fraction of sqrt(hull area) (0: no growth)
-    "grow_refined": 0.5,
-}
+# refinement's defaults (keys documented in ``ogul.conf.default_conf``)
+REFINE_DEFAULTS = stage_defaults("refinement")
 # guided matching then searches within ``r_search_refined`` (GUIDED_DEFAULTS) of a refined H
 
 

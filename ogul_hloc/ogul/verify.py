@@ -17,27 +17,13 @@ from scipy.spatial import cKDTree
 
 from .. import logger
 from ..geometry.quads import cross2d, polygon_area
+from .conf import stage_defaults
 from .guided import in_support
 from .homography import project, translation
 
-VERIFY_DEFAULTS = {
-    # image root (like ``objects``): images add orientation evidence; None: features only
-    "images": None,
-    # score each box homography against its shifted projections; off: every one is verified
-    "verify": True,
-    # combined z-score (feature + image evidence) a homography needs to be verified
-    "verify_min_score": 2.5,
-    # shifts (2-4 r_search, spread over all directions) that make the null of the z-scores
-    "verify_null_shifts": 12,
-    # evidence image scale (orientation fields are computed at this fraction of the size)
-    "verify_image_scale": 0.5,
-    # an unverified homography "add"s matches only to features NN left unmatched, or "drop"s
-    "unverified": "add",
-    # most support keypoints the feature evidence uses (evenly strided subset)
-    "verify_max_keypoints": 150,
-    # choose each box homography among the locally optimised candidates by evidence
-    "rank_by_evidence": False,
-}
+# verification's defaults (keys documented in ``ogul.conf.default_conf``)
+VERIFY_DEFAULTS = stage_defaults("verification")
+
 
 STATUS_VERIFIED, STATUS_UNVERIFIED, STATUS_VETOED, STATUS_REJECTED = 0, 1, 2, 3
 STATUS_NAMES = {
