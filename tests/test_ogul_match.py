@@ -1,0 +1,159 @@
+"""Tests of OGuL as a library function (``ogul.match_ogul``) and of its grouped conf."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from ogul_hloc import match_features
+from ogul_hloc.matchers.ogul import OGuL
+from ogul_hloc.ogul import default_conf, flat_conf, match_ogul, resolve_conf
+from ogul_hloc.ogul.conf import FLAT_KEYS, GROUPS
+from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
+
+sys.path.insert(0, str(Path(__file__).parent))
+import ogul_equivalence  # noqa: E402
+
+torch.set_num_threads(1)
+ROOT = Path(__file__).resolve().parents[1]
+# a frozen checkout of the code before OGuL became a library function (commit 9b9190a)
+BASE = Path(os.environ.get("OGUL_BASE_CHECKOUT", "/work/base"))
+
+
+def _other(value):
+    """A value of a conf key that differs from ``value``."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, (int, float)):
+        return value + 1
+    if isinstance(value, str):
+        return value + "-x"
+    return 0.5  # None
+
+
+def test_flat_and_grouped_spellings_give_identical_confs():
+    """Every key given flat or in its group resolves to the same conf, changed at that key."""
+    assert set(GROUPS) == {
+        "boxes", "homography", "verification", "veto", "refinement", "guided", "nn"
+    }  # fmt: skip
+    base = resolve_conf()
+    for key, group in FLAT_KEYS.items():
+        value = _other(default_conf[group][key])
+        flat, grouped = resolve_conf({key: value}), resolve_conf({group: {key: value}})
+        assert flat == grouped, key
+        assert flat[group][key] == value
+        assert {**flat, group: {**flat[group], key: base[group][key]}} == base
+        assert flat_conf({key: value}) == flat_conf(grouped)
+        assert OGuL({key: value}).conf == OGuL({group: {key: value}}).conf
+    # the flat spelling keeps hloc's NN matcher keys under "nn"; it resolves to the same conf
+    aliked = {k: v for k, v in match_features.confs["ogul-aliked"]["model"].items() if k != "name"}
+    f = flat_conf(aliked)
+    assert f["nn"] == {"ratio_threshold": None, "distance_threshold": None, "do_mutual_check": True}
+    assert f["keep_mutual_nn"] and f["unverified"] == "drop" and f["max_scale"] == 8.0
+    assert resolve_conf(f) == resolve_conf(aliked) == resolve_conf(resolve_conf(aliked))
+    # max_scale / max_condition are defined once, and box matching and guided matching share it
+    from ogul_hloc.ogul.guided import GUIDED_DEFAULTS
+    from ogul_hloc.ogul.object_matching import BOX_MATCH_DEFAULTS
+
+    assert BOX_MATCH_DEFAULTS["max_scale"] == GUIDED_DEFAULTS["max_scale"] == 8.0
+    assert "max_scale" not in {k for g in GROUPS if g != "homography" for k in default_conf[g]}
+
+
+def test_unknown_conf_keys_are_errors_naming_them():
+    with pytest.raises(ValueError, match="'r_serch'"):
+        resolve_conf({"r_serch": 5.0})
+    with pytest.raises(ValueError, match=r"guided\.'K'"):
+        resolve_conf({"guided": {"K": 5}})  # K is a box-matching key
+    with pytest.raises(ValueError, match="'objects'"):
+        resolve_conf({"objects": "o.h5"})  # the adapter's key, not the library's
+    with pytest.raises(ValueError, match="'ratio'"):
+        OGuL({"nn": {"ratio": 0.8}})
+    assert OGuL({"name": "ogul", "objects": "o.h5"}).conf["objects"] == "o.h5"
+
+
+@pytest.fixture(scope="module")
+def pair_with_images(tmp_path_factory) -> tuple[dict, Path]:
+    """A facade pair whose images are drawn from its boxes (a.png, b.png under a root)."""
+    root = tmp_path_factory.mktemp("images")
+    pair = make_facade_pair(0, grid=(3, 4), n_points=500, n_clutter=300)
+    ogul_equivalence.draw_images(pair, root, ("a.png", "b.png"))
+    return pair, root
+
+
+def _assert_same(a: dict, b: dict) -> None:
+    assert set(a) == set(b)
+    for k in a:
+        assert np.array_equal(np.asarray(a[k]), np.asarray(b[k]), equal_nan=True), k
+
+
+def test_match_ogul_on_plain_arrays_equals_the_hloc_adapter(pair_with_images):
+    """numpy features, objects and image arrays, a grouped conf: the adapter's matches and
+    diagnostics (which reads the images from a root and takes the flat conf)."""
+    pair, root = pair_with_images
+    ref = OGuL({"images": str(root), "nn_check_ratio": 0.9})(matcher_data(pair))
+    feats = [{"keypoints": pair[f"kp{i}"], "descriptors": pair[f"desc{i}"]} for i in (0, 1)]
+    images = [cv2.imread(str(root / n), cv2.IMREAD_GRAYSCALE) for n in ("a.png", "b.png")]
+    out = match_ogul(
+        *feats, pair["objects0"], pair["objects1"], images, {"veto": {"nn_check_ratio": 0.9}}
+    )
+    assert out["matches0"].dtype == torch.long and out["matches0"].shape == (len(pair["kp0"]),)
+    assert torch.equal(out["matches0"], ref["matches0"][0])
+    assert torch.equal(out["matching_scores0"], ref["matching_scores0"][0])
+    timings = out["diagnostics"].pop("timings")
+    assert set(timings) == set(ref["timings"]) >= {"similarity", "boxes", "verification", "guided"}
+    _assert_same(out["diagnostics"], ref["diagnostics"])
+    assert out["diagnostics"]["homography_refined"].any()  # the images refined a homography
+    # without images nothing is refined, and the matches differ
+    plain = match_ogul(*feats, pair["objects0"], pair["objects1"])
+    assert not plain["diagnostics"]["homography_refined"].any()
+    assert not torch.equal(plain["matches0"], out["matches0"])
+
+
+def test_match_ogul_reads_images_only_when_a_stage_needs_them(pair_with_images):
+    pair, root = pair_with_images
+    calls = []
+
+    def image(name: str):
+        return lambda: calls.append(name) or cv2.imread(str(root / name), cv2.IMREAD_GRAYSCALE)
+
+    from ogul_hloc.ogul.verify import image_evidence
+
+    feats = [{"keypoints": pair[f"kp{i}"], "descriptors": pair[f"desc{i}"]} for i in (0, 1)]
+    lazy = [lambda n=n: image_evidence(image(n)(), 0.5) for n in ("a.png", "b.png")]
+    conf = {"verify": False, "refine": None}
+    match_ogul(*feats, pair["objects0"], pair["objects1"], lazy, conf)
+    assert calls == []
+    match_ogul(*feats, pair["objects0"], pair["objects1"], lazy)
+    assert calls == ["a.png", "b.png"]  # once each, for verification and refinement
+
+
+def test_box_descriptors_of_two_dimensions_are_refused_naming_the_pair():
+    pair = make_facade_pair(0, grid=(3, 4), n_points=200, n_clutter=100)
+    feats = [{"keypoints": pair[f"kp{i}"], "descriptors": pair[f"desc{i}"]} for i in (0, 1)]
+    obj1 = {**pair["objects1"], "box_descriptors": pair["objects1"]["box_descriptors"][:7]}
+    with pytest.raises(ValueError, match=r"Pair \(a.png, b.png\).*dimension"):
+        match_ogul(*feats, pair["objects0"], obj1, names=("a.png", "b.png"))
+
+
+@pytest.mark.slow
+def test_matches_equal_those_of_the_frozen_checkout(tmp_path):
+    """Point for point, the adapter's matches and diagnostics on the synthetic cases of
+    ``tests/ogul_equivalence.py`` equal those of the checkout before the library function."""
+    if not (BASE / "ogul_hloc" / "matchers" / "ogul.py").exists():
+        pytest.skip(f"needs the frozen checkout {BASE} (set OGUL_BASE_CHECKOUT)")
+    env = {**os.environ, "PYTHONPATH": str(BASE), "OMP_NUM_THREADS": "1"}
+    script = ROOT / "tests" / "ogul_equivalence.py"
+    base = tmp_path / "base.npz"
+    args = [sys.executable, str(script), "synthetic", str(base), "--images", str(tmp_path / "b")]
+    subprocess.run(args, env=env, check=True, capture_output=True, timeout=600)
+    ours = ogul_equivalence.synthetic(False, tmp_path / "ours")
+    theirs = dict(np.load(base))
+    assert len(ogul_equivalence.cases(ours)) == 16
+    assert ogul_equivalence.compare(ours, theirs) == []
