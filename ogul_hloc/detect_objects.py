@@ -22,7 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import logger, parallel
-from .detection.descriptors import DenseBackbone, describe_boxes, get_backbone
+from .detection.descriptors import DenseBackbone, backbone_class, describe_boxes, get_backbone
 from .detection.detector import detect, get_detector
 from .detection.external import read_detections
 from .geometry.boxes import align_boxes
@@ -171,6 +171,15 @@ def _backbone(desc_conf: Mapping[str, Any], device) -> DenseBackbone:
         kwargs.pop("sigmas", None)
         kwargs["device"] = device
     return get_backbone(d["backbone"], d.get("weights"), **kwargs)
+
+
+def resolve_weights(conf: dict | None, weights_dir: str | Path | None) -> dict | None:
+    """Point the box descriptors' weights into weights_dir, as their backbone says."""
+    if conf is not None and weights_dir:
+        desc = conf.get("descriptor", {})
+        backbone = {**_DESCRIPTOR_DEFAULTS, **desc}["backbone"]
+        backbone_class(backbone).resolve_weights(desc, weights_dir)
+    return conf
 
 
 def check_weights(conf: Mapping[str, Any]) -> None:

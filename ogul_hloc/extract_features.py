@@ -77,6 +77,16 @@ def build_extractor(conf: dict):
     return dynamic_load("ogul_hloc.extractors", name)(model_conf)
 
 
+def resolve_weights(conf: dict, weights_dir: str | Path | None) -> dict:
+    """Point the extractor's weights into weights_dir, as its class says (None: unchanged)."""
+    if weights_dir:
+        model_conf = dict(conf["model"])
+        name = model_conf.pop("name")
+        cls = dynamic_load("ogul_hloc.extractors", name)
+        conf["model"].update(cls.resolve_weights(model_conf, weights_dir))
+    return conf
+
+
 def check_weights(conf: dict) -> None:
     """Fail now (one-line user error) when the extractor's weights are missing or offline."""
     model_conf = dict(conf["model"])

@@ -14,13 +14,11 @@ from typing import Any
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
 from . import logger
-from .triangulation import import_features
+from .triangulation import import_features, import_matches
 from .utils.colmap_output import colmap_output
-from .utils.io import StoreError, get_matches, list_images, names_in_store, open_h5
-from .utils.parsers import parse_pairs
+from .utils.io import StoreError, list_images, names_in_store, open_h5
 from .utils.weights import add_weights_option
 
 CAMERA_MODES = tuple(pycolmap.CameraMode.__members__)  # AUTO, SINGLE, PER_FOLDER, PER_IMAGE
@@ -99,57 +97,6 @@ def check_image_sizes(database_path: Path, features: Path, image_ids: dict[str, 
             f"Features in {features} were extracted from images of another size than those "
             f"in the image folder ({len(bad)} images): {bad[:5]}"
         )
-
-
-def import_matches(
-    image_ids: dict[str, int],
-    database_path: Path,
-    pairs_path: Path,
-    matches_path: Path,
-    min_match_score: float | None = None,
-    skip_geometric_verification: bool = False,
-) -> dict[str, int]:
-    """Write the raw matches of every pair (once, either order) into the database."""
-    db = pycolmap.Database.open(str(database_path))
-    num_kp = {name: db.num_keypoints_for_image(i) for name, i in image_ids.items()}
-    stats = {"pairs": 0, "matches": 0}
-    seen: set[tuple[int, int]] = set()
-    try:
-        for name0, name1 in tqdm(parse_pairs(pairs_path), desc="import matches", unit="pair"):
-            for name in (name0, name1):
-                if name not in image_ids:
-                    raise KeyError(
-                        f"{pairs_path}: pair ({name0}, {name1}) names image '{name}', which is "
-                        "not among the reconstructed images (check image_list / image_dir)"
-                    )
-            id0, id1 = image_ids[name0], image_ids[name1]
-            if id0 == id1 or (id0, id1) in seen or (id1, id0) in seen:
-                continue
-            seen.add((id0, id1))
-            matches, scores = get_matches(matches_path, name0, name1)
-            if min_match_score is not None:
-                matches = matches[scores > min_match_score]
-            if len(matches) and (
-                matches[:, 0].max() >= num_kp[name0] or matches[:, 1].max() >= num_kp[name1]
-            ):
-                raise StoreError(
-                    f"Matches of ({name0}, {name1}) in {matches_path} index keypoints beyond "
-                    f"the {num_kp[name0]} / {num_kp[name1]} keypoints of the features: "
-                    "features and matches disagree"
-                )
-            matches = matches.astype(np.uint32)
-            db.write_matches(id0, id1, matches)
-            if skip_geometric_verification:
-                tvg = pycolmap.TwoViewGeometry(
-                    inlier_matches=matches,
-                    config=pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED,
-                )
-                db.write_two_view_geometry(id0, id1, tvg)
-            stats["pairs"] += 1
-            stats["matches"] += len(matches)
-    finally:
-        db.close()
-    return stats
 
 
 def geometric_verification(
@@ -375,14 +322,15 @@ def _build_database(
     )
     check_image_sizes(database, features, image_ids)
     import_features(image_ids, database, features)
-    stats: dict[str, Any] = import_matches(
-        image_ids,
-        database,
-        pairs,
-        matches,
-        settings["min_match_score"],
-        settings["skip_geometric_verification"],
+    unverified = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    two_view = (
+        (lambda a, b, m: (m, unverified)) if settings["skip_geometric_verification"] else None
     )
+    where = "the reconstructed images (check image_list / image_dir)"
+    imported = import_matches(
+        image_ids, database, pairs, matches, settings["min_match_score"], two_view, where
+    )
+    stats: dict[str, Any] = {k: imported[k] for k in ("pairs", "matches")}
     if not settings["skip_geometric_verification"]:
         seed = settings["seed"]
         stats.update(geometric_verification(database, verbose, num_threads=threads, seed=seed))

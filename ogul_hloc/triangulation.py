@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ from .utils.geometry import (
     max_epipolar_distance,
     relative_pose,
 )
-from .utils.io import InputError, check_output_path, get_keypoints, get_matches
+from .utils.io import InputError, StoreError, check_output_path, get_keypoints, get_matches
 from .utils.parsers import parse_pairs
 
 
@@ -48,62 +49,102 @@ def import_features(image_ids: dict, database_path: Path, features: Path) -> Non
     db.close()
 
 
-def import_matches_with_known_poses(
-    image_ids: dict,
+TwoView = Callable[
+    [str, str, np.ndarray], "tuple[np.ndarray, pycolmap.TwoViewGeometryConfiguration]"
+]
+
+
+def import_matches(
+    image_ids: dict[str, int],
     database_path: Path,
     pairs_path: Path,
     matches_path: Path,
-    features: Path,
-    reconstruction: pycolmap.Reconstruction,
-    max_error: float = 4.0,
-    min_matches: int = 0,
-) -> dict:
-    """Import raw matches and their known-pose-verified inliers (CALIBRATED two-view geometry)."""
+    min_match_score: float | None = None,
+    two_view: TwoView | None = None,
+    where: str = "the database",
+) -> dict[str, int]:
+    """Write the raw matches of every pair (once, either order) into the database.
+
+    ``two_view(name0, name1, matches)`` gives a pair's inlier matches and the configuration of
+    the two-view geometry written beside them (None: none is written, COLMAP verifies later).
+    A pair naming an image outside ``image_ids`` (``where``: what they are) is an InputError;
+    matches that index keypoints beyond the imported ones are a StoreError.
+    """
     db = pycolmap.Database.open(str(database_path))
     stats = {"pairs": 0, "matches": 0, "inliers": 0}
-    seen = set()
+    seen: set[tuple[int, int]] = set()
+    try:
+        for name0, name1 in tqdm(parse_pairs(pairs_path), desc="import matches", unit="pair"):
+            missing = next((n for n in (name0, name1) if n not in image_ids), None)
+            if missing is not None:
+                raise InputError(
+                    f"{pairs_path}: pair ({name0}, {name1}) names the image '{missing}', which "
+                    f"is not in {where}"
+                )
+            id0, id1 = image_ids[name0], image_ids[name1]
+            if id0 == id1 or (id0, id1) in seen or (id1, id0) in seen:
+                continue
+            seen.add((id0, id1))
+            matches, scores = get_matches(matches_path, name0, name1)
+            if min_match_score is not None:
+                matches = matches[scores > min_match_score]
+            n0, n1 = db.num_keypoints_for_image(id0), db.num_keypoints_for_image(id1)
+            if len(matches) and (matches[:, 0].max() >= n0 or matches[:, 1].max() >= n1):
+                raise StoreError(
+                    f"Matches of ({name0}, {name1}) in {matches_path} index keypoints beyond "
+                    f"the {n0} / {n1} keypoints of the features: features and matches disagree"
+                )
+            matches = matches.astype(np.uint32)
+            db.write_matches(id0, id1, matches)
+            if two_view is not None:
+                inliers, config = two_view(name0, name1, matches)
+                inliers = inliers.astype(np.uint32)
+                tvg = pycolmap.TwoViewGeometry(inlier_matches=inliers, config=config)
+                db.write_two_view_geometry(id0, id1, tvg)
+                stats["inliers"] += len(inliers)
+            stats["pairs"] += 1
+            stats["matches"] += len(matches)
+    finally:
+        db.close()
+    return stats
+
+
+def known_pose_verifier(
+    reconstruction: pycolmap.Reconstruction,
+    image_ids: dict[str, int],
+    features: Path,
+    max_error: float = 4.0,
+    min_matches: int = 0,
+) -> TwoView:
+    """A pair's matches within max_error px of the epipolar lines of the known poses
+    (CALIBRATED; DEGENERATE below min_matches, or none)."""
     kp_cache: dict[str, np.ndarray] = {}
 
-    def kps(name):
+    def kps(name: str) -> np.ndarray:
         if name not in kp_cache:
             kp_cache[name] = get_keypoints(features, name)
         return kp_cache[name]
 
-    for name0, name1 in tqdm(parse_pairs(pairs_path), desc="import matches", unit="pair"):
-        if name0 not in image_ids or name1 not in image_ids:
-            missing = name0 if name0 not in image_ids else name1
-            raise InputError(
-                f"{pairs_path}: pair ({name0}, {name1}) names the image '{missing}', which is "
-                "not in the reference model"
-            )
-        id0, id1 = image_ids[name0], image_ids[name1]
-        if id0 == id1 or (id0, id1) in seen or (id1, id0) in seen:
-            continue
-        seen.add((id0, id1))
-        matches, _ = get_matches(matches_path, name0, name1)
-        im0, im1 = reconstruction.images[id0], reconstruction.images[id1]
+    def verify(name0: str, name1: str, matches: np.ndarray):
+        im0 = reconstruction.images[image_ids[name0]]
+        im1 = reconstruction.images[image_ids[name1]]
         cam0 = reconstruction.cameras[im0.camera_id]
         cam1 = reconstruction.cameras[im1.camera_id]
         R, t = relative_pose(im0.cam_from_world(), im1.cam_from_world())
         F = fundamental_from_poses(calibration_matrix(cam0), calibration_matrix(cam1), R, t)
+        inliers = matches
         if len(matches):
-            err = max_epipolar_distance(F, kps(name0)[matches[:, 0]], kps(name1)[matches[:, 1]])
+            m = matches.astype(np.int64)
+            err = max_epipolar_distance(F, kps(name0)[m[:, 0]], kps(name1)[m[:, 1]])
             inliers = matches[err <= max_error]
-        else:
-            inliers = matches
-        db.write_matches(id0, id1, matches.astype(np.uint32))
         config = (
             pycolmap.TwoViewGeometryConfiguration.CALIBRATED
             if len(inliers) >= max(min_matches, 1)
             else pycolmap.TwoViewGeometryConfiguration.DEGENERATE
         )
-        tvg = pycolmap.TwoViewGeometry(inlier_matches=inliers.astype(np.uint32), config=config)
-        db.write_two_view_geometry(id0, id1, tvg)
-        stats["pairs"] += 1
-        stats["matches"] += len(matches)
-        stats["inliers"] += len(inliers)
-    db.close()
-    return stats
+        return inliers, config
+
+    return verify
 
 
 def main(
@@ -140,14 +181,15 @@ def main(
     database = sfm_dir / "database.db"
     image_ids = create_db_from_model(reference, database)
     import_features(image_ids, database, Path(features))
-    stats = import_matches_with_known_poses(
+    max_error = 1e9 if skip_geometric_verification else max_error
+    verify = known_pose_verifier(reference, image_ids, Path(features), max_error)
+    stats = import_matches(
         image_ids,
         database,
         Path(pairs),
         Path(matches),
-        Path(features),
-        reference,
-        max_error=1e9 if skip_geometric_verification else max_error,
+        two_view=verify,
+        where="the reference model",
     )
     logger.info(
         "Imported %d pairs: %d matches, %d verified with the known poses",

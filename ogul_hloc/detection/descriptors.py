@@ -164,6 +164,11 @@ class DenseBackbone:
     def __init__(self, resize_max: int | None = 640):
         self.resize_max = resize_max
 
+    @classmethod
+    def resolve_weights(cls, conf: dict, weights_dir: str | Path) -> dict:
+        """The descriptor conf with this backbone's weights pointed into weights_dir."""
+        return conf
+
     def settings(self) -> dict:
         """JSON-serialisable settings stored in the object store attrs."""
         return {"backbone": self.name, "dim": self.dim, "resize_max": self.resize_max}
@@ -195,6 +200,14 @@ class AlikedBackbone(DenseBackbone):
     """
 
     name = "aliked"
+
+    @classmethod
+    def resolve_weights(cls, conf: dict, weights_dir: str | Path) -> dict:
+        """Without weights of its own: weights_dir/aliked/MODEL_NAME.pth."""
+        if conf.get("weights") is None:
+            name = conf.get("model_name", "aliked-n16")
+            conf["weights"] = str(Path(weights_dir) / "aliked" / f"{name}.pth")
+        return conf
 
     def __init__(
         self,
@@ -344,6 +357,14 @@ class RawBackbone(DenseBackbone):
         channels.append(lab.transpose(2, 0, 1))
         dense = np.concatenate(channels, 0)
         return torch.from_numpy(np.ascontiguousarray(dense))[None]
+
+
+def backbone_class(name: str) -> type[DenseBackbone]:
+    """The DenseBackbone class of a backbone name ('aliked', 'd2net' or 'raw')."""
+    classes = {c.name: c for c in (AlikedBackbone, D2NetBackbone, RawBackbone)}
+    if name not in classes:
+        raise ValueError(f"Unknown box-descriptor backbone '{name}'; expected one of {BACKBONES}")
+    return classes[name]
 
 
 @functools.lru_cache(maxsize=4)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from ..utils.base_model import BaseModel
 from ..utils.device import resolve_device
 from ..utils.weights import check_aliked, load_aliked
@@ -20,6 +22,13 @@ class ALIKEDExtractor(BaseModel):
         "device": None,
     }
     required_inputs = ["image"]
+
+    @classmethod
+    def resolve_weights(cls, conf: dict, weights_dir: str | Path) -> dict:
+        """Without weights of its own, the conf reads them from weights_dir/aliked."""
+        if conf.get("weights") is None:
+            conf["weights"] = str(Path(weights_dir) / "aliked")
+        return conf
 
     @classmethod
     def check_weights(cls, conf: dict) -> None:

@@ -126,6 +126,7 @@ class OGuL(BaseModel):
         **REFINE_DEFAULTS,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
+    store_inputs = ("objects", "images")  # boxes (needed); image evidence (optional)
     # per-keypoint diagnostics of image 0 and their value for a keypoint left out of matching
     keypoint_diagnostics = {"match_source": SOURCE_NONE, "match_homography": -1}
 
