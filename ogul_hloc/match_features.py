@@ -203,11 +203,17 @@ def _to_store_indices(m0, s0, diag, idx0, idx1, n0, fills):
     return full_m, full_s, diag
 
 
+def matcher_class(conf: dict) -> type:
+    """The matcher class of a conf: ``model.name`` is a module of ``ogul_hloc.matchers`` or a
+    dotted import path (``package.module`` or ``package.module.Class``)."""
+    return dynamic_load("ogul_hloc.matchers", conf["model"]["name"])
+
+
 def build_matcher(conf: dict):
     """Instantiate the matcher of a conf (selected by conf['model']['name'])."""
     model_conf = dict(conf["model"])
-    name = model_conf.pop("name")
-    return dynamic_load("ogul_hloc.matchers", name)(model_conf)
+    model_conf.pop("name")
+    return matcher_class(conf)(model_conf)
 
 
 def make_data(feats0: dict, feats1: dict, name0: str, name1: str) -> dict:
@@ -479,6 +485,42 @@ def match_from_paths(
     )
 
 
+def load_matcher_conf(value: str | Path) -> dict:
+    """A matcher conf from a preset name of ``confs`` or a YAML / JSON file holding one."""
+    if str(value) in confs:
+        return merge_confs(confs[str(value)], {})
+    path = Path(value)
+    if path.suffix.lower() not in (".yaml", ".yml", ".json") or not path.is_file():
+        raise InputError(
+            f"Unknown matcher conf '{value}': give a preset ({', '.join(confs)}) or a "
+            ".yaml / .json file"
+        )
+    import yaml
+
+    conf = yaml.safe_load(path.read_text())
+    if not isinstance(conf, dict) or not isinstance(conf.get("model"), dict):
+        raise InputError(f"{path}: a matcher conf needs 'output' and a 'model' dict with 'name'")
+    if "name" not in conf["model"] or "output" not in conf:
+        raise InputError(f"{path}: a matcher conf needs 'output' and a 'model' dict with 'name'")
+    return conf
+
+
+def feed_cli_stores(conf: dict, stores: dict[str, Path | None]) -> dict:
+    """Set the stores given on the command line (``--objects``, ``--images``) in the model
+    conf; one that the matcher's ``store_inputs`` need ("objects") and that is missing is an
+    error naming the option."""
+    for key, value in stores.items():
+        if value is not None:
+            conf["model"][key] = str(value)
+    inputs = matcher_class(conf).store_inputs
+    if "objects" in inputs and conf["model"].get("objects") is None:
+        raise InputError(
+            f"The matcher '{conf['model']['name']}' reads an object store: give --objects FILE "
+            "(ogul detect makes one)"
+        )
+    return conf
+
+
 def cli(argv: list[str] | None = None) -> Path:
     """Command line of the matching stage."""
     p = argparse.ArgumentParser(description=main.__doc__)
@@ -486,18 +528,20 @@ def cli(argv: list[str] | None = None) -> Path:
     p.add_argument("--features", type=Path, required=True)
     p.add_argument("--features-ref", type=Path, default=None)
     p.add_argument("--out", type=Path, required=True, help="matches .h5 path")
-    p.add_argument("--conf", default="NN-mutual", choices=list(confs))
-    p.add_argument("--objects", type=Path, default=None, help="object store (ogul)")
-    p.add_argument("--images", type=Path, default=None, help="image root: evidence (ogul)")
+    p.add_argument(
+        "--conf",
+        default="NN-mutual",
+        help=f"matcher preset ({', '.join(confs)}) or a .yaml / .json matcher conf",
+    )
+    p.add_argument("--objects", type=Path, default=None, help="object store (object matchers)")
+    p.add_argument("--images", type=Path, default=None, help="image root (matchers reading it)")
     p.add_argument("--overwrite", action="store_true")
     p.add_argument("--device", default=None, help="cpu, cuda, cuda:N (default: cuda if any)")
     parallel.add_cli_options(p)
     args = p.parse_args(argv)
-    conf = merge_confs(confs[args.conf], {})
-    if args.objects is not None:
-        conf["model"]["objects"] = str(args.objects)
-    if args.images is not None:
-        conf["model"]["images"] = str(args.images)
+    conf = feed_cli_stores(
+        load_matcher_conf(args.conf), {"objects": args.objects, "images": args.images}
+    )
     if args.device is not None:
         conf["model"]["device"] = args.device
     return main(

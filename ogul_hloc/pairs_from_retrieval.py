@@ -42,6 +42,8 @@ default_vocab_conf: dict[str, Any] = {
     "seed": 0,
 }
 SIFT_DIM = 128
+# the extract_features preset whose descriptors the vocabulary tree is trained on
+TREE_FEATURES = "sift"
 EMBEDDING_DIM = 64  # Hamming-embedding bits of pycolmap's VisualIndex
 # database images are indexed under ids from here on: a query's own id (1) never collides
 DB_ID_OFFSET = 1 << 24

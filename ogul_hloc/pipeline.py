@@ -1,11 +1,10 @@
 """A whole localization pipeline from one config dict: extract, pair, match, triangulate,
-localize, evaluate. ``matcher: ogul`` swaps the matcher and adds the object stage."""
+localize, evaluate. A matcher that reads objects (its ``store_inputs``) adds the object stage;
+the stores are built by ``orchestrate.Stages``."""
 
 from __future__ import annotations
 
 import json
-import time
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -18,11 +17,13 @@ from . import (
     localize_sfm,
     logger,
     match_features,
+    orchestrate,
     pairs_from_poses,
     parallel,
     triangulation,
 )
 from .config import load_conf, resolve_stage_conf
+from .orchestrate import Stages
 from .utils.base_model import merge_confs
 from .utils.io import list_images
 from .utils.parsers import (
@@ -67,20 +68,14 @@ default_pipeline_conf: dict[str, Any] = {
 
 
 def apply_weights_dir(features: dict, objects: dict | None, weights_dir) -> None:
-    """Point ALIKED features / box descriptors without weights at weights_dir/aliked.
+    """Point the features' and the box descriptors' weights into weights_dir, as each model's
+    class resolves them (``resolve_weights``); a conf's own weights path is kept.
 
     Without weights_dir they are left alone: ``utils.weights`` then looks at $OGUL_WEIGHTS_DIR
     or lets kornia download them.
     """
-    if not weights_dir:
-        return
-    model = features.get("model", {})
-    if model.get("name") == "aliked" and model.get("weights") is None:
-        model["weights"] = str(Path(weights_dir) / "aliked")
-    desc = (objects or {}).get("descriptor", {})
-    if desc.get("backbone") == "aliked" and desc.get("weights") is None:
-        name = desc.get("model_name", "aliked-n16")
-        desc["weights"] = str(Path(weights_dir) / "aliked" / f"{name}.pth")
+    extract_features.resolve_weights(features, weights_dir)
+    detect_objects.resolve_weights(objects, weights_dir)
 
 
 def check_weights(conf: dict) -> None:
@@ -91,14 +86,15 @@ def check_weights(conf: dict) -> None:
 
 
 def resolve(conf: dict | str) -> dict:
-    """Fill a pipeline config (dict or preset name) with defaults and expand stage presets."""
+    """Fill a pipeline config (dict or preset name) with defaults and expand stage presets;
+    a matcher that reads objects gets the conf's object preset (or the default one)."""
     if isinstance(conf, (str, Path)):
         conf = load_conf(conf)
     conf = merge_confs(default_pipeline_conf, conf)
     conf["features"] = resolve_stage_conf(conf["features"], extract_features.confs, "features")
     conf["matcher"] = resolve_stage_conf(conf["matcher"], match_features.confs, "matcher")
-    if conf["matcher"]["model"]["name"] == "ogul" and conf["objects"] is None:
-        conf["objects"] = "windownet-aliked"
+    if conf["objects"] is None and orchestrate.needs_objects(conf["matcher"]):
+        conf["objects"] = orchestrate.DEFAULT_OBJECTS
     if conf["objects"] is not None:
         conf["objects"] = resolve_stage_conf(conf["objects"], detect_objects.confs, "objects")
     apply_weights_dir(conf["features"], conf["objects"], conf["weights_dir"])
@@ -107,17 +103,18 @@ def resolve(conf: dict | str) -> dict:
     return conf
 
 
-class _Timer:
-    """Wall time of each named stage: ``with timer("extract"): ...``."""
-
-    def __init__(self) -> None:
-        self.timings: dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, stage: str):
-        t = time.time()
-        yield
-        self.timings[stage] = time.time() - t
+def stages(conf: dict, images: Path, outputs: Path, verbose: bool | None = None) -> Stages:
+    """The ``orchestrate.Stages`` of a resolved config (its Ray settings and verbosity)."""
+    verbose = conf["verbose"] if verbose is None else verbose
+    return Stages(
+        conf["features"],
+        conf["matcher"],
+        conf["objects"],
+        images,
+        outputs,
+        verbose=verbose,
+        ray=ray_kwargs(conf),
+    )
 
 
 def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, Path, bool]:
@@ -151,19 +148,23 @@ def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Pa
 def _retrieval_pairs(
     conf: dict, reference, images: Path, queries: list[str], features: Path, outputs: Path
 ) -> tuple[Path, Path]:
-    """Query pairs from a vocabulary tree over the database's SIFT features: the top
-    ``retrieval_num`` (for recall) and the top ``retrieval_num_matched`` (matched)."""
+    """Query pairs from a vocabulary tree over the database's features of the retrieval preset
+    (``pairs.retrieval_features``, default ``pairs_from_retrieval.TREE_FEATURES``; the run's
+    own features when they come from the same extractor): the top ``retrieval_num`` (for
+    recall) and the top ``retrieval_num_matched`` (matched)."""
     from . import pairs_from_retrieval
 
     pc = conf["pairs"]
-    if conf["features"]["model"]["name"] != "sift":  # the tree is built on SIFT descriptors
-        sift = extract_features.confs["sift"]
+    tree = pc.get("retrieval_features") or pairs_from_retrieval.TREE_FEATURES
+    rconf = resolve_stage_conf(tree, extract_features.confs, "retrieval features")
+    if rconf["model"]["name"] != conf["features"]["model"]["name"]:
+        extract_features.resolve_weights(rconf, conf["weights_dir"])
         db = sorted(im.name for im in reference.images.values())
         features = extract_features.main(
-            sift,
+            rconf,
             images,
             image_list=db + queries,
-            feature_path=outputs / f"{sift['output']}.h5",
+            feature_path=outputs / f"{rconf['output']}.h5",
             verbose=conf["verbose"],
         )
     n = max(pc["retrieval_num"], pc["retrieval_num_matched"])
@@ -227,43 +228,20 @@ def ray_kwargs(conf: dict) -> dict:
 def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
     """``run`` on a resolved config (inside the run's Ray session when it has workers)."""
     outputs.mkdir(parents=True, exist_ok=True)
-    ray = ray_kwargs(conf)
     images = dataset / "images"
     reference = pycolmap.Reconstruction(str(dataset / "sfm_reference"))
     queries_file = dataset / "queries_with_intrinsics.txt"
     queries = [n for n, _ in parse_image_list(queries_file, with_intrinsics=True)]
     names = sorted(im.name for im in reference.images.values()) + queries
-    timer = _Timer()
-    fconf, mconf, oconf = conf["features"], conf["matcher"], conf["objects"]
-    with timer("extract"):
-        features = extract_features.main(
-            fconf,
-            images,
-            image_list=names,
-            feature_path=outputs / f"{fconf['output']}.h5",
-            verbose=conf["verbose"],
-            **ray,
-        )
-    tag = f"{fconf['output']}_{mconf['output']}"
-    if oconf is not None:
-        out = outputs / f"{oconf.get('output', 'objects')}.h5"
-        with timer("objects"):
-            objects = detect_objects.main(oconf, images, image_list=names, objects_path=out, **ray)
-        mconf["model"]["objects"] = str(objects)
-        if mconf["model"]["name"] == "ogul":  # image evidence of the homographies
-            mconf["model"].setdefault("images", str(images))
-        tag += f"_{oconf.get('output', 'objects')}"  # matches depend on the boxes too
+    run = stages(conf, images, outputs).prepare(names)
+    features = run.features
     sfm_pairs, loc_pairs, retrieval_recall, retrieved = _query_pairs(
         conf, reference, dataset, queries, features, outputs
     )
-    qtag = tag + ("_retrieval" if retrieval_recall is not None else "")  # other query pairs
-    with timer("match_db"):
-        sfm_matches = match_features.main(
-            mconf, sfm_pairs, features, matches=outputs / f"{tag}_db.h5", **ray
-        )
-    with timer("triangulate"):
+    sfm_matches = run.match(sfm_pairs, "db")
+    with run.stage("triangulate"):
         sfm = triangulation.main(
-            outputs / f"sfm_{tag}",
+            outputs / f"sfm_{run.tag}",
             reference,
             images,
             sfm_pairs,
@@ -272,11 +250,10 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
             max_error=conf["triangulation"]["max_error"],
             verbose=conf["verbose"],
         )
-    with timer("match_query"):
-        loc_matches = match_features.main(
-            mconf, loc_pairs, features, matches=outputs / f"{qtag}_query.h5", **ray
-        )
-    with timer("localize"):
+    other = retrieval_recall is not None  # retrieved query pairs: other stores
+    qtag = run.tag + ("_retrieval" if other else "")
+    loc_matches = run.match(loc_pairs, "retrieval_query" if other else "query", "match_query")
+    with run.stage("localize"):
         results = localize_sfm.main(
             sfm,
             queries_file,
@@ -288,7 +265,7 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
             config={"verbose": conf["verbose"], "pose_consensus": _consensus(conf, retrieved)},
         )
     summary: dict[str, Any] = {"name": conf["name"], "results": str(results)}
-    summary["timings"] = timer.timings
+    summary["timings"] = run.timings
     if retrieval_recall is not None:
         summary["retrieval_recall"] = retrieval_recall
     gt_file = dataset / "gt_poses.txt"
@@ -296,7 +273,7 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
         summary.update(evaluate.main(results, gt_file, conf["night_key"]))
     summary["num_points3D"] = sfm.num_points3D()
     (outputs / f"summary_{qtag}.json").write_text(json.dumps(summary, indent=2, default=str))
-    logger.info("Stage times: %s", {k: round(v, 2) for k, v in timer.timings.items()})
+    logger.info("Stage times: %s", {k: round(v, 2) for k, v in run.timings.items()})
     return summary
 
 
@@ -351,11 +328,12 @@ def run_photos(
 ) -> dict[str, dict]:
     """Localize query photos against a day model reconstructed from unposed photos.
 
-    Reconstructs ``images`` (SIFT, NN-mutual matches of exhaustive pairs, or of retrieved pairs
-    above ``exhaustive_below`` images), retrieves ``num_loc_matched`` database images per query
-    with a vocabulary tree, matches them with the conf's matcher (objects detected when it
-    needs them), localizes the queries with intrinsics from EXIF (or inferred) and writes
-    OUT/poses.txt, OUT/localization.json and OUT/model_with_queries.png. Every stage resumes.
+    Reconstructs ``images`` (the conf's features, ``reconstruction.run_from_images``'s
+    matcher, of exhaustive pairs or of retrieved pairs above ``exhaustive_below`` images),
+    retrieves ``num_loc_matched`` database images per query with a vocabulary tree, matches
+    them with the conf's matcher (objects detected when it needs them), localizes the queries
+    with intrinsics from EXIF (or inferred) and writes OUT/poses.txt, OUT/localization.json
+    and OUT/model_with_queries.png. Every stage resumes.
     """
     conf = resolve(conf)
     check_weights(conf)
@@ -380,19 +358,16 @@ def _run_photos(
     from . import pairs_from_retrieval, reconstruction
     from .viz_localization import plot_model_with_queries
 
-    ray = ray_kwargs(conf)
     images, queries, outputs = Path(images), Path(queries), Path(outputs)
     for d, what in ((images, "images"), (queries, "queries")):
         if not d.is_dir():
             raise FileNotFoundError(f"The {what} folder does not exist: {d}")
     outputs.mkdir(parents=True, exist_ok=True)
     root, db, qs = _photo_root(outputs, images, queries)
-    fconf, mconf, oconf = conf["features"], conf["matcher"], conf["objects"]
-    sfm = reconstruction.run_from_images(
+    sfm = reconstruction.run_from_images(  # its own matcher: the database is matched alone
         root,
         outputs,
-        feature_conf=fconf,
-        matcher_conf=match_features.confs["NN-mutual"],
+        feature_conf=conf["features"],
         pairs="exhaustive" if len(db) < exhaustive_below else "retrieval",
         num_matched=num_sfm_matched,
         image_list=db,
@@ -400,14 +375,8 @@ def _run_photos(
     )
     if sfm is None:
         raise ValueError(f"no model could be reconstructed from the photos in {images}")
-    feats = extract_features.main(
-        fconf,
-        root,
-        image_list=db + qs,
-        feature_path=outputs / f"{fconf['output']}.h5",
-        verbose=verbose,
-        **ray,
-    )
+    run = stages(conf, root, outputs, verbose).prepare(db + qs)
+    feats = run.features
     loc_pairs = pairs_from_retrieval.main(
         feats,
         outputs / f"pairs-query-retrieval{num_loc_matched}.txt",
@@ -416,17 +385,8 @@ def _run_photos(
         db_model=sfm,
         index_path=outputs / "vocab_tree.bin",
     )
-    tag = f"{fconf['output']}_{mconf['output']}"
-    if oconf is not None:
-        out = outputs / f"{oconf.get('output', 'objects')}.h5"
-        objects = detect_objects.main(oconf, root, image_list=db + qs, objects_path=out, **ray)
-        mconf["model"]["objects"] = str(objects)
-        if mconf["model"]["name"] == "ogul":  # image evidence of the homographies
-            mconf["model"].setdefault("images", str(root))
-        tag += f"_{oconf.get('output', 'objects')}"
-    loc_matches = match_features.main(
-        mconf, loc_pairs, feats, matches=outputs / f"{tag}_query.h5", **ray
-    )
+    tag = run.tag
+    loc_matches = run.match(loc_pairs, "query")
     results = localize_sfm.main(
         sfm,
         query_intrinsics(root, qs, outputs / "queries_with_intrinsics.txt"),

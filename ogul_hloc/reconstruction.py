@@ -24,6 +24,8 @@ from .utils.weights import add_weights_option
 CAMERA_MODES = tuple(pycolmap.CameraMode.__members__)  # AUTO, SINGLE, PER_FOLDER, PER_IMAGE
 STATS_FILE = "reconstruction.json"
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+# presets of run_from_images when none is given
+DEFAULT_FEATURES, DEFAULT_MATCHER = "sift", "NN-mutual"
 
 
 def camera_mode_of(mode: str | pycolmap.CameraMode) -> pycolmap.CameraMode:
@@ -375,21 +377,21 @@ def run_from_images(
     verbose: bool = False,
     overwrite: bool = False,
 ) -> pycolmap.Reconstruction | None:
-    """Extract, pair (exhaustive or vocabulary-tree retrieval), match, reconstruct into outputs."""
+    """Extract, pair (exhaustive or vocabulary-tree retrieval), match, reconstruct into outputs.
+
+    Defaults: the ``DEFAULT_FEATURES`` and ``DEFAULT_MATCHER`` presets; a matcher that reads
+    objects is refused (this path has no object stage).
+    """
     from . import extract_features, match_features, pairs_from_exhaustive, pairs_from_retrieval
+    from .orchestrate import Stages
 
     outputs = Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
-    feature_conf = feature_conf or extract_features.confs["sift"]
-    matcher_conf = matcher_conf or match_features.confs["NN-mutual"]
+    feature_conf = feature_conf or extract_features.confs[DEFAULT_FEATURES]
+    matcher_conf = matcher_conf or match_features.confs[DEFAULT_MATCHER]
     names = list_images(image_dir, image_list)
-    feats = extract_features.main(
-        feature_conf,
-        image_dir,
-        image_list=names,
-        feature_path=outputs / f"{feature_conf['output']}.h5",
-        overwrite=overwrite,
-    )
+    run = Stages(feature_conf, matcher_conf, None, image_dir, outputs, verbose, overwrite)
+    feats = run.prepare(names).features
     if pairs == "exhaustive":
         sfm_pairs = pairs_from_exhaustive.main(outputs / "pairs-sfm.txt", image_list=names)
     elif pairs == "retrieval":
@@ -403,19 +405,12 @@ def run_from_images(
         )
     else:
         raise ValueError(f"pairs must be 'exhaustive' or 'retrieval', got '{pairs}'")
-    sfm_matches = match_features.main(
-        matcher_conf,
-        sfm_pairs,
-        feats,
-        matches=outputs / f"{feature_conf['output']}_{matcher_conf['output']}_sfm.h5",
-        overwrite=overwrite,
-    )
     return main(
         outputs / "sfm",
         image_dir,
         sfm_pairs,
         feats,
-        sfm_matches,
+        run.match(sfm_pairs, "sfm"),
         camera_mode=camera_mode,
         image_list=names,
         verbose=verbose,
@@ -436,7 +431,7 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
         help="pipeline preset (confs/NAME.yaml) or file whose 'features' are used; default: SIFT",
     )
     p.add_argument("--features", default=None, choices=list(extract_features.confs))
-    p.add_argument("--matcher", default="NN-mutual", choices=list(match_features.confs))
+    p.add_argument("--matcher", default=DEFAULT_MATCHER, choices=list(match_features.confs))
     add_weights_option(p)
     p.add_argument("--pairs", default="exhaustive", choices=["exhaustive", "retrieval"])
     p.add_argument("--num-matched", type=int, default=20, help="retrieved pairs per image")
@@ -445,19 +440,18 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
-    feature_name: str | dict = a.features or "sift"
+    feature_name: str | dict = a.features or DEFAULT_FEATURES
     if a.conf is not None and a.features is None:
         from .config import load_conf
 
-        feature_name = load_conf(a.conf).get("features", "sift")
+        feature_name = load_conf(a.conf).get("features", DEFAULT_FEATURES)
     if isinstance(feature_name, str):
         if feature_name not in extract_features.confs:
             raise KeyError(f"Unknown features preset '{feature_name}'")
         feature_conf = json.loads(json.dumps(extract_features.confs[feature_name]))
     else:
         feature_conf = feature_name
-    if feature_conf["model"].get("name") == "aliked" and a.weights_dir is not None:
-        feature_conf["model"].setdefault("weights", str(a.weights_dir / "aliked"))
+    extract_features.resolve_weights(feature_conf, a.weights_dir)
     extract_features.check_weights(feature_conf)
     rec = run_from_images(
         a.images,

@@ -19,8 +19,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from .. import detect_objects, extract_features, logger, match_features, pipeline
+from .. import logger, match_features, pipeline
 from ..methods import METHODS, method_conf
+from ..orchestrate import Stages
 from ..utils.io import read_objects
 from ..utils.parsers import parse_image_list, write_pairs
 from ..utils.weights import add_weights_option
@@ -169,19 +170,9 @@ def prepare_method(
     """A method's stores for ``images`` under ``work`` (features, objects where it has them),
     its matcher and a feature cache: ``(confs, features, objects or None, matcher, cache)``."""
     confs = method_stage_confs(method, weights_dir)
-    fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
-    objects = None
-    feats = extract_features.main(
-        fconf, root, image_list=images, feature_path=work / f"{fconf['output']}.h5"
-    )
-    if oconf is not None:
-        objects = detect_objects.main(
-            oconf, root, image_list=images, objects_path=work / f"{oconf['output']}.h5"
-        )
-        mconf["model"]["objects"] = str(objects)
-        mconf["model"].setdefault("images", str(root))
-    model = match_features.build_matcher(mconf)
-    return confs, feats, objects, model, match_features.FeatureCache()
+    run = Stages(confs["features"], confs["matcher"], confs["objects"], root, work)
+    run.prepare(images)
+    return confs, run.features, run.objects, run.matcher(), match_features.FeatureCache()
 
 
 def run_method(
