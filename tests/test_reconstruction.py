@@ -245,3 +245,17 @@ def test_ogul_run_localizes_a_held_out_photo(sacre, tmp_path):
     mtime = (out / "sfm" / "images.bin").stat().st_mtime
     assert cli_main(args) == 0  # resumes: the model is reused, not rebuilt
     assert (out / "sfm" / "images.bin").stat().st_mtime == mtime
+
+
+def test_one_import_matches_names_the_pair_and_the_image(tmp_path):
+    """reconstruction and triangulation share one import_matches: a pair naming an image that
+    is not in the database is one InputError naming the pairs file, the pair and the image."""
+    from ogul_hloc import triangulation
+    from ogul_hloc.utils.io import InputError
+
+    assert reconstruction.import_matches is triangulation.import_matches
+    database = tmp_path / "database.db"
+    reconstruction.create_empty_db(database)
+    pairs = write_pairs(tmp_path / "pairs.txt", [("a.png", "b.png")])
+    with pytest.raises(InputError, match=r"pairs.txt: pair \(a.png, b.png\).*'a.png'.*the model"):
+        triangulation.import_matches({}, database, pairs, tmp_path / "m.h5", where="the model")
