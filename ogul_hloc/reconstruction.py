@@ -14,18 +14,18 @@ from typing import Any
 
 import numpy as np
 import pycolmap
-from tqdm import tqdm
 
 from . import logger
-from .triangulation import import_features
+from .triangulation import import_features, import_matches
 from .utils.colmap_output import colmap_output
-from .utils.io import StoreError, get_matches, list_images, names_in_store, open_h5
-from .utils.parsers import parse_pairs
+from .utils.io import StoreError, list_images, names_in_store, open_h5
 from .utils.weights import add_weights_option
 
 CAMERA_MODES = tuple(pycolmap.CameraMode.__members__)  # AUTO, SINGLE, PER_FOLDER, PER_IMAGE
 STATS_FILE = "reconstruction.json"
 MODEL_FILES = ("cameras.bin", "images.bin", "points3D.bin", "rigs.bin", "frames.bin")
+# presets of run_from_images when none is given
+DEFAULT_FEATURES, DEFAULT_MATCHER = "sift", "NN-mutual"
 
 
 def camera_mode_of(mode: str | pycolmap.CameraMode) -> pycolmap.CameraMode:
@@ -99,57 +99,6 @@ def check_image_sizes(database_path: Path, features: Path, image_ids: dict[str, 
             f"Features in {features} were extracted from images of another size than those "
             f"in the image folder ({len(bad)} images): {bad[:5]}"
         )
-
-
-def import_matches(
-    image_ids: dict[str, int],
-    database_path: Path,
-    pairs_path: Path,
-    matches_path: Path,
-    min_match_score: float | None = None,
-    skip_geometric_verification: bool = False,
-) -> dict[str, int]:
-    """Write the raw matches of every pair (once, either order) into the database."""
-    db = pycolmap.Database.open(str(database_path))
-    num_kp = {name: db.num_keypoints_for_image(i) for name, i in image_ids.items()}
-    stats = {"pairs": 0, "matches": 0}
-    seen: set[tuple[int, int]] = set()
-    try:
-        for name0, name1 in tqdm(parse_pairs(pairs_path), desc="import matches", unit="pair"):
-            for name in (name0, name1):
-                if name not in image_ids:
-                    raise KeyError(
-                        f"{pairs_path}: pair ({name0}, {name1}) names image '{name}', which is "
-                        "not among the reconstructed images (check image_list / image_dir)"
-                    )
-            id0, id1 = image_ids[name0], image_ids[name1]
-            if id0 == id1 or (id0, id1) in seen or (id1, id0) in seen:
-                continue
-            seen.add((id0, id1))
-            matches, scores = get_matches(matches_path, name0, name1)
-            if min_match_score is not None:
-                matches = matches[scores > min_match_score]
-            if len(matches) and (
-                matches[:, 0].max() >= num_kp[name0] or matches[:, 1].max() >= num_kp[name1]
-            ):
-                raise StoreError(
-                    f"Matches of ({name0}, {name1}) in {matches_path} index keypoints beyond "
-                    f"the {num_kp[name0]} / {num_kp[name1]} keypoints of the features: "
-                    "features and matches disagree"
-                )
-            matches = matches.astype(np.uint32)
-            db.write_matches(id0, id1, matches)
-            if skip_geometric_verification:
-                tvg = pycolmap.TwoViewGeometry(
-                    inlier_matches=matches,
-                    config=pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED,
-                )
-                db.write_two_view_geometry(id0, id1, tvg)
-            stats["pairs"] += 1
-            stats["matches"] += len(matches)
-    finally:
-        db.close()
-    return stats
 
 
 def geometric_verification(
@@ -375,14 +324,15 @@ def _build_database(
     )
     check_image_sizes(database, features, image_ids)
     import_features(image_ids, database, features)
-    stats: dict[str, Any] = import_matches(
-        image_ids,
-        database,
-        pairs,
-        matches,
-        settings["min_match_score"],
-        settings["skip_geometric_verification"],
+    unverified = pycolmap.TwoViewGeometryConfiguration.UNCALIBRATED
+    two_view = (
+        (lambda a, b, m: (m, unverified)) if settings["skip_geometric_verification"] else None
     )
+    where = "the reconstructed images (check image_list / image_dir)"
+    imported = import_matches(
+        image_ids, database, pairs, matches, settings["min_match_score"], two_view, where
+    )
+    stats: dict[str, Any] = {k: imported[k] for k in ("pairs", "matches")}
     if not settings["skip_geometric_verification"]:
         seed = settings["seed"]
         stats.update(geometric_verification(database, verbose, num_threads=threads, seed=seed))
@@ -427,21 +377,21 @@ def run_from_images(
     verbose: bool = False,
     overwrite: bool = False,
 ) -> pycolmap.Reconstruction | None:
-    """Extract, pair (exhaustive or vocabulary-tree retrieval), match, reconstruct into outputs."""
+    """Extract, pair (exhaustive or vocabulary-tree retrieval), match, reconstruct into outputs.
+
+    Defaults: the ``DEFAULT_FEATURES`` and ``DEFAULT_MATCHER`` presets; a matcher that reads
+    objects is refused (this path has no object stage).
+    """
     from . import extract_features, match_features, pairs_from_exhaustive, pairs_from_retrieval
+    from .orchestrate import Stages
 
     outputs = Path(outputs)
     outputs.mkdir(parents=True, exist_ok=True)
-    feature_conf = feature_conf or extract_features.confs["sift"]
-    matcher_conf = matcher_conf or match_features.confs["NN-mutual"]
+    feature_conf = feature_conf or extract_features.confs[DEFAULT_FEATURES]
+    matcher_conf = matcher_conf or match_features.confs[DEFAULT_MATCHER]
     names = list_images(image_dir, image_list)
-    feats = extract_features.main(
-        feature_conf,
-        image_dir,
-        image_list=names,
-        feature_path=outputs / f"{feature_conf['output']}.h5",
-        overwrite=overwrite,
-    )
+    run = Stages(feature_conf, matcher_conf, None, image_dir, outputs, verbose, overwrite)
+    feats = run.prepare(names).features
     if pairs == "exhaustive":
         sfm_pairs = pairs_from_exhaustive.main(outputs / "pairs-sfm.txt", image_list=names)
     elif pairs == "retrieval":
@@ -455,19 +405,12 @@ def run_from_images(
         )
     else:
         raise ValueError(f"pairs must be 'exhaustive' or 'retrieval', got '{pairs}'")
-    sfm_matches = match_features.main(
-        matcher_conf,
-        sfm_pairs,
-        feats,
-        matches=outputs / f"{feature_conf['output']}_{matcher_conf['output']}_sfm.h5",
-        overwrite=overwrite,
-    )
     return main(
         outputs / "sfm",
         image_dir,
         sfm_pairs,
         feats,
-        sfm_matches,
+        run.match(sfm_pairs, "sfm"),
         camera_mode=camera_mode,
         image_list=names,
         verbose=verbose,
@@ -488,7 +431,7 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
         help="pipeline preset (confs/NAME.yaml) or file whose 'features' are used; default: SIFT",
     )
     p.add_argument("--features", default=None, choices=list(extract_features.confs))
-    p.add_argument("--matcher", default="NN-mutual", choices=list(match_features.confs))
+    p.add_argument("--matcher", default=DEFAULT_MATCHER, choices=list(match_features.confs))
     add_weights_option(p)
     p.add_argument("--pairs", default="exhaustive", choices=["exhaustive", "retrieval"])
     p.add_argument("--num-matched", type=int, default=20, help="retrieved pairs per image")
@@ -497,19 +440,18 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     p.add_argument("--overwrite", action="store_true")
     a = p.parse_args(argv)
-    feature_name: str | dict = a.features or "sift"
+    feature_name: str | dict = a.features or DEFAULT_FEATURES
     if a.conf is not None and a.features is None:
         from .config import load_conf
 
-        feature_name = load_conf(a.conf).get("features", "sift")
+        feature_name = load_conf(a.conf).get("features", DEFAULT_FEATURES)
     if isinstance(feature_name, str):
         if feature_name not in extract_features.confs:
             raise KeyError(f"Unknown features preset '{feature_name}'")
         feature_conf = json.loads(json.dumps(extract_features.confs[feature_name]))
     else:
         feature_conf = feature_name
-    if feature_conf["model"].get("name") == "aliked" and a.weights_dir is not None:
-        feature_conf["model"].setdefault("weights", str(a.weights_dir / "aliked"))
+    extract_features.resolve_weights(feature_conf, a.weights_dir)
     extract_features.check_weights(feature_conf)
     rec = run_from_images(
         a.images,

@@ -33,6 +33,7 @@ class OGuL(BaseModel):
 
     default_conf = flat_conf(None, {**ADAPTER_CONF, **ogul_conf})
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
+    store_inputs = ("objects", "images")  # boxes (needed); image evidence (optional)
     # per-keypoint diagnostics of image 0 and their value for a keypoint left out of matching
     keypoint_diagnostics = {"match_source": 0, "match_homography": -1}
 
