@@ -90,7 +90,9 @@ def _run(argv: list[str]) -> int:
         description="Run a pipeline preset on an hloc-layout dataset (--dataset), or localize "
         "query photos against a model reconstructed from unposed photos (--images, --queries).",
     )
-    p.add_argument("--conf", default="sift-ogul", help="preset name in confs/ or a YAML/JSON file")
+    p.add_argument(
+        "--conf", default="sift+ogul", help="pipeline preset (sift+ogul, ...) or a YAML/JSON file"
+    )
     p.add_argument("--dataset", type=Path, help="images/, sfm_reference/, queries_with_intrinsics")
     p.add_argument("--images", type=Path, help="folder of database (day) photos")
     p.add_argument("--queries", type=Path, help="folder of query photos to localize")

@@ -22,6 +22,7 @@ import numpy as np
 from tqdm import tqdm
 
 from . import logger, parallel
+from .config import presets
 from .detection.descriptors import DenseBackbone, describe_boxes, get_backbone
 from .detection.detector import detect, get_detector
 from .detection.external import read_detections
@@ -50,76 +51,8 @@ _GEOMETRY = {
     "rectified_scales": None,
 }
 
-confs: dict[str, dict[str, Any]] = {
-    # Default: learned detector, both derivations adjusted to the VPs ((O + R)·A, table 2), ALIKED
-    # dense map + GeM (table 4's "D2-Net + GeM" role, with weights that are available here).
-    "windownet-aliked": {
-        "output": "objects-windownet-aliked",
-        "detector": {"name": "windownet", "scales": [1.0, 2.0]},
-        "geometry": dict(_GEOMETRY),
-        "descriptor": {
-            "backbone": "aliked",
-            # None: $OGUL_WEIGHTS_DIR/aliked/aliked-n16.pth, else downloaded by kornia
-            "weights": None,
-            "model_name": "aliked-n16",
-            "pooling": "gem",
-            "p": 3.0,
-            "grid": 16,
-            "resize_max": 512,
-        },
-    },
-    "windownet-raw": {
-        "output": "objects-windownet-raw",
-        "detector": {"name": "windownet", "scales": [1.0, 2.0]},
-        "geometry": dict(_GEOMETRY),
-        "descriptor": {
-            "backbone": "raw",
-            "pooling": "gem",
-            "p": 3.0,
-            "grid": 16,
-            "resize_max": 640,
-        },
-    },
-    "windownet-d2net": {
-        "output": "objects-windownet-d2net",
-        "detector": {"name": "windownet", "scales": [1.0, 2.0]},
-        "geometry": dict(_GEOMETRY),
-        "descriptor": {
-            "backbone": "d2net",
-            # None: $OGUL_D2NET_WEIGHTS or ogul_hloc/weights/d2_tf.pth (user-supplied)
-            "weights": None,
-            "pooling": "gem",
-            "p": 3.0,
-            "grid": 16,
-            "resize_max": 640,
-        },
-    },
-    "windownet-aliked-avg": {
-        "output": "objects-windownet-aliked-avg",
-        "detector": {"name": "windownet", "scales": [1.0, 2.0]},
-        "geometry": dict(_GEOMETRY),
-        "descriptor": {
-            "backbone": "aliked",
-            "weights": None,
-            "model_name": "aliked-n16",
-            "pooling": "avg",
-            "grid": 16,
-            "resize_max": 512,
-        },
-    },
-    "mser-raw": {
-        "output": "objects-mser-raw",
-        "detector": {"name": "mser", "scales": [1.0, 2.0]},
-        "geometry": dict(_GEOMETRY),
-        "descriptor": {
-            "backbone": "raw",
-            "pooling": "gem",
-            "p": 3.0,
-            "grid": 16,
-            "resize_max": 640,
-        },
-    },
-}
+# presets: the objects of the one preset table (ogul_hloc/presets/objects.yaml)
+confs: dict[str, dict[str, Any]] = presets("objects")
 
 _DESCRIPTOR_DEFAULTS = {"backbone": "raw", "weights": None, "pooling": "gem", "p": 3.0, "grid": 16}
 

@@ -13,6 +13,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger, parallel
+from .config import presets
 from .utils.base_model import dynamic_load, merge_confs
 from .utils.colmap_output import colmap_output
 from .utils.io import (
@@ -26,33 +27,8 @@ from .utils.io import (
 )
 from .utils.weights import add_weights_option
 
-confs = {
-    "sift": {
-        "output": "feats-sift",
-        "model": {"name": "sift", "max_num_features": 4096},
-        "preprocessing": {"grayscale": True, "resize_max": 1600},
-    },
-    "sift-8k": {
-        "output": "feats-sift-8k",
-        "model": {"name": "sift", "max_num_features": 8192},
-        "preprocessing": {"grayscale": True, "resize_max": 1600},
-    },
-    "aliked-n16": {
-        "output": "feats-aliked-n16",
-        "model": {"name": "aliked", "model_name": "aliked-n16", "max_num_keypoints": 4096},
-        "preprocessing": {"grayscale": False, "resize_max": 1024},
-    },
-    "aliked-t16": {
-        "output": "feats-aliked-t16",
-        "model": {"name": "aliked", "model_name": "aliked-t16", "max_num_keypoints": 4096},
-        "preprocessing": {"grayscale": False, "resize_max": 1024},
-    },
-    "aliked-n32": {
-        "output": "feats-aliked-n32",
-        "model": {"name": "aliked", "model_name": "aliked-n32", "max_num_keypoints": 4096},
-        "preprocessing": {"grayscale": False, "resize_max": 1024},
-    },
-}
+# presets: the features of the one preset table (ogul_hloc/presets/features.yaml)
+confs: dict[str, dict] = presets("features")
 
 
 def load_image_tensor(path: Path, grayscale: bool, resize_max: int | None):

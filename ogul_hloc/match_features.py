@@ -15,6 +15,7 @@ import torch
 from tqdm import tqdm
 
 from . import logger, parallel
+from .config import presets
 from .utils.base_model import dynamic_load, merge_confs
 from .utils.io import (
     InputError,
@@ -32,33 +33,8 @@ from .utils.io import (
 )
 from .utils.parsers import parse_pairs
 
-confs = {
-    "NN-mutual": {
-        "output": "matches-NN-mutual",
-        "model": {"name": "nearest_neighbor", "do_mutual_check": True},
-    },
-    "NN-ratio": {
-        "output": "matches-NN-mutual-ratio.8",
-        "model": {"name": "nearest_neighbor", "do_mutual_check": True, "ratio_threshold": 0.8},
-    },
-    "NN-superpoint": {
-        "output": "matches-NN-mutual-dist.7",
-        "model": {"name": "nearest_neighbor", "do_mutual_check": True, "distance_threshold": 0.7},
-    },
-    "adalam": {"output": "matches-adalam", "model": {"name": "adalam"}},
-    "ogul": {"output": "matches-ogul", "model": {"name": "ogul"}},
-    # learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
-    # homographies fill in (an unverified one adds nothing); without a homography: mutual NN
-    "ogul-aliked": {
-        "output": "matches-ogul-aliked",
-        "model": {
-            "name": "ogul",
-            "keep_mutual_nn": True,
-            "unverified": "drop",
-            "fallback_ratio_threshold": None,
-        },
-    },
-}
+# presets: the matchers of the one preset table (ogul_hloc/presets/matchers.yaml)
+confs: dict[str, dict] = presets("matchers")
 
 
 def _nbytes(value: Any) -> int:

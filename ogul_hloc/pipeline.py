@@ -22,7 +22,7 @@ from . import (
     parallel,
     triangulation,
 )
-from .config import load_conf, resolve_stage_conf
+from .config import load_conf, presets, resolve_stage_conf
 from .utils.base_model import merge_confs
 from .utils.io import list_images
 from .utils.parsers import (
@@ -34,36 +34,8 @@ from .utils.parsers import (
     write_queries_with_intrinsics,
 )
 
-default_pipeline_conf: dict[str, Any] = {
-    "name": None,
-    "features": "sift",
-    "matcher": "NN-mutual",
-    "objects": None,
-    "weights_dir": None,
-    # query pairs: "poses" (from gt_poses.txt, or the dataset's pairs_query.txt) or "retrieval"
-    # (vocabulary tree over the database's SIFT features; recall vs the pose-based pairs)
-    "pairs": {
-        "db_num_matched": 8,
-        "query_num_matched": 5,
-        "rotation_threshold": 60.0,
-        "query": "poses",
-        "retrieval_num": 10,  # retrieved per query (its recall is reported)
-        "retrieval_num_matched": 10,  # of which matched and localized against
-    },
-    "triangulation": {"max_error": 4.0},
-    # pose_consensus: the pose most retrieved images agree on (localize_sfm); None: on when
-    # the query pairs are retrieved, off for pairs from the ground-truth poses
-    "localization": {"ransac_thresh": 12.0, "pose_consensus": None},
-    "night_key": "night",
-    # show COLMAP's own log lines (pycolmap SIFT, triangulation, localization); off: quiet
-    "verbose": False,
-    # Ray: extract, detect and match on `workers` actors (0: this process alone) of the cluster
-    # at `ray_address` (None: a local Ray started for the run; "auto": the running cluster);
-    # `ray`: more options of ogul_hloc.parallel.RayOptions (gpus_per_worker, chunk_size, ...)
-    "workers": 0,
-    "ray_address": None,
-    "ray": {},
-}
+# the `default` pipeline preset (ogul_hloc/presets/pipelines.yaml): every conf is merged over it
+default_pipeline_conf: dict[str, Any] = presets("pipelines")["default"]
 
 
 def apply_weights_dir(features: dict, objects: dict | None, weights_dir) -> None:

@@ -485,7 +485,7 @@ def cli(argv: list[str] | None = None) -> pycolmap.Reconstruction | None:
     p.add_argument(
         "--conf",
         default=None,
-        help="pipeline preset (confs/NAME.yaml) or file whose 'features' are used; default: SIFT",
+        help="pipeline preset (sift+ogul, ...) or file whose 'features' are used; default: SIFT",
     )
     p.add_argument("--features", default=None, choices=list(extract_features.confs))
     p.add_argument("--matcher", default="NN-mutual", choices=list(match_features.confs))

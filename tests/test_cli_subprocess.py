@@ -89,6 +89,19 @@ def test_hloc_stages_chain_as_processes(city):
     json.loads((w / "eval.json").read_text())
 
 
+def test_run_with_a_conf_file_over_a_package_preset(city):
+    """``ogul run --conf FILE.yaml``: the file's ``base:`` preset with its overrides."""
+    conf = city / "mine.yaml"
+    conf.write_text("base: sift+nn-mutual\nname: mine\npairs: {db_num_matched: 3}\n")
+    out = city / "run-mine"
+    _ogul("run", "--conf", conf, "--dataset", city / "city", "--outputs", out, cwd=city)
+    (summary,) = out.glob("summary_*.json")
+    res = json.loads(summary.read_text())
+    assert res["name"] == "mine" and res["num_points3D"] > 0
+    # the preset's stores and the override's pairs
+    assert (out / "feats-sift.h5").is_file() and (out / "pairs-db-poses3.txt").is_file()
+
+
 @pytest.mark.shared
 def test_reconstruct_from_unposed_photos_as_a_process(tmp_path):
     photos = sorted(shared_path("data", "sacre_coeur", "mapping").glob("*.jpg"))

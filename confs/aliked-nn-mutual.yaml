@@ -1,2 +1,0 @@
-features: aliked-n16
-matcher: NN-mutual

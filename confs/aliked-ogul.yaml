@@ -1,3 +1,0 @@
-features: aliked-n16
-matcher: ogul-aliked
-objects: windownet-aliked

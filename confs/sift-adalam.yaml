@@ -1,2 +1,0 @@
-features: sift
-matcher: adalam

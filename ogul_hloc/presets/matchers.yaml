@@ -1,0 +1,25 @@
+# Matcher presets (match_features.confs): output store name and matcher model conf
+# (ogul_hloc/matchers/NAME.py). `base: NAME` inherits another preset.
+NN-mutual:
+  output: matches-NN-mutual
+  model: {name: nearest_neighbor, do_mutual_check: true}
+NN-ratio:
+  base: NN-mutual
+  output: matches-NN-mutual-ratio.8
+  model: {ratio_threshold: 0.8}
+NN-superpoint:
+  base: NN-mutual
+  output: matches-NN-mutual-dist.7
+  model: {distance_threshold: 0.7}
+adalam:
+  output: matches-adalam
+  model: {name: adalam}
+ogul:
+  output: matches-ogul
+  model: {name: ogul}
+# learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
+# homographies fill in (an unverified one adds nothing); without a homography: mutual NN
+ogul-aliked:
+  base: ogul
+  output: matches-ogul-aliked
+  model: {keep_mutual_nn: true, unverified: drop, fallback_ratio_threshold: null}

@@ -1,0 +1,125 @@
+# Pipeline presets: what `ogul run --conf NAME`, `pipeline.run(conf=NAME)`, the demo and the
+# WxBS benchmark (`--methods`) take. Named FEATURES+MATCHER[-VARIANT]; `features`, `matcher`
+# and `objects` name presets of features.yaml, matchers.yaml and objects.yaml, or are
+# {preset: NAME, ...overrides}. "<objects>" stands for the caller's object preset
+# (methods.method_conf(name, objects=...); `ogul run`: windownet-aliked). `base: NAME`
+# inherits another pipeline preset (deep merge). Every preset is merged over `default`.
+
+default:
+  name: null
+  features: sift
+  matcher: NN-mutual
+  objects: null
+  weights_dir: null
+  # query pairs: "poses" (from gt_poses.txt, or the dataset's pairs_query.txt) or "retrieval"
+  # (vocabulary tree over the database's SIFT features; recall vs the pose-based pairs)
+  pairs:
+    db_num_matched: 8
+    query_num_matched: 5
+    rotation_threshold: 60.0
+    query: poses
+    retrieval_num: 10  # retrieved per query (its recall is reported)
+    retrieval_num_matched: 10  # of which matched and localized against
+  triangulation: {max_error: 4.0}
+  # pose_consensus: the pose most retrieved images agree on (localize_sfm); null: on when
+  # the query pairs are retrieved, off for pairs from the ground-truth poses
+  localization: {ransac_thresh: 12.0, pose_consensus: null}
+  night_key: night
+  # show COLMAP's own log lines (pycolmap SIFT, triangulation, localization); off: quiet
+  verbose: false
+  # Ray: extract, detect and match on `workers` actors (0: this process alone) of the cluster
+  # at `ray_address` (null: a local Ray started for the run; "auto": the running cluster);
+  # `ray`: more options of ogul_hloc.parallel.RayOptions (gpus_per_worker, chunk_size, ...)
+  workers: 0
+  ray_address: null
+  ray: {}
+
+# Upright RootSIFT + mutual nearest neighbour (the paper's baseline)
+sift+nn-mutual: {features: sift, matcher: NN-mutual}
+# Upright RootSIFT + mutual NN with Lowe's ratio test (0.8)
+sift+nn-ratio: {features: sift, matcher: NN-ratio}
+sift+adalam: {features: sift, matcher: adalam}
+# Upright RootSIFT + OGuL: objects (windows) guide the matching; drop-in for NN
+sift+ogul: {features: sift, matcher: ogul, objects: "<objects>"}
+aliked+nn-mutual: {features: aliked-n16, matcher: NN-mutual}
+aliked+ogul: {features: aliked-n16, matcher: ogul-aliked, objects: "<objects>"}
+
+# ablations (paper tables 2-4, and the additions beyond the paper)
+# boxes of one source only (their own object store)
+sift+ogul-O:
+  base: sift+ogul
+  objects: {preset: "<objects>", geometry: {sources: [O]}, output: "objects-<objects>-O"}
+sift+ogul-OA:
+  base: sift+ogul
+  objects: {preset: "<objects>", geometry: {sources: [OA]}, output: "objects-<objects>-OA"}
+sift+ogul-R:
+  base: sift+ogul
+  objects: {preset: "<objects>", geometry: {sources: [R]}, output: "objects-<objects>-R"}
+sift+ogul-RA:
+  base: sift+ogul
+  objects: {preset: "<objects>", geometry: {sources: [RA]}, output: "objects-<objects>-RA"}
+# matcher-conf overrides (same object store)
+sift+ogul-VP:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-VP, model: {vp_constraint: true}}
+sift+ogul-noadd:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-noadd, model: {additional_matches: false}}
+sift+ogul-nocheck:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-nocheck, model: {nn_check: false}}
+sift+ogul-refine:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-refine, model: {refine_guided: true}}
+# without a homography: plain mutual NN (no ratio test), as before the fallback rule
+sift+ogul-mutualfb:
+  base: sift+ogul
+  matcher:
+    {preset: ogul, output: matches-ogul-mutualfb, model: {fallback_ratio_threshold: null}}
+# the paper's order: no appearance check, guided matches first, NN only on the rest
+sift+ogul-paper:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-paper
+    model: {nn_check: false, keep_confident_nn: false}
+# safety rules (issue 24): no verified homography -> exactly NN-ratio (s1); and only verified
+# homographies add matches, the other added matches pass NN-ratio's ratio test (s2)
+sift+ogul-s1:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-s1
+    model: {nn_below_evidence: true, fallback_ratio_threshold: 0.8}
+sift+ogul-s2:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-s2
+    model:
+      unverified: drop
+      fallback_ratio_threshold: 0.8
+      nn: &nn-ratio {ratio_threshold: 0.8, distance_threshold: null, do_mutual_check: true}
+# no verified homography -> exactly the fallback NN (mutual, ratio 0.95)
+sift+ogul-s4:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-s4, model: {nn_below_evidence: true}}
+# an unverified homography adds matches only at evidence z >= 2 (verified: 2.5); a pair
+# with none left: exactly the fallback NN
+sift+ogul-s5:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-s5, model: {evidence_level: 2.0}}
+sift+ogul-s3:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-s3
+    model: {unverified: drop, fallback_ratio_threshold: 0.8}
+aliked+ogul-s2:
+  base: aliked+ogul
+  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
+# box detectors and descriptors (a fixed object preset each)
+sift+ogul-mser: {base: sift+ogul, objects: mser-raw}
+sift+ogul-rawdesc: {base: sift+ogul, objects: windownet-raw}
+sift+ogul-aliked-desc: {base: sift+ogul, objects: windownet-aliked}
+sift+ogul-avgpool: {base: sift+ogul, objects: windownet-aliked-avg}
