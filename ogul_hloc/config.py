@@ -97,14 +97,18 @@ def resolve_bases(raw: dict[str, Any], path: Path) -> dict[str, dict[str, Any]]:
     return {name: resolve(name, ()) for name in raw}
 
 
+def load_table(path: Path) -> dict[str, dict[str, Any]]:
+    """A preset table file (name -> preset), every ``base:`` merged in."""
+    return resolve_bases(read_yaml(path), path)
+
+
 def presets(kind: str) -> dict[str, dict[str, Any]]:
     """The resolved table of a kind (features, matchers, objects, pipelines); always the same
     dict object, which the modules' ``confs`` dicts are."""
     if kind not in KINDS:
         raise PresetError(f"Unknown kind of preset '{kind}'; choose from {list(KINDS)}")
     if kind not in _TABLES:
-        path = PRESET_DIR / f"{kind}.yaml"
-        _TABLES[kind] = resolve_bases(read_yaml(path), path)
+        _TABLES[kind] = load_table(PRESET_DIR / f"{kind}.yaml")
     return _TABLES[kind]
 
 

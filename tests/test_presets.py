@@ -172,14 +172,27 @@ def test_bad_bases_are_one_line_errors_naming_the_file(tmp_path):
     with pytest.raises(PresetError) as e:
         load_conf(bad)
     _one_line_error(e, str(bad), "cycle")
-    table = {"a": {"base": "b", "x": 1}, "b": {"base": "a"}, "c": {"base": "nowhere"}}
+    table = tmp_path / "t.yaml"
+    table.write_text("a: {base: b, x: 1}\nb: {base: a}\nc: {base: nowhere}\n")
     with pytest.raises(PresetError) as e:
-        config.resolve_bases(table, tmp_path / "t.yaml")
-    _one_line_error(e, "t.yaml", "a -> b -> a", "cycle")
-    del table["a"], table["b"]
+        config.load_table(table)
+    _one_line_error(e, str(table), "a -> b -> a", "cycle")
+    table.write_text("a: {x: 1}\nc: {base: nowhere}\n")
     with pytest.raises(PresetError) as e:
-        config.resolve_bases(table, tmp_path / "t.yaml")
-    _one_line_error(e, "t.yaml", "'c'", "nowhere")
+        config.load_table(table)
+    _one_line_error(e, str(table), "'c'", "nowhere")
+    table.write_text("a: {x: 1, y: {z: 2}}\nc: {base: a, y: {w: 3}}\n")
+    assert config.load_table(table)["c"] == {"x": 1, "y": {"z": 2, "w": 3}}
+
+
+def test_a_bad_conf_file_is_a_one_line_cli_error(tmp_path, capsys):
+    bad = tmp_path / "mine.yaml"
+    bad.write_text("base: sift+magic\nname: mine\n")
+    argv = ["run", "--conf", str(bad), "--dataset", str(tmp_path), "--outputs", str(tmp_path / "o")]
+    assert cli.main(argv) == cli.USER_ERROR_STATUS
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(bad) in err[0] and "sift+magic" in err[0]
+    assert not (tmp_path / "o").exists()
 
 
 def test_a_name_given_twice_is_an_error(tmp_path):
