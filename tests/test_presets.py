@@ -52,10 +52,14 @@ def test_the_module_dicts_are_the_table():
 
 
 def test_every_stage_preset_resolves_with_its_base():
-    for kind in MODULE_CONFS:
+    package = ROOT / "ogul_hloc"
+    for kind, folder in (("features", "extractors"), ("matchers", "matchers")):
         for name, conf in presets(kind).items():
             assert "base" not in conf and conf["output"], (kind, name)
-            assert conf.get("model", conf.get("detector"))["name"], (kind, name)
+            assert (package / folder / f"{conf['model']['name']}.py").is_file(), (kind, name)
+    for name, conf in detect_objects.confs.items():
+        assert "base" not in conf and conf["output"], name
+        assert conf["detector"]["name"] in ("windownet", "mser"), name
     # a base is merged under the preset: sift-8k is sift with more keypoints
     sift, sift8k = extract_features.confs["sift"], extract_features.confs["sift-8k"]
     assert sift8k["model"] == {**sift["model"], "max_num_features": 8192}
