@@ -22,12 +22,8 @@ import numpy as np
 from tqdm import tqdm
 
 from . import logger, parallel
-<<<<<<< HEAD
-from .detection.descriptors import DenseBackbone, backbone_class, describe_boxes, get_backbone
-=======
 from .config import presets
-from .detection.descriptors import DenseBackbone, describe_boxes, get_backbone
->>>>>>> presets
+from .detection.descriptors import DenseBackbone, backbone_class, describe_boxes, get_backbone
 from .detection.detector import detect, get_detector
 from .detection.external import read_detections
 from .geometry.boxes import align_boxes
