@@ -8,7 +8,7 @@ import torch
 from .. import logger
 from ..ogul.conf import default_conf as ogul_conf
 from ..ogul.conf import flat_conf, resolve_conf
-from ..ogul.match import evidence_ranker, match_ogul
+from ..ogul.match import SOURCE_NONE, evidence_ranker, match_ogul
 from ..ogul.verify import EvidenceCache, EvidenceRanker
 from ..utils.base_model import BaseModel
 
@@ -34,7 +34,7 @@ class OGuL(BaseModel):
     default_conf = flat_conf(None, {**ADAPTER_CONF, **ogul_conf})
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
     # per-keypoint diagnostics of image 0 and their value for a keypoint left out of matching
-    keypoint_diagnostics = {"match_source": 0, "match_homography": -1}
+    keypoint_diagnostics = {"match_source": SOURCE_NONE, "match_homography": -1}
 
     def __init__(self, conf: dict | None = None) -> None:
         conf = {k: v for k, v in (conf or {}).items() if k != "name"}
