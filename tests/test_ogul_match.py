@@ -18,8 +18,7 @@ from ogul_hloc.ogul import default_conf, flat_conf, match_ogul, resolve_conf
 from ogul_hloc.ogul.conf import FLAT_KEYS, GROUPS
 from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
 
-sys.path.insert(0, str(Path(__file__).parent))
-import ogul_equivalence  # noqa: E402
+from . import ogul_equivalence
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
