@@ -23,7 +23,6 @@ from . import (
     triangulation,
 )
 from .config import load_conf, resolve_stage_conf
-from .orchestrate import Stages
 from .utils.base_model import merge_confs
 from .utils.io import list_images
 from .utils.parsers import (
@@ -103,10 +102,12 @@ def resolve(conf: dict | str) -> dict:
     return conf
 
 
-def stages(conf: dict, images: Path, outputs: Path, verbose: bool | None = None) -> Stages:
+def stages(
+    conf: dict, images: Path, outputs: Path, verbose: bool | None = None
+) -> orchestrate.Stages:
     """The ``orchestrate.Stages`` of a resolved config (its Ray settings and verbosity)."""
     verbose = conf["verbose"] if verbose is None else verbose
-    return Stages(
+    return orchestrate.Stages(
         conf["features"],
         conf["matcher"],
         conf["objects"],
