@@ -17,6 +17,7 @@ from ogul_hloc.detection.detector import WindowDetector, detect
 from ogul_hloc.detection.labelme import Sample
 from ogul_hloc.detection.model import STRIDE, build_model, decode
 from ogul_hloc.detection.train import (
+    dataset_shares,
     initial_model,
     loss_fn,
     make_batch,
@@ -75,6 +76,24 @@ def test_targets_per_class_and_masked_loss():
     out = model(batch["image"]).detach().requires_grad_(True)
     loss_fn(out, batch)["total"].backward()
     assert out.grad[:, 2].abs().sum() == 0 and out.grad[:, 0].abs().sum() > 0
+
+
+def test_lmf_share_sets_the_dataset_mix_of_a_batch():
+    """--lmf-share: the first dataset gets that share of the crops whatever its image count."""
+    img = np.zeros((64, 64, 3), np.uint8)
+    box = np.array([[8, 8, 30, 40]], np.float32)
+    lmf = [Sample(f"l{i}", img, box, 1.0, np.array([0]), (0, 1)) for i in range(2)]
+    spb = [Sample(f"s{i}", img, box, 1.0, np.array([0]), (0, 1, 2, 3)) for i in range(8)]
+    p = dataset_shares([2, 8], 0.8)
+    np.testing.assert_allclose([p[:2].sum(), p.sum()], [0.8, 1.0])
+    assert dataset_shares([2, 8], None) is None and dataset_shares([10], 0.8) is None
+    with pytest.raises(ValueError, match="share"):
+        dataset_shares([2, 8], 1.5)
+    rng = np.random.default_rng(0)
+    for share, sp in ((0.8, p), (0.2, None)):  # uniform over images: 2 of 10
+        b = make_batch(lmf + spb, 400, 32, rng, n_classes=4, sample_p=sp)
+        frac = float((b["cmask"][:, 2, 0, 0] == 0).float().mean())
+        assert abs(frac - share) < 0.06, (share, frac)
 
 
 def test_decode_and_per_class_nms_keep_overlapping_classes():

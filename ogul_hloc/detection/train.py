@@ -298,14 +298,17 @@ def make_batch(
     p_night: float = 0.5,
     n_classes: int = 1,
     extended_night: bool = False,
+    sample_p: np.ndarray | None = None,
 ) -> dict[str, torch.Tensor]:
     """Sample a training batch of augmented crops with their targets.
 
     ``cmask`` (B,C) marks the classes each crop's dataset labels (a LabelMeFacade crop says
-    nothing about signs, so its sign channel gets no loss)."""
+    nothing about signs, so its sign channel gets no loss). ``sample_p`` (N,) draws the images
+    with these probabilities instead of uniformly."""
     imgs, heats, regs, wgts, cmask = [], [], [], [], []
     for _ in range(batch):
-        s = samples[rng.integers(len(samples))]
+        i = rng.integers(len(samples)) if sample_p is None else rng.choice(len(samples), p=sample_p)
+        s = samples[i]
         img, boxes, classes = random_crop(s, crop, rng)
         if rng.random() < p_night:
             if extended_night:
@@ -485,6 +488,7 @@ def train(
     extended_night: bool = False,
     p_night: float = 0.5,
     stop_step: int | None = None,
+    sample_p: np.ndarray | None = None,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -494,7 +498,8 @@ def train(
     ``resume_path(out)``; ``resume`` continues such a state where it stopped (same schedule).
     ``deadline`` (epoch seconds) stops the run early with a checkpoint; ``ckpt_steps``
     checkpoints every N steps besides every ``ckpt_minutes``; ``stop_step`` stops (with a
-    checkpoint) at that step without changing the schedule.
+    checkpoint) at that step without changing the schedule. ``sample_p`` weights the images
+    a batch draws (see ``dataset_shares``).
     """
     classes = list(classes or ["window"])
     n_classes = len(classes) if classes != ["window"] else 1
@@ -577,7 +582,7 @@ def train(
         cur_lr = learning_rate(lr, step, frac)
         for gparam in opt.param_groups:
             gparam["lr"] = cur_lr
-        b = make_batch(samples, batch, crop, rng, p_night, n_classes, extended_night)
+        b = make_batch(samples, batch, crop, rng, p_night, n_classes, extended_night, sample_p)
         b = {k: v.to(dev) for k, v in b.items()}
         losses = train_step(model, opt, ema, b)
         step += 1
@@ -713,6 +718,18 @@ def calibrate_sets(
     return res
 
 
+def dataset_shares(sizes: list[int], share0: float | None) -> np.ndarray | None:
+    """Per-image draw probabilities giving the first of several datasets (sizes, in sample
+    order) the share ``share0`` of the crops and the others the rest in proportion to size."""
+    if share0 is None or len(sizes) < 2:
+        return None
+    if not 0.0 < share0 < 1.0:
+        raise ValueError(f"dataset share must lie in (0, 1), got {share0}")
+    rest = sum(sizes[1:])
+    per = [share0 / sizes[0]] + [(1 - share0) / rest] * (len(sizes) - 1)
+    return np.concatenate([np.full(n, q) for n, q in zip(sizes, per)])
+
+
 def read_rgb_file(path: Path) -> np.ndarray:
     """Read an image as RGB uint8 (ValueError naming the file when unreadable)."""
     from .labelme import read_rgb
@@ -737,6 +754,12 @@ def main(argv: list[str] | None = None) -> None:
         help="water reflections, lamps, lit signs/shop fronts, dark windows",
     )
     ap.add_argument("--p-night", type=float, default=0.5)
+    ap.add_argument(
+        "--lmf-share",
+        type=float,
+        default=None,
+        help="share of the crops drawn from LabelMeFacade (default: in proportion to images)",
+    )
     ap.add_argument("--out", type=Path, required=True, help="output checkpoint (.pt)")
     ap.add_argument("--minutes", type=float, default=65.0)
     ap.add_argument("--threads", type=int, default=1)
@@ -811,18 +834,21 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
     if not sets:
         raise SystemExit("give --data (LabelMeFacade) and/or --spb")
     if not args.calibrate_only:
-        samples = []
+        samples, sizes = [], []
         for root, key, fmt in sets:
             names = split[key]["train"][: args.max_images or None]
             samples += load_class_samples(root, names, fmt, 640, f"loading {key}")
+            sizes.append(len(samples) - sum(sizes))
+        share = args.lmf_share if sets[0][1] == "labelmefacade" else None
+        sample_p = dataset_shares(sizes, share)
         train(
             samples, args.out, minutes=args.minutes, max_steps=args.steps, batch=args.batch,
             crop=args.crop, lr=args.lr, seed=args.seed, ckpt_minutes=args.ckpt_minutes,
             meta_extra={"n_train_images": len(samples), "threads": args.threads,
-                        "train_sets": [key for _, key, _ in sets]},
+                        "train_sets": [key for _, key, _ in sets], "lmf_share": share},
             init=args.init, classes=classes, resume=args.resume, ckpt_steps=args.ckpt_steps,
             deadline=deadline_epoch(args.until), device=args.device,
-            extended_night=args.extended_night, p_night=args.p_night,
+            extended_night=args.extended_night, p_night=args.p_night, sample_p=sample_p,
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
