@@ -2,9 +2,21 @@
 
 from __future__ import annotations
 
-import numpy as np
+import json
+from pathlib import Path
 
+import cv2
+import numpy as np
+import torch
+
+from ogul_hloc import cli
 from ogul_hloc.benchmarks import wxbs
+from ogul_hloc.detection.detector import WEIGHTS_PATH
+from ogul_hloc.utils.io import read_objects
+from tests.conftest import run_ogul
+from tests.test_detector import render_facade
+
+REPO = Path(__file__).resolve().parents[1]
 
 
 def noisy_pair(shared, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
@@ -49,3 +61,38 @@ def test_tables_print_a_dash_for_an_empty_split():
     summary, pairs = wxbs.format_summary(result), wxbs.format_pairs(result)
     assert "nan" not in summary and wxbs.DASH in summary and "0.500" in summary
     assert "0.500 ± 0.100" in pairs and "5 RANSAC states" in pairs
+
+
+def test_detector_weights_option_reaches_the_object_stage(shared, tmp_path):
+    """`ogul benchmark wxbs --detector-weights W`: the OGuL object stage loads W (its operating
+    threshold is in the store, which gets its own name); a missing file is a one-line error
+    (exit 2) before any stage runs, from a fresh process."""
+    weights_dir = shared("weights")
+    ckpt = REPO / "training" / "checkpoints" / "multiclass_last.pt"
+    thr = float(torch.load(ckpt, map_location="cpu", weights_only=False)["score_threshold"])
+    shipped = float(
+        torch.load(WEIGHTS_PATH, map_location="cpu", weights_only=False)["score_threshold"]
+    )
+    assert abs(thr - shipped) > 1e-3  # the two checkpoints are told apart by the threshold
+    root = tmp_path / "wxbs"
+    scene = root / "WGBS" / "shift"
+    scene.mkdir(parents=True)
+    img = render_facade(3, (240, 320))[0]
+    cv2.imwrite(str(scene / "01.png"), img[:, :300])
+    cv2.imwrite(str(scene / "02.png"), img[:, 9:309])
+    xy = np.stack(np.meshgrid(np.arange(20, 280, 30), np.arange(20, 220, 30)), -1).reshape(-1, 2)
+    np.savetxt(scene / "corrs.txt", np.concatenate([xy, xy - [9, 0]], 1))
+    out, work = tmp_path / "res.json", tmp_path / "work"
+    argv = ["benchmark", "wxbs", "--root", root, "--out", out, "--work-dir", work, "--methods",
+            "sift+ogul", "--weights-dir", weights_dir, "--ransac-states", "1"]  # fmt: skip
+    assert cli.main([*map(str, argv), "--detector-weights", str(ckpt)]) == 0
+    assert json.loads(out.read_text())["detector_weights"] == str(ckpt)
+    (store,) = work.glob("objects-*multiclass_last-*.h5")
+    det = json.loads(read_objects(store, "WGBS/shift/01.png")["attrs"]["detector"])
+    assert det["options"]["path"] == str(ckpt.resolve())
+    assert abs(det["score_threshold"] - thr) < 1e-6
+    argv[argv.index(out)] = tmp_path / "res2.json"
+    proc = run_ogul(*argv, "--detector-weights", tmp_path / "nope.pt")
+    lines = [line for line in proc.stderr.splitlines() if line.strip()]
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    assert len(lines) == 1 and "nope.pt" in lines[0] and not (tmp_path / "res2.json").exists()

@@ -11,6 +11,8 @@ its pairs' means.
 from __future__ import annotations
 
 import argparse
+import copy
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -143,10 +145,31 @@ def pair_recall(F: np.ndarray | None, corrs: np.ndarray, thresholds=THRESHOLDS) 
     return [float(np.mean(d <= t)) for t in thresholds]
 
 
-def method_stage_confs(method: str, weights_dir: Path | None) -> dict:
-    """Features, matcher and objects stage confs of a method (``methods.METHODS``)."""
+def with_detector_weights(objects: dict, path: Path) -> dict:
+    """An objects conf whose WindowNet loads ``path`` instead of the shipped weights, written
+    to its own store (output tagged with the file's stem and a hash of its bytes)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--detector-weights {path}: no such file")
+    if objects["detector"].get("name", "windownet") != "windownet":
+        return objects
+    objects = copy.deepcopy(objects)
+    objects["detector"].setdefault("options", {})["path"] = str(path.resolve())
+    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:8]
+    objects["output"] = f"{objects['output']}-{path.stem}-{digest}"
+    return objects
+
+
+def method_stage_confs(
+    method: str, weights_dir: Path | None, detector_weights: Path | None = None
+) -> dict:
+    """Features, matcher and objects stage confs of a method (``methods.METHODS``); with
+    ``detector_weights``, the object stage's WindowNet loads that checkpoint."""
     conf = pipeline.resolve({**method_conf(method, OBJECTS), "weights_dir": weights_dir})
-    return {k: conf[k] for k in ("features", "matcher", "objects")}
+    out = {k: conf[k] for k in ("features", "matcher", "objects")}
+    if detector_weights is not None and out["objects"] is not None:
+        out["objects"] = with_detector_weights(out["objects"], detector_weights)
+    return out
 
 
 def match_pair(model, cache, feats: Path, a: str, b: str):
@@ -164,11 +187,16 @@ def match_pair(model, cache, feats: Path, a: str, b: str):
 
 
 def prepare_method(
-    method: str, root: Path, work: Path, images: list[str], weights_dir: Path | None
+    method: str,
+    root: Path,
+    work: Path,
+    images: list[str],
+    weights_dir: Path | None,
+    detector_weights: Path | None = None,
 ) -> tuple[dict, Path, Path | None, Any, Any]:
     """A method's stores for ``images`` under ``work`` (features, objects where it has them),
     its matcher and a feature cache: ``(confs, features, objects or None, matcher, cache)``."""
-    confs = method_stage_confs(method, weights_dir)
+    confs = method_stage_confs(method, weights_dir, detector_weights)
     fconf, mconf, oconf = confs["features"], confs["matcher"], confs["objects"]
     objects = None
     feats = extract_features.main(
@@ -192,12 +220,15 @@ def run_method(
     weights_dir: Path | None,
     diagnose: bool = False,
     ransac_states: int = DEFAULT_RANSAC_STATES,
+    detector_weights: Path | None = None,
 ) -> dict:
     """Per-pair recall (mean and spread over the RANSAC states), match count and time of one
     method ({pair id: {...}}); with diagnose, an OGuL pair also gets ``"homographies"`` and
     ``"hypotheses"`` (``wxbs_diagnose``)."""
     images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
-    confs, feats, objects, model, cache = prepare_method(method, root, work, images, weights_dir)
+    confs, feats, objects, model, cache = prepare_method(
+        method, root, work, images, weights_dir, detector_weights
+    )
     oconf = confs["objects"]
     per_pair = {}
     for pid, a, b, corrs_path in pairs:
@@ -234,14 +265,20 @@ def run(
     night_pairs_file: str | Path | None = None,
     diagnose: bool = False,
     ransac_states: int = DEFAULT_RANSAC_STATES,
+    detector_weights: str | Path | None = None,
 ) -> dict:
     """Run the benchmark; writes the JSON contract to out and prints the per-pair table and
     the night/day averages (F at ``ransac_states`` random states per pair).
 
     With ``diagnose``, each OGuL pair also gets ``"homographies"`` (every candidate judged) and
     ``"hypotheses"`` (the census of all box-pair homographies, ``wxbs_diagnose``).
+    ``detector_weights``: a WindowNet checkpoint the OGuL methods' object stage uses instead of
+    the shipped one (recorded in the JSON).
     """
     root, out = Path(root), Path(out)
+    detector_weights = Path(detector_weights) if detector_weights else None
+    if detector_weights is not None and not detector_weights.is_file():
+        raise FileNotFoundError(f"--detector-weights {detector_weights}: no such file")
     work = Path(work_dir) if work_dir else out.parent / f"{out.stem}_work"
     work.mkdir(parents=True, exist_ok=True)
     weights_dir = Path(weights_dir) if weights_dir else None
@@ -254,6 +291,8 @@ def run(
         raise ValueError(f"--ransac-states must be at least 1, got {ransac_states}")
     result: dict[str, Any] = {"thresholds": THRESHOLDS, "ransac_states": ransac_states}
     result["methods"] = {}
+    if detector_weights is not None:
+        result["detector_weights"] = str(detector_weights)
     result["night_pairs"] = sorted(night & {p[0] for p in pairs})
     if not result["night_pairs"]:
         logger.warning(
@@ -263,10 +302,12 @@ def run(
             night_pairs_file or DEFAULT_NIGHT_PAIRS,
         )
     for method in methods:  # every method's weights before the first one runs
-        pipeline.check_weights(method_stage_confs(method, weights_dir))
+        pipeline.check_weights(method_stage_confs(method, weights_dir, detector_weights))
     out.parent.mkdir(parents=True, exist_ok=True)
     for method in methods:
-        per_pair = run_method(method, root, work, pairs, weights_dir, diagnose, ransac_states)
+        per_pair = run_method(
+            method, root, work, pairs, weights_dir, diagnose, ransac_states, detector_weights
+        )
         result["methods"][method] = {"pairs": per_pair}
         out.write_text(json.dumps(result, indent=2))  # the finished methods, if a later one fails
     print(format_pairs(result))
@@ -368,6 +409,12 @@ def cli(argv: list[str] | None = None) -> dict:
         default=DEFAULT_RANSAC_STATES,
         help="USAC random states per pair: recall is their mean, spread reported (default 5)",
     )
+    p.add_argument(
+        "--detector-weights",
+        type=Path,
+        default=None,
+        help="WindowNet checkpoint for the OGuL methods' object stage (default: the shipped one)",
+    )
     a = p.parse_args(argv)
     if a.ransac_states < 1:
         p.error(f"--ransac-states must be at least 1, got {a.ransac_states}")
@@ -386,4 +433,5 @@ def cli(argv: list[str] | None = None) -> dict:
         a.night_pairs,
         a.diagnose,
         a.ransac_states,
+        a.detector_weights,
     )
