@@ -83,3 +83,27 @@ def test_committed_split_disjoint_complete_no_straddle(shared):
         else:
             for a, b, n in d["spb_links"]:
                 assert where[a] == where[b] and n >= S.MIN_LINK_INLIERS
+
+
+def test_unseen_split_is_unseen_by_both_models_and_halved_by_scene(tmp_path):
+    """Unseen split: only test images outside both trains, whole scenes, night in both halves;
+    the committed file is what the function gives."""
+    old = {"train": ["a__p0001.jpg", "b__p0100.jpg", "n_barcelona_spain_night__img_0001.jpg"]}
+    (tmp_path / "old.json").write_text(json.dumps(old))
+    test = ["a__p0001", "a__p0002", "b__p0200", "b__p0201", "c__p0300", "d__p0400", "e__p0500"]
+    test += [f"n_barcelona_spain_night__img_{i:04d}" for i in (1, 2, 50, 90)]
+    split = {"labelmefacade": {"train": ["z__p0001"], "val": [], "test": sorted(test)}}
+    parts = S.unseen_split(split, tmp_path / "old.json", seed=0)
+    got = parts["val"] + parts["test"]
+    # a__p0002 shares its test scene with a__p0001 (old train), night img_0002 with img_0001
+    seen = {"a__p0001", "a__p0002", "n_barcelona_spain_night__img_0001"}
+    assert sorted(got) == sorted(set(test) - seen - {"n_barcelona_spain_night__img_0002"})
+    assert len(got) == len(set(got))
+    assert ("b__p0200" in parts["val"]) == ("b__p0201" in parts["val"])  # one scene, one half
+    assert all(any(S.NIGHT_TAG in s for s in parts[k]) for k in ("val", "test"))
+    assert abs(len(parts["val"]) - len(parts["test"])) <= 2
+    committed = json.loads(S.UNSEEN_SPLIT_PATH.read_text())["labelmefacade"]
+    assert committed == S.unseen_split(S.load_scene_split())
+    old_train = {n.rsplit(".", 1)[0] for n in json.loads(S.OLD_LMF_SPLIT_PATH.read_text())["train"]}
+    train = set(S.load_scene_split()["labelmefacade"]["train"])
+    assert not (set(committed["val"]) | set(committed["test"])) & (old_train | train)

@@ -13,7 +13,7 @@ SPB: consecutive ``img_N`` are grouped into one scene only when ORB features wit
 and a RANSAC homography link them with >= 40 inliers; otherwise each image is its own scene.
 
 Run ``python -m ogul_hloc.detection.scenes --lmf DIR --spb DIR`` to rewrite
-``splits/scene_split.json``.
+``splits/scene_split.json`` (and ``splits/labelmefacade_unseen.json``, see ``unseen_split``).
 """
 
 from __future__ import annotations
@@ -31,6 +31,7 @@ from .. import logger
 
 SCENE_SPLIT_PATH = Path(__file__).resolve().parent / "splits" / "scene_split.json"
 OLD_LMF_SPLIT_PATH = Path(__file__).resolve().parent / "splits" / "labelmefacade_split.json"
+UNSEEN_SPLIT_PATH = Path(__file__).resolve().parent / "splits" / "labelmefacade_unseen.json"
 IMAGE_EXTS = (".jpg", ".jpeg", ".png")
 FRACTIONS = (0.75, 0.10, 0.15)
 NIGHT_TAG = "barcelona_spain_night"
@@ -208,6 +209,42 @@ def load_scene_split(path: Path = SCENE_SPLIT_PATH) -> dict[str, dict[str, list[
     return {k: d[k] for k in ("labelmefacade", "spb")}
 
 
+def unseen_split(
+    split: dict[str, dict[str, list[str]]], old_split: Path = OLD_LMF_SPLIT_PATH, seed: int = 0
+) -> dict[str, list[str]]:
+    """LabelMeFacade images that neither the shipped windownet (trained on ``old_split``'s
+    train) nor a scene-split run (trained on ``split``'s train) saw: the test scenes wholly
+    outside the old train, halved by scene (seeded; night scenes halved on their own) into
+    ``val`` (for choosing among models) and ``test`` (kept for the final look)."""
+    old_train = {Path(n).stem for n in json.loads(Path(old_split).read_text())["train"]}
+    test = split["labelmefacade"]["test"]
+    scenes = [sc for sc in lmf_scenes(test) if not any(s in old_train for s in sc)]
+    rng = np.random.default_rng(seed)
+    out: dict[str, list[str]] = {"val": [], "test": []}
+    for night in (False, True):
+        group = [sc for sc in scenes if any(NIGHT_TAG in s for s in sc) == night]
+        iv = set(_draw(group, len(group) // 2 + len(group) % 2 * int(night), rng))
+        for i, sc in enumerate(group):
+            out["val" if i in iv else "test"] += sc
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def write_unseen_split(split_path: Path = SCENE_SPLIT_PATH, out: Path = UNSEEN_SPLIT_PATH) -> dict:
+    """Write ``unseen_split`` of the committed scene split as {"labelmefacade": {val, test}}."""
+    parts = unseen_split(load_scene_split(split_path))
+    d = {
+        "description": (
+            "LabelMeFacade images neither the shipped windownet.pt (labelmefacade_split.json "
+            "train) nor scene-split runs (scene_split.json train) trained on: the scene-split "
+            "test scenes outside the old train, halved by scene (scenes.unseen_split, seed 0). "
+            "val: for choosing among models; test: with scene_split test, the final look only."
+        ),
+        "labelmefacade": parts,
+    }
+    Path(out).write_text(json.dumps(d, indent=1) + "\n")
+    return d
+
+
 def main(argv: list[str] | None = None) -> None:
     """Command line: rewrite the scene split from the two dataset folders."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -217,6 +254,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     a = ap.parse_args(argv)
     s = build_scene_split(a.lmf, a.spb, a.out, a.seed)
+    write_unseen_split(a.out, Path(a.out).with_name(UNSEEN_SPLIT_PATH.name))
     for ds in ("labelmefacade", "spb"):
         print(ds, {k: len(v) for k, v in s[ds].items()})
 
