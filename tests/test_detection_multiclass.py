@@ -18,7 +18,10 @@ from ogul_hloc.detection.labelme import Sample
 from ogul_hloc.detection.model import STRIDE, build_model, decode
 from ogul_hloc.detection.train import (
     dataset_shares,
+    ground_floor,
     initial_model,
+    lamp_row,
+    lit_shop_fronts,
     loss_fn,
     make_batch,
     make_targets,
@@ -26,6 +29,7 @@ from ogul_hloc.detection.train import (
     resume_path,
     save_checkpoint,
     train,
+    wall_projection,
     water_reflection,
 )
 from tests.conftest import run_ogul
@@ -187,6 +191,66 @@ def test_extended_night_reflection_and_lit_signs():
            for s in range(20)]  # fmt: skip
     brighter = [o[12:18, 32:48].mean() > o[40:50, 60:75].mean() + 0.1 for o in lit]
     assert sum(brighter) >= 10
+
+
+def test_extended_night_darkens_unlit_windows_only():
+    """Dark unlit windows: glass well below the wall's level, often; signs never."""
+    base = np.full((120, 160, 3), 0.5, np.float32)
+    boxes = np.array([[20, 20, 40, 50], [60, 20, 80, 50], [100, 20, 120, 50], [60, 80, 100, 95]])
+    classes = np.array([0, 0, 0, 2])
+    dark_win, dark_sign = 0, 0
+    for seed in range(30):
+        o, keep = night_augment_extended(base, boxes, classes, np.random.default_rng(seed))
+        wall = np.median(o[: int(o.shape[0] * 0.5)].mean(2))  # above any water
+        for b, c, k in zip(boxes, classes, keep):
+            inside = o[b[1] + 2 : b[3] - 2, b[0] + 2 : b[2] - 2].mean()
+            if k and inside < 0.7 * wall:
+                dark_win, dark_sign = dark_win + (c == 0), dark_sign + (c == 2)
+    assert dark_win >= 15 and dark_sign == 0
+
+
+def test_lamp_row_and_wall_projection():
+    """Lamps: bright cores at the returned centres, nothing far from them; a projection lights
+    the wall by its albedo (black stays black) and never darkens."""
+    black = np.zeros((200, 300, 3), np.float32)
+    yy, xx = np.mgrid[0:200, 0:300]
+    for seed in range(5):
+        out, pts = lamp_row(black, np.random.default_rng(seed))
+        assert len(pts) >= 3 and out.min() >= 0
+        for x, y in pts:
+            if 0 <= round(x) < 300 and 0 <= round(y) < 200:
+                assert out[round(y), round(x), 0] > 0.7
+        d = np.min([np.hypot(xx - x, yy - y) for x, y in pts], axis=0)
+        assert out[d > 160].max(initial=0) < 0.02
+    albedo = np.zeros((100, 160, 3), np.float32)
+    albedo[:, 80:] = 0.4
+    night = albedo * 0.1
+    lit = 0
+    for seed in range(10):
+        out = wall_projection(night, albedo, np.random.default_rng(seed))
+        assert np.all(out[:, :80] == night[:, :80]) and np.all(out >= night)
+        lit += (out[:, 80:] - night[:, 80:]).max() > 0.05
+    assert lit >= 5
+
+
+def test_lit_shop_fronts_light_the_ground_floor_and_spill_below():
+    """Shop fronts: only the lowest storey's windows; bright display light and a glow below."""
+    boxes = np.array([[20, 20, 50, 50], [70, 20, 100, 50], [20, 90, 50, 130], [70, 92, 100, 128],
+                      [110, 100, 140, 115]], np.float32)  # fmt: skip
+    classes = np.array([0, 0, 0, 0, 2])
+    assert ground_floor(boxes, classes).tolist() == [False, False, True, True, False]
+    day = np.full((160, 160, 3), 0.5, np.float32)
+    night = day * 0.1
+    which = ground_floor(boxes, classes)
+    out = lit_shop_fronts(night, day, boxes, which, np.random.default_rng(0))
+    assert out[95:125, 25:45].mean() > 0.4 and out[25:45, 25:45].max() == night.max()
+    below, further = out[133:138, 25:45].mean(), out[155:160, 25:45].mean()
+    assert below > night.mean() + 0.1 and further == pytest.approx(night.mean())
+    assert np.all(out[:, 145:] == night[:, 145:])  # nothing beside the shops
+    s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
+    a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
+    b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, shop_fronts=True)
+    assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 
 def test_facade_precision_counts_only_detections_on_facades(tmp_path):

@@ -118,39 +118,89 @@ def water_reflection(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndar
     return out, float(yh)
 
 
-def lamps_and_projections(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Rows of street lamps with glare, and pools of light projected onto the walls."""
+def lamp_row(img: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """A row of street lamps along a line: bright cores with glare halos; image and centres."""
     h, w = img.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    n = int(rng.integers(3, 10))
+    p0 = np.array([rng.uniform(-0.1, 0.5) * w, rng.uniform(0.1, 0.9) * h])
+    p1 = np.array([rng.uniform(0.5, 1.1) * w, rng.uniform(0.1, 0.9) * h])
+    t = np.linspace(0, 1, n)
+    pts = p0[None] + t[:, None] * (p1 - p0)[None]
+    core = rng.uniform(1.0, 3.0)
+    halo = core * rng.uniform(4, 10)
+    col = np.array([1.0, rng.uniform(0.6, 0.95), rng.uniform(0.3, 0.8)], np.float32)
+    d2 = (xx[None] - pts[:, 0, None, None]) ** 2 + (yy[None] - pts[:, 1, None, None]) ** 2
+    g = (np.exp(-d2 / (2 * core**2)) * 1.5 + np.exp(-d2 / (2 * halo**2)) * 0.35).sum(0)
+    return img + g[..., None] * col * rng.uniform(0.5, 1.0), pts
+
+
+def wall_projection(img: np.ndarray, albedo: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A pool of light projected onto a wall: added in proportion to the wall's ``albedo``
+    (the day image), so it lights texture and leaves black stay black."""
+    h, w = img.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    cx, cy = rng.uniform(0, w), rng.uniform(0, h)
+    ax, ay = rng.uniform(0.05, 0.3) * w, rng.uniform(0.05, 0.4) * h
+    r = ((xx - cx) / ax) ** 2 + ((yy - cy) / ay) ** 2
+    m = np.clip((1.2 - r) / 0.4, 0, 1)[..., None]
+    col = np.array([1.0, rng.uniform(0.7, 1.0), rng.uniform(0.4, 0.9)], np.float32)
+    return img + m * col * rng.uniform(0.3, 1.2) * np.sqrt(np.clip(albedo, 0, 1)) * 0.6
+
+
+def lamps_and_projections(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Rows of street lamps with glare, and pools of light projected onto the walls."""
     out = img.copy()
-    if rng.random() < 0.6:  # a row of lamps along a line
-        n = int(rng.integers(3, 10))
-        p0 = np.array([rng.uniform(-0.1, 0.5) * w, rng.uniform(0.1, 0.9) * h])
-        p1 = np.array([rng.uniform(0.5, 1.1) * w, rng.uniform(0.1, 0.9) * h])
-        t = np.linspace(0, 1, n)
-        pts = p0[None] + t[:, None] * (p1 - p0)[None]
-        core = rng.uniform(1.0, 3.0)
-        halo = core * rng.uniform(4, 10)
-        col = np.array([1.0, rng.uniform(0.6, 0.95), rng.uniform(0.3, 0.8)], np.float32)
-        d2 = (xx[None] - pts[:, 0, None, None]) ** 2 + (yy[None] - pts[:, 1, None, None]) ** 2
-        g = (np.exp(-d2 / (2 * core**2)) * 1.5 + np.exp(-d2 / (2 * halo**2)) * 0.35).sum(0)
-        out = out + g[..., None] * col * rng.uniform(0.5, 1.0)
-    for _ in range(int(rng.integers(0, 3))):  # light projected on a wall: lit albedo
-        cx, cy = rng.uniform(0, w), rng.uniform(0, h)
-        ax, ay = rng.uniform(0.05, 0.3) * w, rng.uniform(0.05, 0.4) * h
-        r = ((xx - cx) / ax) ** 2 + ((yy - cy) / ay) ** 2
-        m = np.clip((1.2 - r) / 0.4, 0, 1)[..., None]
-        col = np.array([1.0, rng.uniform(0.7, 1.0), rng.uniform(0.4, 0.9)], np.float32)
-        out = out + m * col * rng.uniform(0.3, 1.2) * np.sqrt(np.clip(img, 0, 1)) * 0.6
+    if rng.random() < 0.6:
+        out, _ = lamp_row(out, rng)
+    for _ in range(int(rng.integers(0, 3))):
+        out = wall_projection(out, img, rng)
+    return out
+
+
+def ground_floor(boxes: np.ndarray, classes: np.ndarray) -> np.ndarray:
+    """Windows of the lowest storey: class 0 boxes whose bottom lies within half a median
+    window height of the lowest window bottom (M,) bool."""
+    win = classes == 0
+    if not win.any():
+        return win
+    hgt = np.median(boxes[win, 3] - boxes[win, 1])
+    return win & (boxes[:, 3] >= boxes[win, 3].max() - 0.5 * hgt)
+
+
+def lit_shop_fronts(
+    out: np.ndarray, day: np.ndarray, boxes: np.ndarray, which: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Light the ``which`` boxes as shop windows: bright, near-white display light over the day
+    texture, spilling onto the pavement / wall below (a glow fading over half a box height)."""
+    h, w = out.shape[:2]
+    out = out.copy()
+    for b in boxes[which]:
+        sl = _box_slices(b, h, w)
+        if sl is None:
+            continue
+        col = np.array([1.0, rng.uniform(0.85, 1.0), rng.uniform(0.6, 0.95)], np.float32)
+        inten = rng.uniform(0.7, 1.0)
+        out[sl] = np.maximum(out[sl], inten * col * (0.55 + 0.45 * day[sl]))
+        y1, n = sl[0].stop, max(int(0.5 * (sl[0].stop - sl[0].start)), 1)
+        rows = np.arange(y1, min(y1 + n, h))
+        if len(rows):
+            fade = (1 - (rows - y1) / n)[:, None, None].astype(np.float32) * 0.5 * inten
+            out[rows, sl[1]] = out[rows, sl[1]] + fade * col * (0.3 + 0.7 * day[rows, sl[1]])
     return out
 
 
 def night_augment_extended(
-    img: np.ndarray, boxes: np.ndarray, classes: np.ndarray, rng: np.random.Generator
+    img: np.ndarray,
+    boxes: np.ndarray,
+    classes: np.ndarray,
+    rng: np.random.Generator,
+    shop_fronts: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The night rendering plus what night failures show: reflections of lit facades in water,
-    lamp rows, glare and light projected on walls, lit shop fronts and signs, dark unlit
-    windows. Returns the image and which boxes stay visible (those under water do not)."""
+    lamp rows, glare and light projected on walls, lit signs and doors, dark unlit windows, and
+    with ``shop_fronts`` lit shop windows on the ground floor (off by default: the runs so far
+    trained without it). Returns the image and which boxes stay visible (not under water)."""
     h, w = img.shape[:2]
     classes = np.zeros(len(boxes), np.int64) if classes is None else classes
     lit = np.zeros(len(boxes), bool)
@@ -173,6 +223,9 @@ def night_augment_extended(
         else:  # door / shop front / arch
             warm = np.array([1.0, rng.uniform(0.7, 0.95), rng.uniform(0.4, 0.7)], np.float32)
             out[sl] = np.maximum(out[sl], warm * (0.3 + 0.7 * img[sl]) * rng.uniform(0.5, 1.0))
+    if shop_fronts and len(boxes) and rng.random() < 0.5:  # lit shop windows at street level
+        shop = ground_floor(boxes, classes) & ~lit & ~dark & (rng.random(len(boxes)) < 0.7)
+        out = lit_shop_fronts(out, img, boxes, shop, rng)
     if rng.random() < 0.5:
         out = lamps_and_projections(out, rng)
     keep = np.ones(len(boxes), bool)
@@ -299,12 +352,14 @@ def make_batch(
     n_classes: int = 1,
     extended_night: bool = False,
     sample_p: np.ndarray | None = None,
+    shop_fronts: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Sample a training batch of augmented crops with their targets.
 
     ``cmask`` (B,C) marks the classes each crop's dataset labels (a LabelMeFacade crop says
     nothing about signs, so its sign channel gets no loss). ``sample_p`` (N,) draws the images
-    with these probabilities instead of uniformly."""
+    with these probabilities instead of uniformly; ``shop_fronts`` adds lit ground-floor shop
+    windows to the extended night rendering."""
     imgs, heats, regs, wgts, cmask = [], [], [], [], []
     for _ in range(batch):
         i = rng.integers(len(samples)) if sample_p is None else rng.choice(len(samples), p=sample_p)
@@ -312,7 +367,7 @@ def make_batch(
         img, boxes, classes = random_crop(s, crop, rng)
         if rng.random() < p_night:
             if extended_night:
-                img, keep = night_augment_extended(img, boxes, classes, rng)
+                img, keep = night_augment_extended(img, boxes, classes, rng, shop_fronts)
                 boxes, classes = boxes[keep], classes[keep]
             else:
                 img = night_augment(img, boxes, rng)
@@ -489,6 +544,7 @@ def train(
     p_night: float = 0.5,
     stop_step: int | None = None,
     sample_p: np.ndarray | None = None,
+    shop_fronts: bool = False,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -552,6 +608,7 @@ def train(
             "licence": "Trained on LabelMeFacade: non-commercial research use only.",
             "classes": classes,
             "extended_night": extended_night,
+            "shop_fronts": shop_fronts,
             **meta_extra,
         }
 
@@ -582,7 +639,9 @@ def train(
         cur_lr = learning_rate(lr, step, frac)
         for gparam in opt.param_groups:
             gparam["lr"] = cur_lr
-        b = make_batch(samples, batch, crop, rng, p_night, n_classes, extended_night, sample_p)
+        b = make_batch(
+            samples, batch, crop, rng, p_night, n_classes, extended_night, sample_p, shop_fronts
+        )
         b = {k: v.to(dev) for k, v in b.items()}
         losses = train_step(model, opt, ema, b)
         step += 1
@@ -753,6 +812,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="water reflections, lamps, lit signs/shop fronts, dark windows",
     )
+    ap.add_argument(
+        "--shop-fronts",
+        action="store_true",
+        help="with --extended-night: also light ground-floor windows as shop windows",
+    )
     ap.add_argument("--p-night", type=float, default=0.5)
     ap.add_argument(
         "--lmf-share",
@@ -849,6 +913,7 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
             init=args.init, classes=classes, resume=args.resume, ckpt_steps=args.ckpt_steps,
             deadline=deadline_epoch(args.until), device=args.device,
             extended_night=args.extended_night, p_night=args.p_night, sample_p=sample_p,
+            shop_fronts=args.shop_fronts,
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
