@@ -1,19 +1,46 @@
-"""OGuL versus NN matching time per pair at 2k/4k/8k keypoints and 10/50/200 boxes (ratios).
+"""OGuL versus NN matching time per pair at 2k/4k/8k keypoints and 10/50/200 boxes (ratios),
+or on the real WxBS pairs with their stores and images (``--pairs wxbs``).
 
-``--boxes 0`` times a pair without boxes, where OGuL falls back to NN with a ratio test.
+``--boxes 0`` times a pair without boxes, where OGuL falls back to NN with a ratio test. On
+WxBS, each OGuL call starts with no image cached (each WxBS image is in one pair), so that its
+time includes reading the two images and making their maps.
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
-from ..match_features import build_matcher, confs
+from ..match_features import build_matcher, confs, make_data
 from ..synth.facade_pair import make_facade_pair, matcher_data
 from ..utils.io import empty_objects
+from ..utils.weights import add_weights_option
+from . import wxbs
+
+# OGuL's stages in the order they run (``match_ogul``'s timings), as the breakdown prints them
+STAGES = (
+    "image reading",
+    "image maps",
+    "similarity",
+    "top-k",
+    "boxes",
+    "verification",
+    "refinement",
+    "guided",
+    "nn",
+    "other",
+)
+# per feature: the NN method and the OGuL method compared on WxBS (``ogul benchmark wxbs``'s)
+WXBS_METHODS = {
+    "sift": ("sift+nn-ratio", "sift+ogul"),
+    "aliked": ("aliked+nn-mutual", "aliked+ogul"),
+}
+DEFAULT_WXBS_ROOT = Path(__file__).resolve().parents[3] / "shared" / "data" / "wxbs"
 
 
 def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
@@ -38,16 +65,28 @@ def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
     return matcher_data(pair)
 
 
-def _time_pair(models: list, data: dict, repeats: int) -> tuple[list[float], list[dict]]:
+def _cold(model) -> None:
+    """Forget the images a matcher has cached (its next call reads them again)."""
+    cache = getattr(model, "evidence_cache", None)
+    if cache is not None:
+        cache.clear()
+
+
+def _time_pair(
+    models: list, data: dict, repeats: int, cold: bool = False
+) -> tuple[list[float], list[dict]]:
     """Fastest of ``repeats`` runs per model, the models alternating (after one warm-up run
     each), so that load from other processes hits all of them alike; and the ``timings`` the
-    fastest run of each model returned (OGuL's stages, empty for NN)."""
+    fastest run of each model returned (OGuL's stages, empty for NN). ``cold``: each run
+    starts with no image cached in the matcher."""
     best = [float("inf")] * len(models)
     stages: list[dict] = [{} for _ in models]
     for m in models:
         m(data)
     for _ in range(repeats):
         for k, m in enumerate(models):
+            if cold:
+                _cold(m)
             t = time.perf_counter()
             out = m(data)
             dt = time.perf_counter() - t
@@ -80,8 +119,83 @@ def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 5, threads: 
     return rows
 
 
+def wxbs_run(
+    root: str | Path,
+    work: str | Path,
+    weights_dir: str | Path | None = None,
+    features: tuple[str, ...] = ("sift", "aliked"),
+    repeats: int = 3,
+    limit: int | None = None,
+    threads: int = 1,
+) -> list[dict]:
+    """Rows of {features, pairs, nn_s, ogul_s, ratio, stages} on the WxBS pairs under root
+    (the first ``limit``), their stores built or reused under ``work`` (``wxbs.prepare_method``):
+    seconds per pair (the sum over pairs of each pair's fastest run, over the pairs), OGuL's
+    images included; stages: OGuL's seconds per pair and stage (fastest runs)."""
+    torch.set_num_threads(threads)
+    root, work = Path(root), Path(work)
+    if not root.is_dir():
+        raise FileNotFoundError(f"WxBS root {root} is not a folder (give --root DIR)")
+    pairs = wxbs.find_pairs(root)[:limit]
+    if not pairs:
+        raise ValueError(f"WxBS root {root}: no CATEGORY/SCENE/corrs.txt pair found")
+    images = sorted({n for _, a, b, _ in pairs for n in (a, b)})
+    work.mkdir(parents=True, exist_ok=True)
+    wd = Path(weights_dir) if weights_dir else None
+    rows = []
+    for feat in features:
+        methods = WXBS_METHODS[feat]
+        prepared = [wxbs.prepare_method(m, root, work, images, wd) for m in methods]
+        models = [p[3] for p in prepared]
+        cache, path = prepared[0][4], prepared[0][1]
+        t_nn = t_ogul = 0.0
+        stages: dict[str, float] = {}
+        for _, a, b, _ in pairs:
+            data = make_data(cache.get(path, a), cache.get(path, b), a, b)
+            (dn, do), (_, st) = _time_pair(models, data, repeats, cold=True)
+            t_nn, t_ogul = t_nn + dn, t_ogul + do
+            for k, v in st.items():
+                stages[k] = stages.get(k, 0.0) + v / len(pairs)
+        rows.append(
+            {
+                "features": feat,
+                "methods": methods,
+                "pairs": len(pairs),
+                "nn_s": t_nn / len(pairs),
+                "ogul_s": t_ogul / len(pairs),
+                "ratio": t_ogul / t_nn,
+                "stages": stages,
+            }
+        )
+    return rows
+
+
+def _stage_names(rows: list[dict]) -> list[str]:
+    """The stages of the rows, in running order (unknown ones last)."""
+    found = {k for r in rows for k in r["stages"]}
+    return [n for n in STAGES if n in found] + sorted(found - set(STAGES))
+
+
+def format_wxbs(rows: list[dict]) -> str:
+    """The WxBS table: NN and OGuL seconds per pair, their ratio and OGuL's ms per stage."""
+    names = _stage_names(rows)
+    head = f"{'features':>8} {'pairs':>5} {'NN (s)':>8} {'OGuL (s)':>9} {'OGuL/NN':>8}"
+    lines = [head + "".join(f" {n:>13}" for n in names)]
+    for r in rows:
+        line = (
+            f"{r['features']:>8} {r['pairs']:>5} {r['nn_s']:8.3f} {r['ogul_s']:9.3f} "
+            f"{r['ratio']:8.2f}"
+        )
+        lines.append(line + "".join(f" {1e3 * r['stages'].get(n, 0.0):13.1f}" for n in names))
+    lines.append(
+        "(seconds per pair, each pair's fastest run, OGuL reading its images each run; "
+        "stage columns: OGuL's ms per pair)"
+    )
+    return "\n".join(lines)
+
+
 def cli(argv: list[str] | None = None) -> list[dict]:
-    """Print the OGuL/NN time table."""
+    """Print the OGuL/NN time table (synthetic pairs, or ``--pairs wxbs``)."""
     p = argparse.ArgumentParser(prog="ogul benchmark speed", description=__doc__)
     p.add_argument("--keypoints", default="2048,4096,8192")
     p.add_argument("--boxes", default="10,50,200")
@@ -90,7 +204,31 @@ def cli(argv: list[str] | None = None) -> list[dict]:
     p.add_argument(
         "--breakdown", action="store_true", help="also OGuL's time per stage (ms, fastest run)"
     )
+    p.add_argument(
+        "--pairs",
+        choices=("synthetic", "wxbs"),
+        default="synthetic",
+        help="synthetic facade pairs (default), or the real WxBS pairs with their images",
+    )
+    p.add_argument("--root", type=Path, default=DEFAULT_WXBS_ROOT, help="WxBS root folder")
+    p.add_argument(
+        "--work-dir",
+        type=Path,
+        default=Path(tempfile.gettempdir()) / "ogul-speed-wxbs",
+        help="WxBS feature/object stores (built there when absent; reused)",
+    )
+    p.add_argument("--features", default="sift,aliked", help="WxBS: comma-separated features")
+    p.add_argument("--limit", type=int, default=None, help="WxBS: the first N pairs only")
+    add_weights_option(p)
     a = p.parse_args(argv)
+    if a.pairs == "wxbs":
+        feats = tuple(f for f in a.features.split(",") if f)
+        unknown = sorted(set(feats) - set(WXBS_METHODS))
+        if unknown:
+            p.error(f"unknown features {unknown}; choose from {sorted(WXBS_METHODS)}")
+        rows = wxbs_run(a.root, a.work_dir, a.weights_dir, feats, a.repeats, a.limit, a.threads)
+        print(format_wxbs(rows))
+        return rows
     rows = run(
         tuple(int(x) for x in a.keypoints.split(",")),
         tuple(int(x) for x in a.boxes.split(",")),

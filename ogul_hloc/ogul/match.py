@@ -29,7 +29,13 @@ from .conf import flat_conf
 from .guided import nn_on_remaining, similarity_matrix
 from .nn_checks import keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
-from .verify import EvidenceRanker, candidate_diagnostics, dilated_polygon, guided_with_trust
+from .verify import (
+    EvidenceRanker,
+    candidate_diagnostics,
+    charged_to,
+    dilated_polygon,
+    guided_with_trust,
+)
 
 SOURCE_NONE, SOURCE_GUIDED, SOURCE_ADDITIONAL = 0, 1, 2
 
@@ -57,11 +63,18 @@ def match_ogul(
     match_homography (N0,) or -1, num_vetoed (), and per candidate (kept, unverified, vetoed or
     rejected): candidate_homographies, candidate_final, candidate_box_pairs, candidate_status
     (0 verified, 1 unverified, 2 vetoed, 3 rejected), candidate_r_search, homography_score (its
-    evidence z-score); and ``timings``, seconds per stage (similarity, boxes, verification,
-    top-k, guided, nn, other).
+    evidence z-score); and ``timings``, seconds per stage (similarity, image reading, image
+    maps, boxes, verification, top-k, refinement, guided, nn, other).
     """
-    c = flat_conf(conf)
     clock = _Clock()
+    with charged_to(clock.charge):
+        return _match_ogul(
+            features0, features1, objects0, objects1, images, flat_conf(conf), names, clock
+        )
+
+
+def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names, clock) -> dict:
+    """``match_ogul`` with its flat conf, timed by ``clock``."""
     kp0, kp1, sim = _features(features0, features1, c)
     clock.lap("similarity")
     obj0, obj1 = _checked_objects(objects0, objects1, names)
@@ -76,7 +89,7 @@ def match_ogul(
     st = _PairMatches.empty(len(kp0), chk.boxes.homographies)
     r_cand = np.full(len(cand), np.nan)
     if len(chk.boxes):
-        r_cand[chk.kept_ids] = _guided_pass(st, chk, kp0, kp1, sim, c, ev)
+        r_cand[chk.kept_ids] = _guided_pass(st, chk, kp0, kp1, sim, c, ev, clock.lap)
     clock.lap("guided")
     n_kept = len(chk.boxes)
     if c["additional_matches"] or (n_kept == 0 and c["fallback_nn"]):
@@ -157,8 +170,9 @@ def _checked_objects(obj0: dict, obj1: dict, names) -> tuple[dict, dict]:
     return obj0, obj1
 
 
-def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev) -> np.ndarray:
-    """Kept NN matches, then guided matches of the kept homographies; their radii."""
+def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.ndarray:
+    """Kept NN matches, then guided matches of the kept homographies; their radii
+    (``lap``: the call's clock, for the refinement stage)."""
     boxes, hulls, trusted = chk.boxes, chk.hulls, chk.trusted
     pre0 = pre1 = None
     if keeps_nn(c):
@@ -170,7 +184,9 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev) -> np.ndarray:
         st.source[keep] = SOURCE_ADDITIONAL
         pre0, pre1 = keep, np.zeros(len(kp1), bool)
         pre1[nn0[keep]] = True
+    lap("guided")
     Hs, radius, refined = refine_kept(boxes.homographies, hulls, trusted, c, ev)
+    lap("refinement")
     if c["grow_refined"]:  # a refined homography holds beyond its boxes
         grow = c["grow_refined"]
         hulls = [dilated_polygon(h, grow, 0.0) if r else h for h, r in zip(hulls, refined)]
@@ -204,17 +220,24 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict) -> None:
 
 
 class _Clock:
-    """Seconds per named stage of one call: ``lap(name)`` adds the time since the last lap."""
+    """Seconds per named stage of one call: ``lap(name)`` adds the time since the last lap,
+    less what ``charge`` gave other stages meanwhile (the images, read where first needed)."""
 
     def __init__(self) -> None:
         self.t = time.perf_counter()
         self.laps: dict[str, float] = {}
+        self.charged = 0.0
 
     def lap(self, name: str) -> None:
-        """Charge the time since the previous lap to ``name``."""
+        """Charge the time since the previous lap, less the charged seconds, to ``name``."""
         now = time.perf_counter()
-        self.laps[name] = self.laps.get(name, 0.0) + now - self.t
-        self.t = now
+        self.laps[name] = self.laps.get(name, 0.0) + now - self.t - self.charged
+        self.t, self.charged = now, 0.0
+
+    def charge(self, name: str, seconds: float) -> None:
+        """Charge ``seconds`` of the current lap to ``name`` instead."""
+        self.laps[name] = self.laps.get(name, 0.0) + seconds
+        self.charged += seconds
 
 
 @dataclass

@@ -7,7 +7,10 @@ features NN left unmatched), vetoed by the confident NN matches, or rejected by 
 
 from __future__ import annotations
 
-from collections import OrderedDict
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +20,7 @@ from scipy.spatial import cKDTree
 
 from .. import logger
 from ..geometry.quads import cross2d, polygon_area
+from ..utils.lru import ByteLRU
 from .conf import stage_defaults
 from .guided import in_support
 from .homography import project, translation
@@ -101,44 +105,90 @@ class ImageEvidence:
     scale: float
     full: np.ndarray  # (H, W) float32, the original size (refinement)
 
+    @property
+    def nbytes(self) -> int:
+        """Bytes of its maps (the evidence cache's bound counts them)."""
+        return self.gray.nbytes + self.field.nbytes + self.full.nbytes
+
+
+# where image_evidence charges its seconds ("image reading", "image maps"): a call's clock
+_CHARGE: ContextVar[Callable[[str, float], None] | None] = ContextVar("ogul_charge", default=None)
+
+
+@contextmanager
+def charged_to(charge: Callable[[str, float], None]) -> Iterator[None]:
+    """Within the block, image_evidence calls ``charge(stage, seconds)`` for its two stages."""
+    token = _CHARGE.set(charge)
+    try:
+        yield
+    finally:
+        _CHARGE.reset(token)
+
+
+def _charge(stage: str, t0: float) -> float:
+    """Charge the seconds since t0 to ``stage`` (if a clock listens); the time now."""
+    now = time.perf_counter()
+    charge = _CHARGE.get()
+    if charge is not None:
+        charge(stage, now - t0)
+    return now
+
 
 def image_evidence(image: str | Path | np.ndarray, scale: float) -> ImageEvidence:
     """Evidence maps of an image (a path, or a grey / RGB array) at ``scale`` of its size."""
     from ..geometry.lines import to_gray_uint8
     from ..utils.io import read_image
 
+    t = time.perf_counter()
     if isinstance(image, (str, Path)):
         full = read_image(image, grayscale=True).astype(np.float32)
     else:
         full = to_gray_uint8(np.asarray(image)).astype(np.float32)
+    t = _charge("image reading", t)
     g = full
     if scale != 1.0:
         g = cv2.resize(full, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-    return ImageEvidence(g, orientation_field(g), float(scale), full)
+    ev = ImageEvidence(g, orientation_field(g), float(scale), full)
+    _charge("image maps", t)
+    return ev
+
+
+# per-process (thus per Ray worker) bound of the evidence cache: a 1024x768 image at the
+# default scale 0.5 holds 3.1 MB (full grey) + 0.8 MB (grey) + 1.6 MB (field) = 5.5 MB
+DEFAULT_EVIDENCE_BYTES = 512 << 20
 
 
 class EvidenceCache:
-    """A small LRU cache of ImageEvidence by image path (pairs share images in a pipeline)."""
+    """An LRU cache of ImageEvidence by image path, bounded in bytes (``max_bytes``), so that
+    an image's maps are made once per process whatever the pair order; ``reads`` counts the
+    images made (misses). An unreadable image is remembered as None (logged once)."""
 
-    def __init__(self, size: int = 16):
-        self.size = size
-        self.items: OrderedDict[tuple[str, float], ImageEvidence | None] = OrderedDict()
+    def __init__(self, max_bytes: int | None = DEFAULT_EVIDENCE_BYTES, size: int = 1 << 20):
+        self.items = ByteLRU(size, max_bytes)
+        self.failed: set[tuple[str, float]] = set()
+        self.reads = 0
 
     def get(self, root: str | Path, name: str, scale: float) -> ImageEvidence | None:
         """Evidence of root/name, or None (logged once) when it cannot be read."""
         key = (str(Path(root) / name), float(scale))
         if key in self.items:
-            self.items.move_to_end(key)
-            return self.items[key]
+            return self.items.get(key)
+        if key in self.failed:
+            return None
         try:
             ev = image_evidence(key[0], scale)
         except (FileNotFoundError, ValueError, cv2.error) as e:
             logger.warning(f"OGuL: no image evidence for {name!r}: {e}")
-            ev = None
-        self.items[key] = ev
-        if len(self.items) > self.size:
-            self.items.popitem(last=False)
+            self.failed.add(key)
+            return None
+        self.reads += 1
+        self.items.put(key, ev)
         return ev
+
+    def clear(self) -> None:
+        """Forget every image (the next ``get`` of each reads it again)."""
+        self.items = ByteLRU(self.items.size, self.items.max_bytes)
+        self.failed.clear()
 
 
 def dilated_polygon(hull: np.ndarray, margin_rel: float, margin_px: float) -> np.ndarray:
