@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from ogul_hloc.benchmarks import speed
+from ogul_hloc.ogul.verify import EvidenceCache
 
 from .conftest import run_ogul, shared_path
 
@@ -42,3 +43,59 @@ def test_wxbs_speed_benchmark_names_a_missing_root(tmp_path):
     assert p.returncode == 2
     last = p.stderr.strip().splitlines()[-1]
     assert "nowhere" in last and "error" in last
+
+
+def _draw(root, name: str, size: tuple[int, int], seed: int) -> None:
+    """A textured grey image of (h, w) pixels at root/name."""
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    cv2.imwrite(str(root / name), rng.integers(0, 255, size, dtype=np.uint8))
+
+
+def test_evidence_cache_is_bounded_in_bytes(tmp_path):
+    """Three 120x160 images, room for two: each read once until evicted, least recent first,
+    and the cached evidence equals a fresh one."""
+    from ogul_hloc.ogul.verify import image_evidence
+
+    for k in range(3):
+        _draw(tmp_path, f"{k}.png", (120, 160), k)
+    one = image_evidence(tmp_path / "0.png", 0.5).nbytes
+    assert one == 120 * 160 * 1 + 60 * 80 * (4 + 8)  # uint8 full, float32 grey, complex64 field
+    cache = EvidenceCache(max_bytes=2 * one)
+    a = cache.get(tmp_path, "0.png", 0.5)
+    assert cache.get(tmp_path, "0.png", 0.5) is a and cache.reads == 1
+    cache.get(tmp_path, "1.png", 0.5)
+    cache.get(tmp_path, "0.png", 0.5)  # 0 is now the most recent: 1 goes first
+    cache.get(tmp_path, "2.png", 0.5)
+    assert cache.reads == 3 and cache.items.nbytes == 2 * one
+    assert cache.get(tmp_path, "0.png", 0.5) is a and cache.reads == 3
+    cache.get(tmp_path, "1.png", 0.5)
+    assert cache.reads == 4
+    fresh = image_evidence(tmp_path / "1.png", 0.5)
+    got = cache.get(tmp_path, "1.png", 0.5)
+    for k in ("gray", "field", "full"):
+        assert np.array_equal(getattr(got, k), getattr(fresh, k))
+    assert cache.get(tmp_path, "missing.png", 0.5) is None and cache.reads == 4
+
+
+def test_ogul_reads_each_image_once_whatever_the_pair_order(tmp_path):
+    """The adapter's images are read and mapped on their first pair only (the timings say so),
+    and its matches equal a fresh matcher's on every call."""
+    from ogul_hloc.matchers.ogul import OGuL
+    from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
+
+    from .ogul_equivalence import draw_images
+
+    pair = make_facade_pair(0, grid=(3, 4), n_points=500, n_clutter=300)
+    draw_images(pair, tmp_path, ("a.png", "b.png"))
+    data = matcher_data(pair)
+    m = OGuL({"images": str(tmp_path)})
+    outs = [m(data) for _ in range(3)]
+    assert m.evidence_cache.reads == 2
+    assert outs[0]["timings"]["image reading"] > 0 and outs[0]["timings"]["image maps"] > 0
+    assert "image reading" not in outs[2]["timings"]
+    assert outs[0]["diagnostics"]["homography_refined"].any()  # the images were used
+    for out in outs:
+        ref = OGuL({"images": str(tmp_path)})(data)
+        assert np.array_equal(out["matches0"].numpy(), ref["matches0"].numpy())

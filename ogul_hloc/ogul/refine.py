@@ -45,8 +45,8 @@ def ecc_refine(
     lo0, hi0 = _crop(poly0.min(0) - 8, poly0.max(0) + 8, ev0.full.shape)
     if (hi1 - lo1 < 16).any() or (hi0 - lo0 < 16).any():
         return None
-    crop1 = ev1.full[lo1[1] : hi1[1] + 1, lo1[0] : hi1[0] + 1]
-    crop0 = ev0.full[lo0[1] : hi0[1] + 1, lo0[0] : hi0[0] + 1]
+    crop1 = ev1.full[lo1[1] : hi1[1] + 1, lo1[0] : hi1[0] + 1].astype(np.float32)
+    crop0 = ev0.full[lo0[1] : hi0[1] + 1, lo0[0] : hi0[0] + 1].astype(np.float32)
     s = min(1.0, float(np.sqrt(conf["ecc_max_pixels"] / max(crop1.size, crop0.size, 1))))
     S = np.diag([s, s, 1.0])
     if s < 1.0:

@@ -103,7 +103,7 @@ class ImageEvidence:
     gray: np.ndarray  # (h, w) float32 at ``scale``
     field: np.ndarray  # (h, w) complex64
     scale: float
-    full: np.ndarray  # (H, W) float32, the original size (refinement)
+    full: np.ndarray  # (H, W) uint8, the original grey image (refinement crops it)
 
     @property
     def nbytes(self) -> int:
@@ -141,21 +141,21 @@ def image_evidence(image: str | Path | np.ndarray, scale: float) -> ImageEvidenc
 
     t = time.perf_counter()
     if isinstance(image, (str, Path)):
-        full = read_image(image, grayscale=True).astype(np.float32)
+        full = read_image(image, grayscale=True)
     else:
-        full = to_gray_uint8(np.asarray(image)).astype(np.float32)
+        full = to_gray_uint8(np.asarray(image))
     t = _charge("image reading", t)
-    g = full
+    g = full.astype(np.float32)
     if scale != 1.0:
-        g = cv2.resize(full, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        g = cv2.resize(g, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
     ev = ImageEvidence(g, orientation_field(g), float(scale), full)
     _charge("image maps", t)
     return ev
 
 
 # per-process (thus per Ray worker) bound of the evidence cache: a 1024x768 image at the
-# default scale 0.5 holds 3.1 MB (full grey) + 0.8 MB (grey) + 1.6 MB (field) = 5.5 MB
-DEFAULT_EVIDENCE_BYTES = 512 << 20
+# default scale 0.5 holds 0.8 MB (full grey, uint8) + 0.8 MB (grey) + 1.6 MB (field) = 3.1 MB
+DEFAULT_EVIDENCE_BYTES = 256 << 20
 
 
 class EvidenceCache:
