@@ -235,7 +235,7 @@ def cli(argv: list[str] | None = None) -> list[dict]:
         a.repeats,
         a.threads,
     )
-    names = list(dict.fromkeys(k for r in rows for k in r["stages"])) if a.breakdown else []
+    names = _stage_names(rows) if a.breakdown else []
     head = f"{'keypoints':>9} {'boxes':>6} {'NN (s)':>8} {'OGuL (s)':>9} {'OGuL/NN':>8}"
     print(head + "".join(f" {n:>12}" for n in names))
     for r in rows:
