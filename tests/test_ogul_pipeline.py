@@ -171,7 +171,17 @@ def test_speed_benchmark_rows():
     assert len(rows) == 1 and rows[0]["ratio"] > 0
     # OGuL's stages of that call: every stage timed once, together at most the whole call
     st = rows[0]["stages"]
-    assert set(st) == {"similarity", "boxes", "verification", "top-k", "guided", "nn", "other"}
+    # (refinement: timed though there is nothing to refine on; no image stage without images)
+    assert set(st) == {
+        "similarity",
+        "boxes",
+        "verification",
+        "top-k",
+        "refinement",
+        "guided",
+        "nn",
+        "other",
+    }
     assert all(v >= 0 for v in st.values()) and sum(st.values()) <= rows[0]["ogul_s"]
     assert st["boxes"] > 0 and st["similarity"] > 0
     assert {"keypoints", "boxes", "nn_s", "ogul_s", "ratio"} <= set(rows[0])
