@@ -99,3 +99,20 @@ def test_ogul_reads_each_image_once_whatever_the_pair_order(tmp_path):
     for out in outs:
         ref = OGuL({"images": str(tmp_path)})(data)
         assert np.array_equal(out["matches0"].numpy(), ref["matches0"].numpy())
+
+
+def test_cold_runs_read_the_images_again_and_warm_runs_do_not(tmp_path):
+    """The WxBS timing loop: cold runs (the default) pay the images every run, warm ones once."""
+    from ogul_hloc.matchers.ogul import OGuL
+    from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
+
+    from .ogul_equivalence import draw_images
+
+    pair = make_facade_pair(1, grid=(3, 4), n_points=300, n_clutter=200)
+    draw_images(pair, tmp_path, ("a.png", "b.png"))
+    data = matcher_data(pair)
+    for cold, reads in ((True, 2 + 2 * 2), (False, 2)):
+        m = OGuL({"images": str(tmp_path)})
+        _, stages = speed._time_pair([m], data, repeats=2, cold=cold)
+        assert m.evidence_cache.reads == reads
+        assert (stages[0].get("image reading", 0.0) > 0) == cold

@@ -127,11 +127,13 @@ def wxbs_run(
     repeats: int = 3,
     limit: int | None = None,
     threads: int = 1,
+    warm: bool = False,
 ) -> list[dict]:
     """Rows of {features, pairs, nn_s, ogul_s, ratio, stages} on the WxBS pairs under root
     (the first ``limit``), their stores built or reused under ``work`` (``wxbs.prepare_method``):
     seconds per pair (the sum over pairs of each pair's fastest run, over the pairs), OGuL's
-    images included; stages: OGuL's seconds per pair and stage (fastest runs)."""
+    images included (``warm``: cached, as in a pipeline where each image is in many pairs);
+    stages: OGuL's seconds per pair and stage (fastest runs)."""
     torch.set_num_threads(threads)
     root, work = Path(root), Path(work)
     if not root.is_dir():
@@ -152,7 +154,7 @@ def wxbs_run(
         stages: dict[str, float] = {}
         for _, a, b, _ in pairs:
             data = make_data(cache.get(path, a), cache.get(path, b), a, b)
-            (dn, do), (_, st) = _time_pair(models, data, repeats, cold=True)
+            (dn, do), (_, st) = _time_pair(models, data, repeats, cold=not warm)
             t_nn, t_ogul = t_nn + dn, t_ogul + do
             for k, v in st.items():
                 stages[k] = stages.get(k, 0.0) + v / len(pairs)
@@ -176,7 +178,7 @@ def _stage_names(rows: list[dict]) -> list[str]:
     return [n for n in STAGES if n in found] + sorted(found - set(STAGES))
 
 
-def format_wxbs(rows: list[dict]) -> str:
+def format_wxbs(rows: list[dict], warm: bool = False) -> str:
     """The WxBS table: NN and OGuL seconds per pair, their ratio and OGuL's ms per stage."""
     names = _stage_names(rows)
     head = f"{'features':>8} {'pairs':>5} {'NN (s)':>8} {'OGuL (s)':>9} {'OGuL/NN':>8}"
@@ -187,8 +189,9 @@ def format_wxbs(rows: list[dict]) -> str:
             f"{r['ratio']:8.2f}"
         )
         lines.append(line + "".join(f" {1e3 * r['stages'].get(n, 0.0):13.1f}" for n in names))
+    images = "its images cached (--warm)" if warm else "reading its images each run"
     lines.append(
-        "(seconds per pair, each pair's fastest run, OGuL reading its images each run; "
+        f"(seconds per pair, each pair's fastest run, OGuL {images}; "
         "stage columns: OGuL's ms per pair)"
     )
     return "\n".join(lines)
@@ -219,6 +222,11 @@ def cli(argv: list[str] | None = None) -> list[dict]:
     )
     p.add_argument("--features", default="sift,aliked", help="WxBS: comma-separated features")
     p.add_argument("--limit", type=int, default=None, help="WxBS: the first N pairs only")
+    p.add_argument(
+        "--warm",
+        action="store_true",
+        help="WxBS: OGuL's images stay cached between runs (a pipeline, each image in many pairs)",
+    )
     add_weights_option(p)
     a = p.parse_args(argv)
     if a.pairs == "wxbs":
@@ -226,8 +234,10 @@ def cli(argv: list[str] | None = None) -> list[dict]:
         unknown = sorted(set(feats) - set(WXBS_METHODS))
         if unknown:
             p.error(f"unknown features {unknown}; choose from {sorted(WXBS_METHODS)}")
-        rows = wxbs_run(a.root, a.work_dir, a.weights_dir, feats, a.repeats, a.limit, a.threads)
-        print(format_wxbs(rows))
+        rows = wxbs_run(
+            a.root, a.work_dir, a.weights_dir, feats, a.repeats, a.limit, a.threads, a.warm
+        )
+        print(format_wxbs(rows, a.warm))
         return rows
     rows = run(
         tuple(int(x) for x in a.keypoints.split(",")),
