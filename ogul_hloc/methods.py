@@ -63,6 +63,20 @@ METHODS: dict[str, dict[str, Any]] = {
     # with none left: exactly the fallback NN
     "sift+ogul-s5": _matcher_ablation("s5", evidence_level=2.0),
     "sift+ogul-s3": _matcher_ablation("s3", unverified="drop", fallback_ratio_threshold=0.8),
+    # issue 24, session 2026-12-23b: guided matches kept within 1.5 px of a homography
+    # refitted on them (ogul.safety.refit_guided); with the mutual NN fallback (mfb)
+    "sift+ogul-refit": _matcher_ablation("refit", guided_refit_px=1.5),
+    "sift+ogul-refit-mfb": _matcher_ablation(
+        "refit-mfb", guided_refit_px=1.5, fallback_ratio_threshold=None
+    ),
+    "aliked+ogul-refit": _ogul(
+        features="aliked-n16",
+        matcher={
+            "preset": "ogul-aliked",
+            "output": "matches-ogul-aliked-refit",
+            "model": {"guided_refit_px": 1.5},
+        },
+    ),
     "aliked+ogul-s2": _ogul(
         features="aliked-n16",
         matcher={

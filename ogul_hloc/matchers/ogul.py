@@ -18,6 +18,7 @@ from ..ogul.guided import (
 )
 from ..ogul.object_matching import BOX_MATCH_DEFAULTS, match_boxes
 from ..ogul.refine import REFINE_DEFAULTS, refine_homography
+from ..ogul.safety import SAFETY_DEFAULTS, apply_guided_refit
 from ..ogul.verify import (
     STATUS_REJECTED,
     STATUS_UNVERIFIED,
@@ -124,6 +125,7 @@ class OGuL(BaseModel):
         "keep_mutual_nn": False,
         **VERIFY_DEFAULTS,
         **REFINE_DEFAULTS,
+        **SAFETY_DEFAULTS,
     }
     required_inputs = ["keypoints0", "keypoints1", "descriptors0", "descriptors1"]
     # per-keypoint diagnostics of image 0 and their value for a keypoint left out of matching
@@ -261,6 +263,7 @@ class OGuL(BaseModel):
             kp0, kp1, sim.numpy(), Hs, hulls, self.conf, trusted, pre0, pre1, chk["mut_nn"], radius
         )
         g["refined"] = np.maximum(g["refined"], refined)
+        g = apply_guided_refit(g, kp0, kp1, self.conf)
         gm = (g["matches0"] >= 0) & (st.source == 0)
         st.m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
         st.s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])
