@@ -77,6 +77,16 @@ METHODS: dict[str, dict[str, Any]] = {
             "model": {"guided_refit_px": 1.5},
         },
     ),
+    # the appearance veto checked against every mutual NN match (nn_check_ratio None), the
+    # matches the ALIKED conf keeps, instead of the ratio-0.8 ones
+    "aliked+ogul-mcheck": _ogul(
+        features="aliked-n16",
+        matcher={
+            "preset": "ogul-aliked",
+            "output": "matches-ogul-aliked-mcheck",
+            "model": {"nn_check_ratio": None},
+        },
+    ),
     "aliked+ogul-s2": _ogul(
         features="aliked-n16",
         matcher={
