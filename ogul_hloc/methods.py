@@ -69,6 +69,9 @@ METHODS: dict[str, dict[str, Any]] = {
     "sift+ogul-refit-mfb": _matcher_ablation(
         "refit-mfb", guided_refit_px=1.5, fallback_ratio_threshold=None
     ),
+    "sift+ogul-refit-f98": _matcher_ablation(
+        "refit-f98", guided_refit_px=1.5, fallback_ratio_threshold=0.98
+    ),
     "aliked+ogul-refit": _ogul(
         features="aliked-n16",
         matcher={
