@@ -64,20 +64,26 @@ METHODS: dict[str, dict[str, Any]] = {
     "sift+ogul-s5": _matcher_ablation("s5", evidence_level=2.0),
     "sift+ogul-s3": _matcher_ablation("s3", unverified="drop", fallback_ratio_threshold=0.8),
     # issue 24, session 2026-12-23b: guided matches kept within 1.5 px of a homography
-    # refitted on them (ogul.safety.refit_guided); with the mutual NN fallback (mfb)
-    "sift+ogul-refit": _matcher_ablation("refit", guided_refit_px=1.5),
+    # refitted on them (ogul.safety.refit_guided): "refit" drops the far ones whatever the
+    # refit's support, "refit50" only where at least half lie within 1.5 px of it; mfb: the
+    # mutual NN fallback, f98: fallback ratio 0.98
+    "sift+ogul-refit": _matcher_ablation("refit", guided_refit_px=1.5, refit_min_fraction=0.0),
     "sift+ogul-refit-mfb": _matcher_ablation(
-        "refit-mfb", guided_refit_px=1.5, fallback_ratio_threshold=None
+        "refit-mfb", guided_refit_px=1.5, fallback_ratio_threshold=None, refit_min_fraction=0.0
     ),
     "sift+ogul-refit-f98": _matcher_ablation(
-        "refit-f98", guided_refit_px=1.5, fallback_ratio_threshold=0.98
+        "refit-f98", guided_refit_px=1.5, fallback_ratio_threshold=0.98, refit_min_fraction=0.0
+    ),
+    "sift+ogul-refit50": _matcher_ablation("refit50", guided_refit_px=1.5, refit_min_fraction=0.5),
+    "sift+ogul-refit50-mfb": _matcher_ablation(
+        "refit50-mfb", guided_refit_px=1.5, fallback_ratio_threshold=None, refit_min_fraction=0.5
     ),
     "aliked+ogul-refit": _ogul(
         features="aliked-n16",
         matcher={
             "preset": "ogul-aliked",
             "output": "matches-ogul-aliked-refit",
-            "model": {"guided_refit_px": 1.5},
+            "model": {"guided_refit_px": 1.5, "refit_min_fraction": 0.5},
         },
     ),
     # the appearance veto checked against every mutual NN match (nn_check_ratio None), the

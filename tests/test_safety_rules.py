@@ -67,11 +67,12 @@ def dusk_pair() -> dict:
 
 
 def test_ogul_refit_keeps_nn_and_sharpens_guided(dusk_pair):
-    """With guided_refit_px the guided matches are a subset of those without, every NN-ratio
-    match is still kept, and the dropped guided matches are the far ones under the true H."""
+    """With guided_refit_px (and no refit_min_fraction) the guided matches are a subset of
+    those without, every NN-ratio match is still kept, and the dropped guided matches are the
+    far ones under the true H."""
     data = matcher_data(dusk_pair, True)
     base = OGuL({})(data)
-    out = OGuL({"guided_refit_px": 1.5})(data)
+    out = OGuL({"guided_refit_px": 1.5, "refit_min_fraction": 0.0})(data)
     m_b, m_o = base["matches0"][0].numpy(), out["matches0"][0].numpy()
     ref = NearestNeighbor({"ratio_threshold": 0.8})(data)["matches0"][0].numpy()
     assert ((m_o == ref) | (ref < 0)).all()
@@ -84,3 +85,17 @@ def test_ogul_refit_keeps_nn_and_sharpens_guided(dusk_pair):
     err_kept = transfer_errors(dusk_pair["H"], kp0[g_o], kp1[m_o[g_o]])
     err_gone = transfer_errors(dusk_pair["H"], kp0[gone], kp1[m_b[gone]])
     assert np.median(err_gone) > np.median(err_kept)
+
+
+def test_ogul_refit_leaves_imprecise_planes(dusk_pair):
+    """At the default refit_min_fraction (0.5) a homography whose guided matches mostly lie
+    farther than guided_refit_px from its refit keeps them all: the output is OGuL's without
+    the rule, bit for bit."""
+    data = matcher_data(dusk_pair, True)
+    base = OGuL({})(data)
+    d = base["diagnostics"]
+    kp0, kp1, m0 = dusk_pair["kp0"], dusk_pair["kp1"], base["matches0"][0].numpy()
+    g = d["match_source"] == 1
+    assert (transfer_errors(dusk_pair["H"], kp0[g], kp1[m0[g]]) < 1.5).mean() < 0.5
+    out = OGuL({"guided_refit_px": 1.5})(data)
+    assert torch.equal(out["matches0"], base["matches0"])

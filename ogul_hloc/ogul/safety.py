@@ -17,9 +17,12 @@ from .homography import fit_homography
 SAFETY_DEFAULTS = {
     # guided matches kept within this many px of a homography refitted on their homography's
     # guided matches (None: off); a homography with fewer than refit_min_matches guided
-    # matches near it keeps its matches as they are
+    # matches near it keeps its matches as they are, and so does one where fewer than
+    # refit_min_fraction of them lie within guided_refit_px of the refit (no precise plane:
+    # a real, not quite planar facade, whose approximate guided matches still help)
     "guided_refit_px": None,
     "refit_min_matches": 8,
+    "refit_min_fraction": 0.5,
 }
 
 
@@ -57,9 +60,11 @@ def refit_guided(
     homographies: np.ndarray,
     tol: float,
     min_matches: int = 8,
+    min_fraction: float = 0.0,
 ) -> np.ndarray:
     """(N0,) True for the guided matches to drop: farther than ``tol`` px from the homography
-    refitted (``refit_homography``) on the guided matches of the homography that made them.
+    refitted (``refit_homography``) on the guided matches of the homography that made them,
+    where at least ``min_fraction`` of those lie within ``tol`` of it (else none is dropped).
 
     ``matches0`` (N0,) index into kp1 or -1; ``guided`` (N0,) bool, a guided match;
     ``homography`` (N0,) the id into ``homographies`` (H,3,3) of a guided match.
@@ -75,7 +80,9 @@ def refit_guided(
         Hr = refit_homography(homographies[h], p0, p1, tol, min_matches)
         if Hr is None:
             continue
-        drop[rows] = transfer_errors(Hr, p0, p1) >= tol
+        far = transfer_errors(Hr, p0, p1) >= tol
+        if np.mean(~far) >= min_fraction:
+            drop[rows] = far
     return drop
 
 
@@ -95,6 +102,7 @@ def apply_guided_refit(g: dict, kp0: np.ndarray, kp1: np.ndarray, conf: dict) ->
         np.asarray(g["homographies"], np.float64).reshape(-1, 3, 3),
         float(tol),
         int(conf.get("refit_min_matches", SAFETY_DEFAULTS["refit_min_matches"])),
+        float(conf.get("refit_min_fraction", SAFETY_DEFAULTS["refit_min_fraction"])),
     )
     if not drop.any():
         return g
