@@ -48,7 +48,8 @@ confs = {
     "adalam": {"output": "matches-adalam", "model": {"name": "adalam"}},
     "ogul": {"output": "matches-ogul", "model": {"name": "ogul"}},
     # learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
-    # homographies fill in (an unverified one adds nothing); without a homography: mutual NN
+    # homographies fill in (an unverified one adds nothing), a homography the mutual NN matches
+    # in its support contradict is vetoed (nn_check_ratio None); without a homography: mutual NN
     "ogul-aliked": {
         "output": "matches-ogul-aliked",
         "model": {
@@ -56,6 +57,7 @@ confs = {
             "keep_mutual_nn": True,
             "unverified": "drop",
             "fallback_ratio_threshold": None,
+            "nn_check_ratio": None,
         },
     },
 }

@@ -99,3 +99,43 @@ def test_ogul_refit_leaves_imprecise_planes(dusk_pair):
     assert (transfer_errors(dusk_pair["H"], kp0[g], kp1[m0[g]]) < 1.5).mean() < 0.5
     out = OGuL({"guided_refit_px": 1.5})(data)
     assert torch.equal(out["matches0"], base["matches0"])
+
+
+def _repeated_facade() -> dict:
+    """A facade pair whose image 1 repeats every feature 70 px to the right with a slightly
+    less similar descriptor, and whose image-1 boxes are those 70 px copies: the box homography
+    is one period off, its guided matches look right, every mutual NN match contradicts it,
+    and no NN match passes the ratio test (a repetitive facade seen by learned features)."""
+    pair = make_facade_pair(2, grid=(3, 4), n_points=1500, n_clutter=500, desc_noise1=0.6)
+    t = np.array([70.0, 0.0])
+    gt = pair["gt"]
+    dup = pair["desc1"].copy()
+    dup[:, gt[:, 1]] -= 0.05 * pair["desc0"][:, gt[:, 0]]
+    pair["kp1_true"] = pair["kp1"]
+    pair["kp1"] = np.concatenate([pair["kp1"], pair["kp1"] + t])
+    pair["desc1"] = np.concatenate([pair["desc1"], dup], 1).astype(np.float32)
+    pair["objects1"] = {**pair["objects1"], "boxes": np.asarray(pair["objects1"]["boxes"]) + t}
+    return pair
+
+
+def test_aliked_conf_vetoes_a_homography_its_mutual_nn_contradict():
+    """The ogul-aliked conf checks a homography against every mutual NN match
+    (nn_check_ratio None): the one-period-off homography is vetoed and the output is exactly
+    mutual NN; checked against the ratio-0.8 NN matches (none here) it adds wrong matches."""
+    from ogul_hloc.match_features import confs
+
+    pair = _repeated_facade()
+    data = matcher_data(pair, True)
+    conf = {k: v for k, v in confs["ogul-aliked"]["model"].items() if k != "name"}
+    assert conf["nn_check_ratio"] is None
+    ref = NearestNeighbor({})(data)["matches0"][0]
+    assert (NearestNeighbor({"ratio_threshold": 0.8})(data)["matches0"][0] >= 0).sum() < 12
+    out = OGuL(conf)(data)
+    assert (out["diagnostics"]["candidate_status"] == 2).all()
+    assert torch.equal(out["matches0"][0], ref)
+    old = OGuL({**conf, "nn_check_ratio": 0.8})(data)
+    d = old["diagnostics"]
+    g = d["match_source"] == 1
+    assert (d["candidate_status"] == 0).any() and g.sum() > 50
+    m0 = old["matches0"][0].numpy()
+    assert (m0[g] >= len(pair["kp1_true"])).mean() > 0.7  # mostly the 70 px copies
