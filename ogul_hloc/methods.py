@@ -87,7 +87,16 @@ METHODS: dict[str, dict[str, Any]] = {
         },
     ),
     # the appearance veto checked against every mutual NN match (nn_check_ratio None), the
-    # matches the ALIKED conf keeps, instead of the ratio-0.8 ones
+    # matches the ALIKED conf keeps, instead of the ratio-0.8 ones (mcheck: as the ogul-aliked
+    # conf now does; rcheck: against the ratio-0.8 ones, the conf before 2026-12-23b)
+    "aliked+ogul-rcheck": _ogul(
+        features="aliked-n16",
+        matcher={
+            "preset": "ogul-aliked",
+            "output": "matches-ogul-aliked-rcheck",
+            "model": {"nn_check_ratio": 0.8},
+        },
+    ),
     "aliked+ogul-mcheck": _ogul(
         features="aliked-n16",
         matcher={
