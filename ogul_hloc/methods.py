@@ -105,6 +105,16 @@ METHODS: dict[str, dict[str, Any]] = {
             "model": {"nn_check_ratio": None},
         },
     ),
+    # as mcheck, the veto only with at least 30 mutual NN matches in the support (a night
+    # support holds a dozen, mostly wrong, mutual NN matches; 12: the ratio check's minimum)
+    "aliked+ogul-mcheck30": _ogul(
+        features="aliked-n16",
+        matcher={
+            "preset": "ogul-aliked",
+            "output": "matches-ogul-aliked-mcheck30",
+            "model": {"nn_check_ratio": None, "nn_check_min_matches": 30},
+        },
+    ),
     "aliked+ogul-s2": _ogul(
         features="aliked-n16",
         matcher={
