@@ -48,8 +48,9 @@ confs = {
     "adalam": {"output": "matches-adalam", "model": {"name": "adalam"}},
     "ogul": {"output": "matches-ogul", "model": {"name": "ogul"}},
     # learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
-    # homographies fill in (an unverified one adds nothing), a homography the mutual NN matches
-    # in its support contradict is vetoed (nn_check_ratio None); without a homography: mutual NN
+    # homographies fill in (an unverified one adds nothing), a homography that at least 30
+    # mutual NN matches in its support contradict is vetoed (nn_check_ratio None; a night
+    # support holds about a dozen, mostly wrong ones); without a homography: mutual NN
     "ogul-aliked": {
         "output": "matches-ogul-aliked",
         "model": {
@@ -58,6 +59,7 @@ confs = {
             "unverified": "drop",
             "fallback_ratio_threshold": None,
             "nn_check_ratio": None,
+            "nn_check_min_matches": 30,
         },
     },
 }

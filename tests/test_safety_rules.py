@@ -127,7 +127,7 @@ def test_aliked_conf_vetoes_a_homography_its_mutual_nn_contradict():
     pair = _repeated_facade()
     data = matcher_data(pair, True)
     conf = {k: v for k, v in confs["ogul-aliked"]["model"].items() if k != "name"}
-    assert conf["nn_check_ratio"] is None
+    assert conf["nn_check_ratio"] is None and conf["nn_check_min_matches"] == 30
     ref = NearestNeighbor({})(data)["matches0"][0]
     assert (NearestNeighbor({"ratio_threshold": 0.8})(data)["matches0"][0] >= 0).sum() < 12
     out = OGuL(conf)(data)
