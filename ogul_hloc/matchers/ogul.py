@@ -68,7 +68,10 @@ class OGuL(BaseModel):
     NN-ratio match (mutual, ratio 0.8; with ``keep_mutual_nn``, the ALIKED conf, every mutual NN
     match), and a pair on which no box homography is kept gets exactly NN's matches (mutual;
     ratio ``fallback_ratio_threshold``: 0.95 SIFT, none ALIKED), so a wrong homography can add
-    matches but never take one of those away. ``nn_below_evidence`` / ``evidence_level``
+    matches but never take one of those away; the ALIKED conf also vetoes a homography that
+    at least 30 mutual NN matches in its support contradict. ``guided_refit_px``
+    (``ogul.safety``, off: measured, not kept) keeps guided matches near a refit homography.
+    ``nn_below_evidence`` / ``evidence_level``
     (off: measured, not kept) make a pair without a verified / supported homography NN.
     Conf keys are documented where they are defined
     (``ogul.object_matching.BOX_MATCH_DEFAULTS``, ``ogul.guided.GUIDED_DEFAULTS``,
