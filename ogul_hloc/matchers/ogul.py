@@ -28,7 +28,9 @@ class OGuL(BaseModel):
     ``self.conf`` holds it in the flat spelling (``ogul.conf.flat_conf``), the one presets use
     and matches stores fingerprint. The output has ``matches0``, ``matching_scores0``,
     ``diagnostics`` (``match_ogul``'s, stored as ``ogul_*`` datasets next to ``matches0``; with
-    ``return_diagnostics``) and ``timings`` (seconds per stage; not stored).
+    ``return_diagnostics``) and ``timings`` (seconds per stage; not stored). Guarantee: the
+    matches always contain every NN-ratio match (ALIKED conf: every mutual NN match), and a pair
+    with no kept box homography gets exactly NN's matches.
     """
 
     default_conf = flat_conf(None, {**ADAPTER_CONF, **ogul_conf})

@@ -72,6 +72,10 @@ default_conf: dict[str, Any] = {
         "refine_min_inliers": 10,  # inliers it needs to be accepted
         "refine_max_shift": 2.0,  # support corners may move by less than this x r_search
         "refine_significance": 3.0,  # inliers over what uniform matches on the disc would give
+        "guided_refit_px": None,  # keep guided matches within this many px of a homography
+        # refitted on its own guided matches (ogul.safety; None: off, measured and not kept)
+        "refit_min_matches": 8,  # a homography with fewer guided matches near it keeps them all
+        "refit_min_fraction": 0.5,  # ... and so does one with fewer than this share near the refit
     },
     "nn": {  # nearest-neighbour matching around the guided matches, and the fallback
         "ratio_threshold": None,  # ratio test of the NN matches

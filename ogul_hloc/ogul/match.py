@@ -10,7 +10,9 @@ fills in the rest (a pair with no kept homography: NN with the ratio test
 ``fallback_ratio_threshold``). Guarantee (issue 24): the matches always contain every NN-ratio
 match (mutual, ratio 0.8; with ``keep_mutual_nn``, every mutual NN match), and a pair on which
 no box homography is kept gets exactly NN's matches, so a wrong homography can add matches but
-never take one of those away. The conf: ``ogul.conf.default_conf`` (grouped or flat keys).
+never take one of those away; the ALIKED conf (``ogul-aliked``) also vetoes a homography that at
+least 30 mutual NN matches in its support contradict. The conf: ``ogul.conf.default_conf``
+(grouped or flat keys).
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from .conf import flat_conf
 from .guided import nn_on_remaining, similarity_matrix
 from .nn_checks import keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
+from .safety import apply_guided_refit
 from .verify import (
     EvidenceRanker,
     candidate_diagnostics,
@@ -194,6 +197,7 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
         kp0, kp1, sim.numpy(), Hs, hulls, c, trusted, pre0, pre1, chk.mut_nn, radius
     )
     g["refined"] = np.maximum(g["refined"], refined)
+    g = apply_guided_refit(g, kp0, kp1, c)
     gm = (g["matches0"] >= 0) & (st.source == 0)
     st.m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
     st.s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])

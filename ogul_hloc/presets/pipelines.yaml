@@ -115,6 +115,61 @@ sift+ogul-s3:
     preset: ogul
     output: matches-ogul-s3
     model: {unverified: drop, fallback_ratio_threshold: 0.8}
+# issue 24, session 2026-12-23b (measured, not kept): guided matches kept within 1.5 px of a
+# homography refitted on them (ogul.safety.refit_guided); refit: whatever the refit's support,
+# refit50: only where at least half lie within 1.5 px of it; mfb: the mutual NN fallback,
+# f98: fallback ratio 0.98
+sift+ogul-refit:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-refit
+    model: {guided_refit_px: 1.5, refit_min_fraction: 0.0}
+sift+ogul-refit-mfb:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-refit-mfb
+    model: {guided_refit_px: 1.5, fallback_ratio_threshold: null, refit_min_fraction: 0.0}
+sift+ogul-refit-f98:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-refit-f98
+    model: {guided_refit_px: 1.5, fallback_ratio_threshold: 0.98, refit_min_fraction: 0.0}
+sift+ogul-refit50:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-refit50
+    model: {guided_refit_px: 1.5, refit_min_fraction: 0.5}
+sift+ogul-refit50-mfb:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-refit50-mfb
+    model: {guided_refit_px: 1.5, fallback_ratio_threshold: null, refit_min_fraction: 0.5}
+aliked+ogul-refit:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-refit
+    model: {guided_refit_px: 1.5, refit_min_fraction: 0.5}
+# the ALIKED veto against the ratio-0.8 mutual NN matches with 12 in a support (rcheck: the
+# ogul-aliked conf before 2026-12-23b), or against every mutual NN match with 12 (mcheck); the
+# shipped conf checks every mutual NN match where at least 30 lie in the support
+aliked+ogul-rcheck:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-rcheck
+    model: {nn_check_ratio: 0.8, nn_check_min_matches: 12}
+aliked+ogul-mcheck:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-mcheck
+    model: {nn_check_ratio: null, nn_check_min_matches: 12}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
