@@ -22,8 +22,25 @@ from . import ogul_equivalence
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
-# a frozen checkout of the code before OGuL became a library function (commit 9b9190a)
-BASE = Path(os.environ.get("OGUL_BASE_CHECKOUT", "/work/base"))
+# the code before OGuL became a library function: a checkout of it, or else that commit
+# extracted from the repository's history
+BASE_COMMIT = "9b9190a"
+BASE = os.environ.get("OGUL_BASE_CHECKOUT")
+
+
+def _base_checkout(tmp_path: Path) -> Path:
+    """``$OGUL_BASE_CHECKOUT``, or commit BASE_COMMIT extracted with ``git archive``."""
+    if BASE:
+        return Path(BASE)
+    out = tmp_path / "base-checkout"
+    out.mkdir()
+    archive = subprocess.run(
+        ["git", "-C", str(ROOT), "archive", BASE_COMMIT], capture_output=True, timeout=120
+    )
+    if archive.returncode != 0:
+        pytest.skip(f"needs commit {BASE_COMMIT} in the git history (or $OGUL_BASE_CHECKOUT)")
+    subprocess.run(["tar", "-x", "-C", str(out)], input=archive.stdout, check=True)
+    return out
 
 
 def _other(value):
@@ -145,9 +162,8 @@ def test_box_descriptors_of_two_dimensions_are_refused_naming_the_pair():
 def test_matches_equal_those_of_the_frozen_checkout(tmp_path):
     """Point for point, the adapter's matches and diagnostics on the synthetic cases of
     ``tests/ogul_equivalence.py`` equal those of the checkout before the library function."""
-    if not (BASE / "ogul_hloc" / "matchers" / "ogul.py").exists():
-        pytest.skip(f"needs the frozen checkout {BASE} (set OGUL_BASE_CHECKOUT)")
-    env = {**os.environ, "PYTHONPATH": str(BASE), "OMP_NUM_THREADS": "1"}
+    base_root = _base_checkout(tmp_path)
+    env = {**os.environ, "PYTHONPATH": str(base_root), "OMP_NUM_THREADS": "1"}
     script = ROOT / "tests" / "ogul_equivalence.py"
     base = tmp_path / "base.npz"
     args = [sys.executable, str(script), "synthetic", str(base), "--images", str(tmp_path / "b")]
