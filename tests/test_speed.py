@@ -29,7 +29,10 @@ def test_wxbs_speed_benchmark_as_a_process(tmp_path):
     row = next(line.split() for line in lines if line.split()[:1] == ["sift"])
     assert row[1] == "1"
     nn_s, ogul_s, ratio = map(float, row[2:5])
-    assert nn_s > 0 and ogul_s > 0 and ratio == pytest.approx(ogul_s / nn_s, abs=0.02)
+    assert nn_s > 0 and ogul_s > 0
+    # the times are printed to 1 ms and the ratio to 0.01: it lies within their rounding
+    lo, hi = (ogul_s - 5e-4) / (nn_s + 5e-4), (ogul_s + 5e-4) / max(nn_s - 5e-4, 1e-9)
+    assert lo - 0.005 <= ratio <= hi + 0.005
     for stage in ("reading", "maps", "boxes", "verification", "refinement", "guided", "nn"):
         assert stage in head
     stage_ms = np.array(row[5:], float)
