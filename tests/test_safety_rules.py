@@ -118,15 +118,18 @@ def _repeated_facade() -> dict:
     return pair
 
 
-def test_aliked_conf_vetoes_a_homography_its_mutual_nn_contradict():
-    """The ogul-aliked conf checks a homography against every mutual NN match
-    (nn_check_ratio None): the one-period-off homography is vetoed and the output is exactly
+def test_mutual_nn_veto_rejects_a_homography_its_mutual_nn_contradict():
+    """The veto checked against every mutual NN match (``aliked+ogul-mcheck30``:
+    nn_check_ratio None): the one-period-off homography is vetoed and the output is exactly
     mutual NN; checked against the ratio-0.8 NN matches (none here) it adds wrong matches."""
     from ogul_hloc.match_features import confs
+    from ogul_hloc.methods import method_conf
 
     pair = _repeated_facade()
     data = matcher_data(pair, True)
-    conf = {k: v for k, v in confs["ogul-aliked"]["model"].items() if k != "name"}
+    variant = method_conf("aliked+ogul-mcheck30")["matcher"]["model"]
+    base = {k: v for k, v in confs["ogul-aliked"]["model"].items() if k != "name"}
+    conf = {**base, **variant}
     assert conf["nn_check_ratio"] is None and conf["nn_check_min_matches"] == 30
     ref = NearestNeighbor({})(data)["matches0"][0]
     assert (NearestNeighbor({"ratio_threshold": 0.8})(data)["matches0"][0] >= 0).sum() < 12

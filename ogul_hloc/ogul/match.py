@@ -10,9 +10,7 @@ fills in the rest (a pair with no kept homography: NN with the ratio test
 ``fallback_ratio_threshold``). Guarantee (issue 24): the matches always contain every NN-ratio
 match (mutual, ratio 0.8; with ``keep_mutual_nn``, every mutual NN match), and a pair on which
 no box homography is kept gets exactly NN's matches, so a wrong homography can add matches but
-never take one of those away; the ALIKED conf (``ogul-aliked``) also vetoes a homography that at
-least 30 mutual NN matches in its support contradict. The conf: ``ogul.conf.default_conf``
-(grouped or flat keys).
+never take one of those away. The conf: ``ogul.conf.default_conf`` (grouped or flat keys).
 """
 
 from __future__ import annotations

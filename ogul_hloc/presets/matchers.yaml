@@ -22,9 +22,4 @@ ogul:
 ogul-aliked:
   base: ogul
   output: matches-ogul-aliked
-  model:
-    keep_mutual_nn: true
-    unverified: drop
-    fallback_ratio_threshold: null
-    nn_check_ratio: null  # the veto checks every mutual NN match in a support ...
-    nn_check_min_matches: 30  # ... where at least 30 of them lie (issue 24, 2026-12-23b)
+  model: {keep_mutual_nn: true, unverified: drop, fallback_ratio_threshold: null}

@@ -155,9 +155,16 @@ aliked+ogul-refit:
     preset: ogul-aliked
     output: matches-ogul-aliked-refit
     model: {guided_refit_px: 1.5, refit_min_fraction: 0.5}
-# the ALIKED veto against the ratio-0.8 mutual NN matches with 12 in a support (rcheck: the
-# ogul-aliked conf before 2026-12-23b), or against every mutual NN match with 12 (mcheck); the
-# shipped conf checks every mutual NN match where at least 30 lie in the support
+# the ALIKED veto against every mutual NN match in a support, not only the ratio-0.8 ones:
+# with 12 of them there (mcheck) or 30 (mcheck30: fixes the city's gross day losses of seed 0,
+# loses 5 night queries and a homography-set pair for 3 day and 2 night queries won; not kept
+# by the all-sets rule); rcheck: the shipped ogul-aliked conf, spelled out
+aliked+ogul-mcheck30:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-mcheck30
+    model: {nn_check_ratio: null, nn_check_min_matches: 30}
 aliked+ogul-rcheck:
   base: aliked+ogul
   matcher:
