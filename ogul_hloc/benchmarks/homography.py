@@ -43,6 +43,7 @@ from tqdm import tqdm
 
 from .. import logger
 from ..methods import METHODS
+from ..ogul.homography import project, transfer_errors
 from ..utils.io import read_image, read_objects
 from . import wxbs, wxbs_diagnose
 
@@ -175,16 +176,11 @@ def overlap(H: np.ndarray, w: int, h: int, n: int = 24) -> tuple[float, float]:
     def inside(q: np.ndarray) -> np.ndarray:
         return (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
 
-    q0, w0 = _project(H, g)
-    q1, w1 = _project(np.linalg.inv(H), g)
+    q0, w0 = project(H, g)
+    q1, w1 = project(np.linalg.inv(H), g)
     if (w0 <= 0).any():
         return 0.0, 0.0
     return float(np.mean(inside(q0))), float(np.mean(inside(q1) & (w1 > 0)))
-
-
-def _project(H: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    q = np.concatenate([p, np.ones((len(p), 1))], 1) @ H.T
-    return q[:, :2] / np.where(np.abs(q[:, 2:]) < 1e-12, 1e-12, q[:, 2:]), q[:, 2]
 
 
 def sample_homography(rng: np.random.Generator, w: int, h: int, tries: int = 200):
@@ -391,8 +387,8 @@ def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, w: int, h: int) -
     if H_est is None:
         return float("inf")
     c = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
-    q, wq = _project(H_est, c)
-    t, _ = _project(np.asarray(H_true, np.float64), c)
+    q, wq = project(H_est, c)
+    t, _ = project(np.asarray(H_true, np.float64), c)
     if (wq <= 0).any():
         return float("inf")
     e = float(np.mean(np.linalg.norm(q - t, axis=1)))
@@ -404,7 +400,7 @@ def match_metrics(
 ) -> dict[str, Any]:
     """Matches, correct matches (< ``CORRECT_PX`` under the true H), corner error and recall at
     ``THRESHOLDS`` of one pair's matches."""
-    e = wxbs_diagnose.transfer_errors(H_true, p0, p1)
+    e = transfer_errors(H_true, p0, p1, front_only=True)
     correct = int((e < CORRECT_PX).sum())
     err = corner_error(estimate_homography(p0, p1, state), H_true, w, h)
     return {
@@ -420,7 +416,7 @@ def exact_correspondences(H: np.ndarray, w: int, h: int, step: int = GRID_STEP) 
     """(N, 4) x0 y0 x1 y1 on a grid of image 0 whose image under H lies in image 1."""
     g = np.stack(np.meshgrid(np.arange(0, w, step), np.arange(0, h, step)), -1).reshape(-1, 2)
     g = g.astype(np.float64)
-    q, wq = _project(np.asarray(H, np.float64), g)
+    q, wq = project(np.asarray(H, np.float64), g)
     ok = (wq > 0) & (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
     return np.concatenate([g[ok], q[ok]], 1)
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..geometry.quads import is_valid_quad
 from ..ogul.guided import convex_hull, in_support
-from ..ogul.homography import fit_homography, project
+from ..ogul.homography import fit_homography, transfer_errors
 from ..ogul.object_matching import (
     anchor_classes,
     box_classes,
@@ -24,15 +24,6 @@ from ..ogul.object_matching import (
 )
 from ..ogul.verify import STATUS_NAMES
 from ..utils.classes import BOX_CLASSES
-
-
-def transfer_errors(H: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """|H(p0) - p1| per point pair in px (inf where H sends a point to infinity or behind)."""
-    if len(p0) == 0:
-        return np.zeros(0)
-    q, w = project(np.asarray(H, np.float64), np.asarray(p0, np.float64))
-    err = np.linalg.norm(q - p1, axis=1)
-    return np.where((w > 0) & np.isfinite(err), err, np.inf)
 
 
 def support_hull(boxes0: np.ndarray, box_pairs: np.ndarray, h: int) -> np.ndarray:
@@ -60,8 +51,8 @@ def diagnose_pair(
         hull = support_hull(boxes0, bp, h)
         inside = in_support(corrs[:, :2], hull, conf["support_margin"], conf["support_margin_px"])
         p0, p1 = corrs[inside, :2], corrs[inside, 2:]
-        e_box = transfer_errors(cand_H[h], p0, p1)
-        e_fin = transfer_errors(final_H[h], p0, p1)
+        e_box = transfer_errors(cand_H[h], p0, p1, front_only=True)
+        e_fin = transfer_errors(final_H[h], p0, p1, front_only=True)
         r = float(radius[h]) if np.isfinite(radius[h]) else r_default
         n = int(inside.sum())
         med_box = float(np.median(e_box)) if n else None
@@ -142,7 +133,9 @@ def hypothesis_census(
         inside = in_support(corrs[:, :2], convex_hull(q0[b0].reshape(-1, 2)), *margin)
         if not inside.any():
             return None
-        return float(np.median(transfer_errors(Hj, corrs[inside, :2], corrs[inside, 2:])))
+        return float(
+            np.median(transfer_errors(Hj, corrs[inside, :2], corrs[inside, 2:], front_only=True))
+        )
 
     single = correct_single = 0
     sup, iou_sum, err, b0s, b1s, anchors = [], [], [], [], [], []

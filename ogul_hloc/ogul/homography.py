@@ -22,6 +22,20 @@ def project(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x[..., :2] / safe[..., None], w
 
 
+def transfer_errors(
+    H: np.ndarray, p0: np.ndarray, p1: np.ndarray, front_only: bool = False
+) -> np.ndarray:
+    """|H(p0) - p1| in px per point pair (N,); with ``front_only``, inf where H sends a point
+    to infinity or behind (w <= 0)."""
+    p0 = np.asarray(p0, np.float64).reshape(-1, 2)
+    if len(p0) == 0:
+        return np.zeros(0)
+    q, w = project(np.asarray(H, np.float64), p0)
+    err = np.linalg.norm(q - np.asarray(p1, np.float64), axis=1)
+    bad = ~np.isfinite(err) | (w <= 0) if front_only else ~np.isfinite(err)
+    return np.where(bad, np.inf, err)
+
+
 def translation(d: np.ndarray) -> np.ndarray:
     """The 3x3 homography of the translation by d (2,)."""
     return np.array([[1.0, 0, d[0]], [0, 1.0, d[1]], [0, 0, 1.0]])

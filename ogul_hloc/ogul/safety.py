@@ -12,15 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .homography import fit_homography
-
-
-def transfer_errors(H: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
-    """|H(p0) - p1| in px per point pair (inf where H maps a point to infinity)."""
-    q = np.concatenate([p0, np.ones((len(p0), 1))], 1) @ np.asarray(H, np.float64).T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        err = np.linalg.norm(q[:, :2] / q[:, 2:3] - p1, axis=1)
-    return np.nan_to_num(err, nan=np.inf)
+from .homography import fit_homography, transfer_errors
 
 
 def refit_homography(
