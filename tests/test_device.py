@@ -105,3 +105,19 @@ def test_aliked_extractor_and_backbone_run_on_the_device(shared):
     assert {p.device.type for p in bb.net.parameters()} == {"cpu"}
     dense = bb((image[0].permute(1, 2, 0).numpy() * 255).astype(np.uint8))
     assert dense.device.type == "cpu" and dense.shape[1] == bb.dim
+
+
+def test_ogul_top2_lists_are_made_once_where_the_similarity_is():
+    """OGuL's full top-2 lists come from the similarity's own tensor (a GPU's, on a GPU), once
+    per pair, as host tensors equal to ``topk_rows_cols`` of the host copy."""
+    from ogul_hloc.ogul.match import TopK
+    from ogul_hloc.utils.nn import topk_rows_cols
+
+    g = torch.Generator().manual_seed(0)
+    sim = torch.rand(40, 30, generator=g)
+    top = TopK(sim)
+    first = top()
+    assert top.sim is None  # the device tensor is let go once the lists exist
+    assert top() is first  # made once
+    for got, want in zip(first, topk_rows_cols(sim, 2)):
+        assert got.device.type == "cpu" and torch.equal(got, want)

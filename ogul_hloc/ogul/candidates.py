@@ -85,10 +85,11 @@ def verify(
 
 
 def check_candidates(
-    cand: BoxMatches, obj0: dict, obj1: dict, kp0, kp1, sim, conf: dict, ev, lap
+    cand: BoxMatches, obj0: dict, obj1: dict, kp0, kp1, sim, conf: dict, ev, lap, full_top=None
 ) -> Candidates:
     """Verify, veto and drop the candidate homographies (``lap(name)``: the call's clock, for
-    the verification and top-k stages)."""
+    the verification and top-k stages; ``full_top()``: the matrix's top-2 lists, made where
+    the similarity lives, None: from ``sim``)."""
     n0, n1 = len(kp0), len(kp1)
     hulls = [
         convex_hull(obj0["boxes"][cand.boxes_of(h)[0]].reshape(-1, 2)) for h in range(len(cand))
@@ -102,7 +103,8 @@ def check_candidates(
         # NN's own top-2 lists (the same call, so exactly tied similarities of duplicate
         # keypoints come in NN's order); the NN pass on the remaining features reuses them
         # where both entries are free and searches the other rows / columns again
-        top = topk_rows_cols(sim, 2) if n0 and n1 else None
+        if n0 and n1:
+            top = full_top() if full_top is not None else topk_rows_cols(sim, 2)
         conf_nn, mut_nn = full_nn(top, n0, conf["nn_check_ratio"])
     lap("top-k")
     if len(cand) and conf["nn_check"]:

@@ -314,6 +314,7 @@ def nn_on_remaining(
     distance_threshold: float | None,
     do_mutual_check: bool,
     top: tuple[torch.Tensor, ...] | None = None,
+    full_top: Callable[[], tuple[torch.Tensor, ...]] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """NN matching (as ``nn_match``) among the unused features, on a precomputed similarity.
 
@@ -321,7 +322,8 @@ def nn_on_remaining(
     per column (``nearest_neighbor.top2``, ``topk_rows_cols``): a row or column with enough
     unused partners in its list reuses it, so only the others are searched again. The result
     is NN on the sub-matrix of unused rows and columns (``nn_match`` when nothing is used),
-    up to the order of exactly tied similarities.
+    up to the order of exactly tied similarities. ``full_top()``, when given, makes those lists
+    where nothing is used (on the similarity's device, ``ogul.match.TopK``).
     """
     n0, n1 = sim.shape
     out_m = torch.full((n0,), -1, dtype=torch.long)
@@ -334,7 +336,7 @@ def nn_on_remaining(
     if top is None and free0.all() and free1.all():
         # nothing used: nn_match's own top-2 lists of the whole matrix (and its tie order: a
         # top-1, or a top-k of a copy reduced along dim 0, orders tied similarities otherwise)
-        top = topk_rows_cols(sim, 2)
+        top = full_top() if full_top is not None else topk_rows_cols(sim, 2)
     k = 2 if ratio_threshold is not None else 1
     row_s, row_i, col_s, col_i = top if top is not None else (None,) * 4
     rs, ri = _top_on_remaining(sim, row_s, row_i, rem0, rem1, free1, k)

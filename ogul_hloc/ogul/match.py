@@ -24,6 +24,7 @@ import torch
 
 from .. import logger
 from ..utils.io import InputError
+from ..utils.nn import topk_rows_cols
 from .candidates import Candidates, PairEvidence, check_candidates, evidence_rules, refine_kept
 from .conf import flat_conf
 from .guided import nn_on_remaining, similarity_matrix
@@ -76,7 +77,7 @@ def match_ogul(
 
 def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names, clock) -> dict:
     """``match_ogul`` with its flat conf, timed by ``clock``."""
-    kp0, kp1, sim = _features(features0, features1, c)
+    kp0, kp1, sim, full_top = _features(features0, features1, c)
     clock.lap("similarity")
     obj0, obj1 = _checked_objects(objects0, objects1, names)
     ev = PairEvidence(images, c["verify_image_scale"])
@@ -85,7 +86,7 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
         ranker = _ranker(obj0, obj1, kp0, kp1, sim, c, ev)
     cand = match_boxes(obj0, obj1, c, ranker)
     clock.lap("boxes")
-    chk = check_candidates(cand, obj0, obj1, kp0, kp1, sim, c, ev, clock.lap)
+    chk = check_candidates(cand, obj0, obj1, kp0, kp1, sim, c, ev, clock.lap, full_top)
     chk = evidence_rules(chk, c)
     st = _PairMatches.empty(len(kp0), chk.boxes.homographies)
     r_cand = np.full(len(cand), np.nan)
@@ -94,7 +95,7 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
     clock.lap("guided")
     n_kept = len(chk.boxes)
     if c["additional_matches"] or (n_kept == 0 and c["fallback_nn"]):
-        _nn_pass(st, sim, len(kp1), chk.top, n_kept, c)
+        _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, full_top)
     clock.lap("nn")
     name0, name1 = names or (None, None)
     logger.debug(
@@ -118,7 +119,7 @@ def evidence_ranker(
 ) -> EvidenceRanker:
     """The evidence score (verification z) of box sets of one pair (``match_ogul``'s inputs)."""
     c = flat_conf(conf)
-    kp0, kp1, sim = _features(features0, features1, c)
+    kp0, kp1, sim, _ = _features(features0, features1, c)
     obj0, obj1 = _checked_objects(objects0, objects1, names)
     return _ranker(obj0, obj1, kp0, kp1, sim, c, PairEvidence(images, c["verify_image_scale"]))
 
@@ -129,12 +130,31 @@ def _ranker(obj0, obj1, kp0, kp1, sim, c: dict, ev: PairEvidence) -> EvidenceRan
     return EvidenceRanker(obj0["boxes"], obj1["boxes"], kp0, kp1, sim.numpy(), c, ev0, ev1)
 
 
-def _features(f0: dict, f1: dict, c: dict) -> tuple[np.ndarray, np.ndarray, torch.Tensor]:
-    """Keypoints of both images (float64 numpy) and their descriptor similarity (CPU)."""
+def _features(f0: dict, f1: dict, c: dict) -> tuple[np.ndarray, np.ndarray, torch.Tensor, TopK]:
+    """Keypoints of both images (float64 numpy), their descriptor similarity on the host, and
+    the full matrix's top-2 lists, made on first use where the similarity ran (``c["device"]``)
+    so that a GPU does the two full passes and only the lists come back."""
     kp0 = torch.as_tensor(f0["keypoints"]).double().cpu().numpy()
     kp1 = torch.as_tensor(f1["keypoints"]).double().cpu().numpy()
     desc0, desc1 = torch.as_tensor(f0["descriptors"]), torch.as_tensor(f1["descriptors"])
-    return kp0, kp1, similarity_matrix(desc0, desc1, c["device"]).cpu()
+    sim = similarity_matrix(desc0, desc1, c["device"])
+    return kp0, kp1, sim.cpu(), TopK(sim)
+
+
+class TopK:
+    """``topk_rows_cols(sim, 2)`` of one pair's similarity, computed once on its device and
+    returned on the host (the call that needs it first pays)."""
+
+    def __init__(self, sim: torch.Tensor) -> None:
+        self.sim: torch.Tensor | None = sim
+        self.lists: tuple[torch.Tensor, ...] | None = None
+
+    def __call__(self) -> tuple[torch.Tensor, ...]:
+        """(row_s, row_i, col_s, col_i) of the full matrix, on the CPU."""
+        if self.lists is None:
+            self.lists = tuple(t.cpu() for t in topk_rows_cols(self.sim, 2))
+            self.sim = None  # the device copy is not needed any more
+        return self.lists
 
 
 def numpy_objects(obj: dict) -> dict[str, np.ndarray]:
@@ -204,7 +224,7 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     return radius
 
 
-def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict) -> None:
+def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, full_top=None) -> None:
     """NN matches among the features that guided matching left unmatched."""
     ratio = c["nn"]["ratio_threshold"]
     if n_kept == 0 and c["fallback_ratio_threshold"] is not None:
@@ -213,7 +233,14 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict) -> None:
     used1 = np.zeros(n1, bool)
     used1[st.m0[st.m0 >= 0].numpy()] = True
     a0, a_s = nn_on_remaining(
-        sim, used0, used1, ratio, c["nn"]["distance_threshold"], c["nn"]["do_mutual_check"], top
+        sim,
+        used0,
+        used1,
+        ratio,
+        c["nn"]["distance_threshold"],
+        c["nn"]["do_mutual_check"],
+        top,
+        full_top,
     )
     add = (a0 >= 0) & (st.m0 < 0)
     st.m0[add] = a0[add]
