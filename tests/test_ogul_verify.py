@@ -17,7 +17,6 @@ from ogul_hloc.ogul.box_index import BoxIndex
 from ogul_hloc.ogul.guided import convex_hull, similarity_matrix
 from ogul_hloc.ogul.homography import corner_error, project
 from ogul_hloc.ogul.object_matching import (
-    _overlap_candidates,
     match_boxes,
     score_hypotheses,
     top_k_stable,
@@ -189,18 +188,39 @@ def test_guided_with_trust_orders_verified_first_and_guards_nn_features():
     assert (out["matches0"] == np.arange(300)).all() and (out["homography"] == 0).all()
 
 
-def test_box_index_finds_the_same_iou_pairs_as_the_kd_tree():
+def _cv2_iou(a: np.ndarray, b: np.ndarray) -> float:
+    """IoU of two convex quads by OpenCV (an independent implementation)."""
+    a32, b32 = a.astype(np.float32), b.astype(np.float32)
+    inter, _ = cv2.intersectConvexConvex(a32, b32)
+    return inter / (cv2.contourArea(a32) + cv2.contourArea(b32) - inter)
+
+
+def test_score_hypotheses_finds_every_pair_above_the_threshold_in_order():
+    # nested and overlapping boxes, a fifth of image 1's left out: every pair with IoU > 0.5
+    # (brute force, OpenCV's IoU) is found with its IoU, by hypothesis, then box0, then box1
     rng = np.random.default_rng(1)
     s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)
     q1 = rng.uniform(0, 400, (120, 1, 2)) + rng.uniform(5, 25, (120, 1, 1)) * s
-    q1 = np.concatenate([q1, q1[:20] * 0.98 + 4])  # nested and overlapping boxes
+    q1 = np.concatenate([q1, q1[:20] * 0.98 + 4])
     q0 = q1 + rng.normal(0, 2, q1.shape)
     H = np.stack([_translation(rng.normal(0, 3, 2)) for _ in range(30)])
-    v0, v1 = is_valid_quad(q0), is_valid_quad(q1)
-    a = score_hypotheses(H, q0, q1, 0.5, v0, v1)
-    b = score_hypotheses(H, q0, q1, 0.5, v0, v1, index1=BoxIndex(q1, v1))
-    assert len(a[0]) > 100
-    assert set(zip(*[x.tolist() for x in a[:3]])) == set(zip(*[x.tolist() for x in b[:3]]))
+    v0, v1 = is_valid_quad(q0), is_valid_quad(q1) & (rng.random(len(q1)) > 0.2)
+    hyp, i0, i1, iou = score_hypotheses(H, q0, q1, 0.5, v0, v1)
+    want = {}
+    for h in range(len(H)):
+        pq, _ = project(H[h], q0)
+        for a in np.nonzero(v0)[0]:
+            for b in np.nonzero(v1)[0]:
+                if np.abs(pq[a].mean(0) - q1[b].mean(0)).max() < 40:
+                    want[(h, a, b)] = _cv2_iou(pq[a], q1[b])
+    got = list(zip(hyp.tolist(), i0.tolist(), i1.tolist()))
+    assert got == sorted(got) and len(set(got)) == len(got)
+    found = {k: v for k, v in want.items() if v > 0.5 + 1e-5}
+    assert len(found) > 100 and set(found) <= set(got)
+    assert all(want[k] > 0.5 - 1e-5 and abs(want[k] - v) < 1e-5 for k, v in zip(got, iou))
+    index = BoxIndex(q1, is_valid_quad(q1))  # a shared index, the used boxes left out by v1
+    same = score_hypotheses(H, q0, q1, 0.5, v0, v1, index1=index)
+    assert all(np.array_equal(x, y) for x, y in zip(same, (hyp, i0, i1, iou)))
 
 
 def test_box_index_lookup_lists_every_box_under_a_point():
@@ -224,24 +244,6 @@ def test_box_index_lookup_lists_every_box_under_a_point():
         assert set(np.nonzero((depth[i] > 2.5) & valid)[0].tolist()) <= listed  # inside
         assert listed <= set(np.nonzero(depth[i] > -2.5)[0].tolist())  # no box away from it
         assert 3 not in listed
-
-
-def test_overlap_candidates_list_each_box_under_the_probes_once_in_order():
-    # overlapping boxes (several label layers) and boxes left out as used: the pairs are the
-    # boxes under a projection's centre or its points halfway to the corners, each once,
-    # sorted by projection and then by box (the order the greedy IoU ranking breaks ties by)
-    rng = np.random.default_rng(5)
-    s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)
-    q1 = rng.uniform(20, 300, (150, 1, 2)) + rng.uniform(4, 30, (150, 1, 1)) * s
-    free = rng.random(150) > 0.2
-    index = BoxIndex(q1, np.ones(150, bool))
-    pq = rng.uniform(0, 320, (400, 1, 2)) + rng.uniform(4, 30, (400, 1, 1)) * s
-    r, j = _overlap_candidates(pq, q1, np.nonzero(free)[0], free, 4, index)
-    c = pq.mean(1, keepdims=True)
-    probes = np.concatenate([c, 0.5 * (c + pq)], 1)
-    under = index.lookup(probes.reshape(-1, 2)).reshape(len(pq), -1)
-    want = sorted({(p, b) for p in range(len(pq)) for b in under[p] if b >= 0 and free[b]})
-    assert len(want) > 200 and list(zip(r.tolist(), j.tolist())) == want
 
 
 def test_top_k_stable_is_the_stable_sort_with_ties():

@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .quad_kernels import intersection_areas, iou_pairs, valid_quads
+
 __all__ = [
     "boxes_to_quads",
     "candidate_pairs",
@@ -25,7 +27,6 @@ __all__ = [
 
 
 _NEXT4 = np.array([1, 2, 3, 0])  # the next corner (an index is cheaper than np.roll)
-_NEXT24 = np.r_[1:24, 0]
 
 
 def boxes_to_quads(boxes_xyxy: np.ndarray) -> np.ndarray:
@@ -70,46 +71,11 @@ def polygon_area(poly: np.ndarray, count: np.ndarray | None = None) -> np.ndarra
     return 0.5 * np.sum(np.where(valid, cross2d(p, nxt), 0.0), axis=-1)
 
 
-def convex_intersection_area(qa: np.ndarray, qb: np.ndarray, eps: float = 1e-9) -> np.ndarray:
-    """Area of the intersection of paired convex CCW quads (P, 4, 2) x (P, 4, 2).
-
-    The intersection is the convex hull of the vertices of each quad inside the other and of
-    the edge-edge crossings (at most 24 candidates, fixed size): candidates are sorted by
-    angle around their mean and the polygon area is taken with the shoelace formula.
-    Missing candidates repeat a valid one (zero-length edges add no area). Works on the x and
-    y coordinates as separate (P, ...) arrays (a trailing axis of 2 costs a strided pass).
-    """
-    p_ = len(qa)
-    ax, ay, bx, by = qa[:, :, 0], qa[:, :, 1], qb[:, :, 0], qb[:, :, 1]  # (P, 4)
-    eax, eay = ax[:, _NEXT4] - ax, ay[:, _NEXT4] - ay  # edge vectors
-    ebx, eby = bx[:, _NEXT4] - bx, by[:, _NEXT4] - by
-    dx = bx[:, None, :] - ax[:, :, None]  # (P, 4a, 4b): b_j - a_i
-    dy = by[:, None, :] - ay[:, :, None]
-    # vertices of a inside b (left of / on every edge of b) and vice versa
-    sa = eby[:, None, :] * dx - ebx[:, None, :] * dy >= -(np.hypot(ebx, eby)[:, None, :] * eps)
-    sb = eax[:, :, None] * dy - eay[:, :, None] * dx >= -(np.hypot(eax, eay)[:, :, None] * eps)
-    in_a = (sa[:, :, 0] & sa[:, :, 1]) & (sa[:, :, 2] & sa[:, :, 3])  # over the edges of b
-    in_b = (sb[:, 0] & sb[:, 1]) & (sb[:, 2] & sb[:, 3])
-    # edge-edge crossings: a_i + t ea_i = b_j + u eb_j
-    den = eax[:, :, None] * eby[:, None, :] - eay[:, :, None] * ebx[:, None, :]
-    ok_den = np.abs(den) > 1e-12
-    den = np.where(ok_den, den, 1.0)
-    t = (dx * eby[:, None, :] - dy * ebx[:, None, :]) / den
-    u = (dx * eay[:, :, None] - dy * eax[:, :, None]) / den
-    hit = ok_den & (t >= -eps) & (t <= 1 + eps) & (u >= -eps) & (u <= 1 + eps)
-    px = np.concatenate([ax, bx, (ax[:, :, None] + t * eax[:, :, None]).reshape(p_, 16)], 1)
-    py = np.concatenate([ay, by, (ay[:, :, None] + t * eay[:, :, None]).reshape(p_, 16)], 1)
-    valid = np.concatenate([in_a, in_b, hit.reshape(p_, 16)], axis=1)  # (P, 24)
-    n = valid.sum(1)
-    first = np.argmax(valid, axis=1)
-    rows = np.arange(p_)
-    px = np.where(valid, px, px[rows, first][:, None])
-    py = np.where(valid, py, py[rows, first][:, None])
-    ang = np.arctan2(py - py.mean(1, keepdims=True), px - px.mean(1, keepdims=True))
-    order = np.argsort(ang, axis=1) + 24 * rows[:, None]  # flat indices: one gather each
-    px, py = px.ravel()[order], py.ravel()[order]
-    area = 0.5 * np.sum(px * py[:, _NEXT24] - py * px[:, _NEXT24], axis=1)
-    return np.where(n >= 3, np.abs(area), 0.0)
+def convex_intersection_area(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
+    """Area of the intersection of paired convex CCW quads (P, 4, 2) x (P, 4, 2) (compiled,
+    ``quad_kernels.intersection_area``)."""
+    qa = np.ascontiguousarray(qa, np.float64).reshape(-1, 4, 2)
+    return intersection_areas(qa, np.ascontiguousarray(qb, np.float64).reshape(-1, 4, 2))
 
 
 def quad_areas(quads: np.ndarray) -> np.ndarray:
@@ -119,25 +85,8 @@ def quad_areas(quads: np.ndarray) -> np.ndarray:
 
 def is_valid_quad(quads: np.ndarray, min_area: float = 1e-6) -> np.ndarray:
     """(M,) True for finite, strictly convex, positively oriented (TL,TR,BR,BL) quads."""
-    quads = np.asarray(quads, np.float64).reshape(-1, 4, 2)
-    if len(quads) == 0:
-        return np.zeros(0, bool)
-    finite = np.isfinite(quads.reshape(-1, 8)).all(1)
-    q = quads if finite.all() else np.nan_to_num(quads)
-    # corner by corner on (M,) arrays: reductions over axes of 4 and 2 cost more than the math
-    x, y = [q[:, i, 0] for i in range(4)], [q[:, i, 1] for i in range(4)]
-    ex = [x[(i + 1) % 4] - x[i] for i in range(4)]  # edges v_i -> v_{i+1}
-    ey = [y[(i + 1) % 4] - y[i] for i in range(4)]
-    scale = np.abs(ex[0])
-    for v in ex[1:] + ey:
-        scale = np.maximum(scale, np.abs(v))
-    thr = 1e-9 * np.maximum(scale, 1e-12) ** 2
-    ok = finite.copy()
-    for i in range(4):
-        j = (i + 1) % 4
-        ok &= ex[i] * ey[j] - ey[i] * ex[j] > thr  # strictly convex turns
-    c = [x[i] * y[(i + 1) % 4] - y[i] * x[(i + 1) % 4] for i in range(4)]
-    return ok & (0.5 * (((c[0] + c[1]) + c[2]) + c[3]) > min_area)
+    q = np.ascontiguousarray(quads, np.float64).reshape(-1, 4, 2)
+    return valid_quads(q, float(min_area))
 
 
 def order_corners(quads: np.ndarray) -> np.ndarray:
@@ -160,11 +109,9 @@ def may_exceed_iou(
 
 
 def quad_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(P,) IoU of elementwise pairs of (P,4,2) convex positively oriented quads."""
-    inter = convex_intersection_area(a, b)
-    union = polygon_area(np.asarray(a, np.float64)) + polygon_area(np.asarray(b, np.float64))
-    union = union - inter
-    return np.where(union > 0, inter / np.maximum(union, 1e-12), 0.0)
+    """(P,) IoU of elementwise pairs of (P,4,2) convex positively oriented quads (compiled)."""
+    a = np.ascontiguousarray(a, np.float64).reshape(-1, 4, 2)
+    return iou_pairs(a, np.ascontiguousarray(b, np.float64).reshape(-1, 4, 2))
 
 
 def candidate_pairs(

@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from .. import logger
+from ..ogul.box_kernels import warm_up
 from ..ogul.conf import default_conf as ogul_conf
 from ..ogul.conf import flat_conf, resolve_conf
 from ..ogul.match import SOURCE_NONE, evidence_ranker, match_ogul
@@ -46,6 +47,7 @@ class OGuL(BaseModel):
     def _init(self, conf: dict) -> None:
         self.match_conf = resolve_conf({k: v for k, v in conf.items() if k not in ADAPTER_CONF})
         self.evidence_cache = EvidenceCache()
+        warm_up()  # the box stage's compiled kernels: loaded here, not on the first pair
         nn = self.match_conf["nn"]
         if not nn["additional_matches"] and (nn["keep_confident_nn"] or nn["keep_mutual_nn"]):
             # kept NN matches are additional matches: without them only guided matches remain

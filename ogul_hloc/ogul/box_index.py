@@ -11,6 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .box_kernels import lookup_labels
+
 
 class BoxIndex:
     """Label map of (M, 4, 2) quads: ``lookup(points) -> (P, layers) box indices or -1``.
@@ -69,14 +71,5 @@ class BoxIndex:
 
     def lookup(self, points: np.ndarray) -> np.ndarray:
         """(P, layers) indices of the boxes whose cells hold each (P, 2) point, -1 for none."""
-        p = np.floor(
-            (np.asarray(points, np.float64).reshape(-1, 2) - self.origin) / self.cell + 0.5
-        )
-        n_layers, h, w = self.labels.shape
-        x, y = p[:, 0], p[:, 1]
-        with np.errstate(invalid="ignore"):  # NaN points are outside
-            ok = (x >= 0) & (x < w) & (y >= 0) & (y < h)
-        flat = np.where(ok, y * w + x, 0).astype(np.int64)
-        out = self.labels.reshape(n_layers, -1)[:, flat].T.astype(np.int64)
-        out[~ok] = -1
-        return out
+        p = np.ascontiguousarray(points, np.float64).reshape(-1, 2)
+        return lookup_labels(p, self.labels, np.asarray(self.origin, np.float64), self.cell)

@@ -5,18 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
 from .. import logger
-from ..geometry.quads import (
-    is_valid_quad,
-    may_exceed_iou,
-    polygon_area,
-    quad_iou_pairs,
-    quads_to_boxes,
-)
+from ..geometry.quads import is_valid_quad, quads_to_boxes
 from ..utils.classes import WINDOW
 from .box_index import BoxIndex
+from .box_kernels import greedy_pairs, score_pairs
 from .conf import stage_defaults
 from .homography import (
     fit_homographies,
@@ -108,74 +102,19 @@ def box_hypotheses(
 def greedy_one_to_one(
     hyp: np.ndarray, i0: np.ndarray, i1: np.ndarray, iou: np.ndarray, n_hyp: int, m0: int, m1: int
 ) -> np.ndarray:
-    """Per hypothesis, one-to-one box pairs greedily by IoU (iterated mutual best, exact)."""
-    n = len(hyp)
-    keep = np.zeros(n, bool)
-    if n == 0:
-        return keep
-    rank = np.empty(n, np.int64)
-    rank[np.lexsort((np.arange(n), -iou))] = np.arange(n)  # 0 = best, unique
-    k0 = hyp * m0 + i0
-    k1 = hyp * m1 + i1
-    alive = np.ones(n, bool)
-    while alive.any():
-        best0 = np.full(n_hyp * m0, n, np.int64)
-        best1 = np.full(n_hyp * m1, n, np.int64)
-        np.minimum.at(best0, k0[alive], rank[alive])
-        np.minimum.at(best1, k1[alive], rank[alive])
-        dom = alive & (best0[k0] == rank) & (best1[k1] == rank)
-        if not dom.any():
-            break
-        keep |= dom
-        taken0 = np.zeros(n_hyp * m0, bool)
-        taken1 = np.zeros(n_hyp * m1, bool)
-        taken0[k0[dom]] = True
-        taken1[k1[dom]] = True
-        alive &= ~(taken0[k0] | taken1[k1])
-    return keep
-
-
-def _project_quads(H: np.ndarray, quads: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Quads (M,4,2) by every homography (N,3,3): (N*M,4,2) corners, (N*M,) all in front."""
-    nh, m = len(H), len(quads)
-    # all corners by all homographies, elementwise (faster than a batched 3x3 matmul)
-    x, y = quads[:, :, 0].reshape(1, -1), quads[:, :, 1].reshape(1, -1)
-    Hf = np.asarray(H, np.float64).reshape(nh, 9)
-    w = Hf[:, 6:7] * x + Hf[:, 7:8] * y + Hf[:, 8:9]
-    safe = np.where(np.abs(w) < 1e-12, 1e-12, w)
-    proj = np.stack(
-        [
-            (Hf[:, 0:1] * x + Hf[:, 1:2] * y + Hf[:, 2:3]) / safe,
-            (Hf[:, 3:4] * x + Hf[:, 4:5] * y + Hf[:, 5:6]) / safe,
-        ],
-        -1,
-    ).reshape(nh * m, 4, 2)
-    return proj, (w.reshape(nh * m, 4) > 0).all(1)
-
-
-def _overlap_candidates(
-    pq: np.ndarray,
-    quads1: np.ndarray,
-    idx1: np.ndarray,
-    valid1: np.ndarray,
-    max_neighbors: int,
-    index1: BoxIndex | None,
-) -> tuple[np.ndarray, np.ndarray]:
-    """(projected box, detected box) index pairs that may overlap: see ``score_hypotheses``."""
-    if index1 is not None:
-        # the boxes under the centre and under the points halfway to the corners
-        c = ((((pq[:, 0] + pq[:, 1]) + pq[:, 2]) + pq[:, 3]) / 4)[:, None]  # = mean(1), cheaper
-        probe = np.concatenate([c, 0.5 * (c + pq)], 1)  # (P, 5, 2)
-        j = index1.lookup(probe.reshape(-1, 2)).reshape(-1)
-        per, m1 = len(j) // max(len(pq), 1), len(valid1)
-        hit = np.nonzero(j >= 0)[0]
-        hit = hit[valid1[j[hit]]]
-        # each box once per projection, by projection then box (a sort of the hits only)
-        key = np.unique((hit // per) * m1 + j[hit])
-        return key // m1, key % m1
-    k = min(max_neighbors, len(idx1))
-    _, nb = cKDTree(quads1[idx1].mean(1)).query(pq.mean(1), k=k)
-    return np.repeat(np.arange(len(pq)), k), idx1[nb.reshape(-1)]
+    """Per hypothesis, one-to-one box pairs greedily by IoU (the earlier pair on ties); the
+    same pairs as the iterated mutual best."""
+    if len(hyp) == 0:
+        return np.zeros(0, bool)
+    return greedy_pairs(
+        np.asarray(hyp, np.int64),
+        np.asarray(i0, np.int64),
+        np.asarray(i1, np.int64),
+        np.asarray(iou, np.float64),
+        int(n_hyp),
+        int(m0),
+        int(m1),
+    )
 
 
 def score_hypotheses(
@@ -185,60 +124,51 @@ def score_hypotheses(
     iou_threshold: float,
     valid0: np.ndarray | None = None,
     valid1: np.ndarray | None = None,
-    max_neighbors: int = 4,
     index1: BoxIndex | None = None,
     classes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """All (hypothesis, box0, box1) pairs with IoU(H box0, box1) > threshold, vectorized.
+    """All (hypothesis, box0, box1) pairs with IoU(H box0, box1) > threshold (compiled loop,
+    ``box_kernels.score_pairs``).
 
-    Each projected box is compared with the ``max_neighbors`` detected boxes of nearest centre
-    (a detected box more than half covered by the projection is, in practice, among them), or,
-    with a ``BoxIndex`` of quads1, with the detected box under its centre (one gather).
+    Each projected box is compared with the detected boxes under its centre and under its
+    points halfway to the corners (a ``BoxIndex`` of quads1, built when not given): a detected
+    box more than half covered by the projection is among them, in practice.
 
-    Returns flat arrays hyp, i0, i1, iou. Projected boxes that are flipped, non-convex or cross
-    the line at infinity cannot support; with ``classes`` (class0 (M0,), class1 (M1,)) a box
-    supports only onto a box of its own class.
+    Returns flat arrays hyp, i0, i1, iou, by hypothesis, then box0, then box1. Projected boxes
+    that are flipped, non-convex or cross the line at infinity cannot support; with
+    ``classes`` (class0 (M0,), class1 (M1,)) a box supports only onto a box of its own class.
     """
     nh, m0 = len(H), len(quads0)
     empty = (np.zeros(0, np.int64),) * 3 + (np.zeros(0),)
     if nh == 0 or m0 == 0 or len(quads1) == 0:
         return empty
-    valid0 = np.ones(m0, bool) if valid0 is None else valid0
-    valid1 = np.ones(len(quads1), bool) if valid1 is None else valid1
-    idx1 = np.nonzero(valid1)[0]
-    if len(idx1) == 0:
+    valid0 = np.ones(m0, bool) if valid0 is None else np.asarray(valid0, bool)
+    valid1 = np.ones(len(quads1), bool) if valid1 is None else np.asarray(valid1, bool)
+    idx1, sel0 = np.nonzero(valid1)[0], np.nonzero(valid0)[0]
+    if len(idx1) == 0 or len(sel0) == 0:
         return empty
-    sel0 = np.nonzero(valid0)[0]
-    m0 = len(sel0)
-    if m0 == 0:
-        return empty
-    proj, ok = _project_quads(H, quads0[sel0])
-    flat = np.nonzero(ok)[0]
+    q0 = np.ascontiguousarray(quads0, np.float64).reshape(-1, 4, 2)
+    q1 = np.ascontiguousarray(quads1, np.float64).reshape(-1, 4, 2)
+    index1 = BoxIndex(q1, valid1) if index1 is None else index1
+    box1 = quads_to_boxes(q1)
     # projected boxes that miss the bounds of every detected box cannot overlap one
-    box1 = quads_to_boxes(quads1)
     reach = np.concatenate([box1[idx1, :2].min(0), box1[idx1, 2:].max(0)])
-    b0 = quads_to_boxes(proj[flat])
-    hit = (b0[:, 2] > reach[0]) & (b0[:, 3] > reach[1]) & (b0[:, 0] < reach[2])
-    hit &= b0[:, 1] < reach[3]
-    flat, b0 = flat[hit], b0[hit]
-    convex = is_valid_quad(proj[flat])
-    flat, b0 = flat[convex], b0[convex]
-    if len(flat) == 0:
-        return empty
-    pq = proj[flat]
-    r, j = _overlap_candidates(pq, quads1, idx1, valid1, max_neighbors, index1)
-    if classes is not None:
-        c0, c1 = np.asarray(classes[0]), np.asarray(classes[1])
-        same = c0[sel0[flat[r] % m0]] == c1[j]
-        r, j = r[same], j[same]
-    area0, area1 = polygon_area(pq), polygon_area(quads1)
-    keep = may_exceed_iou(b0[r], box1[j], area0[r], area1[j], iou_threshold)
-    r, j = r[keep], j[keep]
-    iou = quad_iou_pairs(pq[r], quads1[j])
-    good = iou > iou_threshold
-    r, j, iou = r[good], j[good], iou[good]
-    f = flat[r]
-    return f // m0, sel0[f % m0], j, iou
+    c0, c1 = (np.zeros(0, np.int64),) * 2 if classes is None else classes
+    return score_pairs(
+        np.ascontiguousarray(H, np.float64).reshape(-1, 3, 3),
+        q0,
+        sel0,
+        q1,
+        valid1,
+        box1,
+        reach,
+        index1.labels,
+        np.asarray(index1.origin, np.float64),
+        float(index1.cell),
+        np.asarray(c0, np.int64),
+        np.asarray(c1, np.int64),
+        float(iou_threshold),
+    )
 
 
 class _LazyScores:

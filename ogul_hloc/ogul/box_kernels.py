@@ -1,0 +1,209 @@
+"""Compiled (numba) loops of box matching: hypothesis scoring and one-to-one greedy selection.
+
+``score_pairs`` is ``object_matching.score_hypotheses``'s work in one loop over (hypothesis,
+image-0 box); ``greedy_pairs`` its greedy selection. Compiled once per environment
+(``cache=True``) and loaded on the first call of a process: ``warm_up`` makes that call on a
+tiny input, where a matcher is built, so that no pair pays for it.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numba
+import numpy as np
+
+from ..geometry.quad_kernels import iou_pair, quad_area, quad_is_valid
+
+_FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
+
+
+@numba.njit(cache=True)
+def _grow(a: np.ndarray, n: int) -> np.ndarray:
+    """a, with room for at least n entries (doubling)."""
+    if n <= len(a):
+        return a
+    out = np.empty(max(n, 2 * len(a)), a.dtype)
+    out[: len(a)] = a
+    return out
+
+
+@numba.njit(cache=True)
+def label_cell(x: float, y: float, origin: np.ndarray, cell: float, h: int, w: int) -> int:
+    """Flat index (row * w + column) of the label-map cell holding point (x, y); -1 outside."""
+    gx = np.floor((x - origin[0]) / cell + 0.5)
+    gy = np.floor((y - origin[1]) / cell + 0.5)
+    if not ((gx >= 0) & (gx < w) & (gy >= 0) & (gy < h)):  # NaN: outside
+        return -1
+    return int(gy) * w + int(gx)
+
+
+@numba.njit(cache=True)
+def lookup_labels(
+    points: np.ndarray, labels: np.ndarray, origin: np.ndarray, cell: float
+) -> np.ndarray:
+    """(P, layers) labels of the cells holding (P, 2) points, -1 outside the map."""
+    n_layers, h, w = labels.shape
+    flat = labels.reshape(n_layers, h * w)
+    out = np.full((len(points), n_layers), -1, np.int64)
+    for p in range(len(points)):
+        c = label_cell(points[p, 0], points[p, 1], origin, cell, h, w)
+        if c >= 0:
+            for layer in range(n_layers):
+                out[p, layer] = flat[layer, c]
+    return out
+
+
+@numba.njit(cache=True)
+def _under_probes(
+    pq: np.ndarray,
+    labels: np.ndarray,
+    origin: np.ndarray,
+    cell: float,
+    valid1: np.ndarray,
+    found: np.ndarray,
+) -> int:
+    """The valid boxes of the label map under a quad's centre and its points halfway to the
+    corners, each once and in increasing order, into ``found``; returns how many."""
+    n_layers, h, w = labels.shape
+    flat = labels.reshape(n_layers, h * w)
+    cx = (((pq[0, 0] + pq[1, 0]) + pq[2, 0]) + pq[3, 0]) / 4
+    cy = (((pq[0, 1] + pq[1, 1]) + pq[2, 1]) + pq[3, 1]) / 4
+    n = 0
+    for p in range(5):
+        x, y = (cx, cy) if p == 0 else (0.5 * (cx + pq[p - 1, 0]), 0.5 * (cy + pq[p - 1, 1]))
+        c = label_cell(x, y, origin, cell, h, w)
+        if c < 0:
+            continue
+        for layer in range(n_layers):
+            j = flat[layer, c]
+            if j < 0 or not valid1[j]:
+                continue
+            m = n  # insert j in order, once
+            while m > 0 and found[m - 1] > j:
+                m -= 1
+            if m > 0 and found[m - 1] == j:
+                continue
+            for k in range(n, m, -1):
+                found[k] = found[k - 1]
+            found[m] = j
+            n += 1
+    return n
+
+
+@numba.njit(cache=True)
+def score_pairs(
+    H: np.ndarray,
+    quads0: np.ndarray,
+    sel0: np.ndarray,
+    quads1: np.ndarray,
+    valid1: np.ndarray,
+    box1: np.ndarray,
+    reach: np.ndarray,
+    labels: np.ndarray,
+    origin: np.ndarray,
+    cell: float,
+    class0: np.ndarray,
+    class1: np.ndarray,
+    iou_threshold: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(hyp, i0, i1, iou) with IoU(H[hyp] quads0[i0], quads1[i1]) > iou_threshold, by hypothesis,
+    then i0 in ``sel0``'s order, then i1: see ``object_matching.score_hypotheses``.
+
+    Candidates i1 are the ``valid1`` boxes of the label map (``BoxIndex.labels``, origin, cell)
+    under the projection's probes, of the same class (class0 (M0,) / class1 (M1,); empty: no
+    classes) and whose bounds ``box1`` overlap enough (``quads.may_exceed_iou``); the projected
+    quad must be in front (w > 0), meet the bounds ``reach`` of the boxes and be valid.
+    """
+    m1 = len(quads1)
+    area1 = np.empty(m1)
+    for j in range(m1):
+        area1[j] = quad_area(quads1[j])
+    ratio = iou_threshold / (1 + iou_threshold)
+    use_classes = len(class0) > 0
+    pq = np.empty((4, 2))
+    work, order = np.empty((5, 24)), np.empty(24, np.int64)
+    found = np.empty(5 * labels.shape[0], np.int64)
+    cap = 64
+    hyp, i0s, i1s = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
+    ious = np.empty(cap)
+    n_out = 0
+    for h in range(len(H)):
+        for s in range(len(sel0)):
+            i0 = sel0[s]
+            front = True
+            for k in range(4):
+                x, y = quads0[i0, k, 0], quads0[i0, k, 1]
+                w = (H[h, 2, 0] * x + H[h, 2, 1] * y) + H[h, 2, 2]
+                front &= w > 0
+                safe = 1e-12 if abs(w) < 1e-12 else w
+                pq[k, 0] = ((H[h, 0, 0] * x + H[h, 0, 1] * y) + H[h, 0, 2]) / safe
+                pq[k, 1] = ((H[h, 1, 0] * x + H[h, 1, 1] * y) + H[h, 1, 2]) / safe
+            if not front or not quad_is_valid(pq, 1e-6):  # (valid: finite, so the bounds are)
+                continue
+            bx0 = min(min(pq[0, 0], pq[1, 0]), min(pq[2, 0], pq[3, 0]))
+            by0 = min(min(pq[0, 1], pq[1, 1]), min(pq[2, 1], pq[3, 1]))
+            bx1 = max(max(pq[0, 0], pq[1, 0]), max(pq[2, 0], pq[3, 0]))
+            by1 = max(max(pq[0, 1], pq[1, 1]), max(pq[2, 1], pq[3, 1]))
+            if not (bx1 > reach[0] and by1 > reach[1] and bx0 < reach[2] and by0 < reach[3]):
+                continue
+            area0 = quad_area(pq)
+            n_found = _under_probes(pq, labels, origin, cell, valid1, found)
+            for f in range(n_found):
+                j = found[f]
+                if use_classes and class0[i0] != class1[j]:
+                    continue
+                ux = max(min(bx1, box1[j, 2]) - max(bx0, box1[j, 0]), 0.0)
+                uy = max(min(by1, box1[j, 3]) - max(by0, box1[j, 1]), 0.0)
+                bound = ux * uy
+                if not (bound > ratio * (area0 + area1[j]) and bound > 0):
+                    continue
+                iou = iou_pair(pq, quads1[j], work, order)
+                if not iou > iou_threshold:
+                    continue
+                if n_out == len(hyp):
+                    hyp, i0s = _grow(hyp, n_out + 1), _grow(i0s, n_out + 1)
+                    i1s, ious = _grow(i1s, n_out + 1), _grow(ious, n_out + 1)
+                hyp[n_out], i0s[n_out], i1s[n_out], ious[n_out] = h, i0, j, iou
+                n_out += 1
+    return hyp[:n_out].copy(), i0s[:n_out].copy(), i1s[:n_out].copy(), ious[:n_out].copy()
+
+
+@numba.njit(cache=True)
+def greedy_pairs(
+    hyp: np.ndarray, i0: np.ndarray, i1: np.ndarray, iou: np.ndarray, n_hyp: int, m0: int, m1: int
+) -> np.ndarray:
+    """Per hypothesis, one-to-one pairs greedily by descending IoU, the earlier pair on ties."""
+    n = len(hyp)
+    keep = np.zeros(n, np.bool_)
+    order = np.argsort(-iou, kind="mergesort")  # stable: ties keep their order
+    taken0 = np.zeros(n_hyp * m0, np.bool_)
+    taken1 = np.zeros(n_hyp * m1, np.bool_)
+    for r in order:
+        k0, k1 = hyp[r] * m0 + i0[r], hyp[r] * m1 + i1[r]
+        if not taken0[k0] and not taken1[k1]:
+            keep[r] = True
+            taken0[k0] = True
+            taken1[k1] = True
+    return keep
+
+
+def warm_up() -> float:
+    """Run the kernels once on a tiny input (compile them, or load them from the cache); the
+    seconds this process's first call took (later calls run nothing)."""
+    if not _FIRST_CALL_S:
+        t = time.perf_counter()
+        q = np.array([[[0.0, 0], [4, 0], [4, 4], [0, 4]], [[1.0, 1], [5, 1], [5, 5], [1, 5]]])
+        H = np.eye(3)[None].repeat(2, 0)
+        labels = np.full((1, 8, 8), -1, np.int32)
+        labels[0, 1:3, 1:3] = 0
+        none = np.zeros(0, np.int64)
+        box = np.array([[0.0, 0, 4, 4], [1, 1, 5, 5]])
+        r = score_pairs(
+            H, q, np.arange(2), q, np.ones(2, bool), box, np.array([0.0, 0, 5, 5]), labels,
+            np.array([-1.0, -1]), 2.0, none, none, 0.5
+        )  # fmt: skip
+        greedy_pairs(r[0], r[1], r[2], r[3], 2, 2, 2)
+        lookup_labels(q[0], labels, np.array([-1.0, -1]), 2.0)
+        _FIRST_CALL_S.append(time.perf_counter() - t)
+    return _FIRST_CALL_S[0]
