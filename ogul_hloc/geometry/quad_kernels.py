@@ -16,7 +16,7 @@ import numpy as np
 EPS = 1e-9  # tolerance of the inside and crossing tests, relative to an edge's length
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def quad_area(q: np.ndarray) -> float:
     """Signed shoelace area of one (4, 2) quad."""
     s = 0.0
@@ -26,7 +26,7 @@ def quad_area(q: np.ndarray) -> float:
     return 0.5 * s
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def quad_is_valid(q: np.ndarray, min_area: float) -> bool:
     """Finite, strictly convex, positively oriented (TL, TR, BR, BL) and of area > min_area."""
     for k in range(4):
@@ -47,7 +47,7 @@ def quad_is_valid(q: np.ndarray, min_area: float) -> bool:
     return quad_area(q) > min_area
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def sum24(v: np.ndarray) -> float:
     """Sum of 24 values in numpy's pairwise order (8 partial sums of 3, then a tree)."""
     r0 = (v[0] + v[8]) + v[16]
@@ -61,7 +61,7 @@ def sum24(v: np.ndarray) -> float:
     return ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.ndarray) -> float:
     """Area of the intersection of two convex CCW (4, 2) quads (scratch: work (5, 24) float,
     order (24,) int).
@@ -72,38 +72,36 @@ def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.
     """
     px, py, ang, term = work[0], work[1], work[2], work[3]
     ok = work[4]  # 1.0 where a candidate is present
-    for i in range(4):  # a's vertex i inside b: left of (or on) every edge of b
-        inside = True
+    eax, eay, ebx, eby = term[0:4], term[4:8], term[8:12], term[12:16]  # (term: free till the end)
+    tol_a, tol_b = term[16:20], term[20:24]
+    for i in range(4):  # edge vectors and the tolerance of the side tests
+        n = (i + 1) % 4
+        eax[i], eay[i] = a[n, 0] - a[i, 0], a[n, 1] - a[i, 1]
+        ebx[i], eby[i] = b[n, 0] - b[i, 0], b[n, 1] - b[i, 1]
+        tol_a[i] = -(math.hypot(eax[i], eay[i]) * EPS)
+        tol_b[i] = -(math.hypot(ebx[i], eby[i]) * EPS)
+    for i in range(4):  # a's vertex i inside b (left of or on every edge of b), and b's in a
+        inside_a, inside_b = True, True
         for j in range(4):
-            n = (j + 1) % 4
-            ebx, eby = b[n, 0] - b[j, 0], b[n, 1] - b[j, 1]
             dx, dy = b[j, 0] - a[i, 0], b[j, 1] - a[i, 1]
-            inside &= eby * dx - ebx * dy >= -(math.hypot(ebx, eby) * EPS)
-        px[i], py[i], ok[i] = a[i, 0], a[i, 1], 1.0 if inside else 0.0
-    for j in range(4):  # b's vertex j inside a
-        inside = True
-        for i in range(4):
-            n = (i + 1) % 4
-            eax, eay = a[n, 0] - a[i, 0], a[n, 1] - a[i, 1]
-            dx, dy = b[j, 0] - a[i, 0], b[j, 1] - a[i, 1]
-            inside &= eax * dy - eay * dx >= -(math.hypot(eax, eay) * EPS)
-        px[4 + j], py[4 + j], ok[4 + j] = b[j, 0], b[j, 1], 1.0 if inside else 0.0
+            inside_a &= eby[j] * dx - ebx[j] * dy >= tol_b[j]
+            dx, dy = b[i, 0] - a[j, 0], b[i, 1] - a[j, 1]
+            inside_b &= eax[j] * dy - eay[j] * dx >= tol_a[j]
+        px[i], py[i], ok[i] = a[i, 0], a[i, 1], 1.0 if inside_a else 0.0
+        px[4 + i], py[4 + i], ok[4 + i] = b[i, 0], b[i, 1], 1.0 if inside_b else 0.0
     for i in range(4):  # edge crossings a_i + t ea_i = b_j + u eb_j
-        ni = (i + 1) % 4
-        eax, eay = a[ni, 0] - a[i, 0], a[ni, 1] - a[i, 1]
         for j in range(4):
-            nj = (j + 1) % 4
-            ebx, eby = b[nj, 0] - b[j, 0], b[nj, 1] - b[j, 1]
             dx, dy = b[j, 0] - a[i, 0], b[j, 1] - a[i, 1]
-            den = eax * eby - eay * ebx
+            den = eax[i] * eby[j] - eay[i] * ebx[j]
             good = abs(den) > 1e-12
             if not good:
                 den = 1.0
-            t = (dx * eby - dy * ebx) / den
-            u = (dx * eay - dy * eax) / den
+            t = (dx * eby[j] - dy * ebx[j]) / den
+            u = (dx * eay[i] - dy * eax[i]) / den
             good &= (t >= -EPS) & (t <= 1 + EPS) & (u >= -EPS) & (u <= 1 + EPS)
             k = 8 + 4 * i + j
-            px[k], py[k], ok[k] = a[i, 0] + t * eax, a[i, 1] + t * eay, 1.0 if good else 0.0
+            px[k], py[k] = a[i, 0] + t * eax[i], a[i, 1] + t * eay[i]
+            ok[k] = 1.0 if good else 0.0
     first, count = -1, 0
     for k in range(24):
         if ok[k] > 0:
@@ -116,8 +114,9 @@ def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.
         if ok[k] == 0:
             px[k], py[k] = px[first], py[first]
     mx, my = sum24(px) / 24, sum24(py) / 24
-    for k in range(24):
-        ang[k] = math.atan2(py[k] - my, px[k] - mx)
+    ang0 = math.atan2(py[first] - my, px[first] - mx)
+    for k in range(24):  # an absent candidate is a copy of the first present one
+        ang[k] = math.atan2(py[k] - my, px[k] - mx) if ok[k] > 0 else ang0
     for k in range(24):  # insertion sort of the angles (stable)
         v, m = ang[k], k
         while m > 0 and ang[order[m - 1]] > v:
@@ -130,7 +129,7 @@ def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.
     return abs(0.5 * sum24(term))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def iou_pair(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.ndarray) -> float:
     """IoU of two convex positively oriented (4, 2) quads (scratch: see intersection_area)."""
     inter = intersection_area(a, b, work, order)
@@ -138,7 +137,7 @@ def iou_pair(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.ndarray) 
     return inter / max(union, 1e-12) if union > 0 else 0.0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def valid_quads(q: np.ndarray, min_area: float) -> np.ndarray:
     """(M,) ``quad_is_valid`` of (M, 4, 2) quads."""
     out = np.zeros(len(q), np.bool_)
@@ -147,7 +146,7 @@ def valid_quads(q: np.ndarray, min_area: float) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def intersection_areas(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     """(P,) ``intersection_area`` of paired (P, 4, 2) quads."""
     out = np.zeros(len(qa))
@@ -157,7 +156,7 @@ def intersection_areas(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def iou_pairs(qa: np.ndarray, qb: np.ndarray) -> np.ndarray:
     """(P,) ``iou_pair`` of paired (P, 4, 2) quads."""
     out = np.zeros(len(qa))

@@ -18,7 +18,7 @@ from ..geometry.quad_kernels import iou_pair, quad_area, quad_is_valid
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _grow(a: np.ndarray, n: int) -> np.ndarray:
     """a, with room for at least n entries (doubling)."""
     if n <= len(a):
@@ -28,7 +28,7 @@ def _grow(a: np.ndarray, n: int) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def label_cell(x: float, y: float, origin: np.ndarray, cell: float, h: int, w: int) -> int:
     """Flat index (row * w + column) of the label-map cell holding point (x, y); -1 outside."""
     gx = np.floor((x - origin[0]) / cell + 0.5)
@@ -38,7 +38,7 @@ def label_cell(x: float, y: float, origin: np.ndarray, cell: float, h: int, w: i
     return int(gy) * w + int(gx)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def lookup_labels(
     points: np.ndarray, labels: np.ndarray, origin: np.ndarray, cell: float
 ) -> np.ndarray:
@@ -54,7 +54,7 @@ def lookup_labels(
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def _under_probes(
     pq: np.ndarray,
     labels: np.ndarray,
@@ -91,7 +91,7 @@ def _under_probes(
     return n
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def score_pairs(
     H: np.ndarray,
     quads0: np.ndarray,
@@ -169,7 +169,7 @@ def score_pairs(
     return hyp[:n_out].copy(), i0s[:n_out].copy(), i1s[:n_out].copy(), ious[:n_out].copy()
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, error_model="numpy")
 def greedy_pairs(
     hyp: np.ndarray, i0: np.ndarray, i1: np.ndarray, iou: np.ndarray, n_hyp: int, m0: int, m1: int
 ) -> np.ndarray:

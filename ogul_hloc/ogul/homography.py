@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .conf import default_conf
+from .homography_kernels import homographies_ok
 
 LIMITS = default_conf["homography"]  # max_scale, max_condition
 
@@ -177,14 +178,6 @@ def fit_homographies(
     return np.nan_to_num(H), ok
 
 
-def jacobian_det(H: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Local area scale det(J) of (...,3,3) H at (..., N, 2) points, and w (sign-normalised H)."""
-    x = to_homogeneous(np.asarray(pts, np.float64)) @ np.swapaxes(H, -1, -2)
-    w = x[..., 2]
-    det = np.linalg.det(H)[..., None]
-    return det / np.where(np.abs(w) < 1e-300, 1e-300, w) ** 3, w
-
-
 def homography_ok(
     H: np.ndarray,
     pts0: np.ndarray,
@@ -195,31 +188,17 @@ def homography_ok(
 
     Rejects: the line at infinity crossing the support (w changes sign), orientation flips
     (det J <= 0, i.e. corner order reversed), linear scale outside [1/max_scale, max_scale],
-    and a normalised condition number above max_condition.
+    and a normalised condition number above max_condition (compiled:
+    ``homography_kernels.homographies_ok``).
     """
-    H = np.asarray(H, np.float64).reshape(-1, 3, 3)
+    H = np.ascontiguousarray(H, np.float64).reshape(-1, 3, 3)
     pts0 = np.asarray(pts0, np.float64)
     if pts0.ndim == 2:
         pts0 = np.broadcast_to(pts0, (len(H),) + pts0.shape)
     if len(H) == 0:
         return np.zeros(0, bool)
-    finite = np.isfinite(H).all((1, 2)) & np.isfinite(pts0).all((1, 2))
-    H = np.nan_to_num(H)
-    pts0 = np.nan_to_num(pts0)
-    detj, w = jacobian_det(H, pts0)
-    same_side = (w > 0).all(1) | (w < 0).all(1)
-    scale = np.sqrt(np.abs(detj))
-    ok = finite & same_side & (detj > 0).all(1)
-    ok &= (scale < max_scale).all(1) & (scale > 1.0 / max_scale).all(1)
-    # condition number of H between the Hartley frames of the support and its image
-    p1, _ = project(H, pts0)
-    T0 = normalization_transform(pts0)
-    T1 = normalization_transform(np.nan_to_num(p1))
-    Hn = T1 @ H @ np.linalg.inv(T0)
-    sv = np.linalg.svd(Hn, compute_uv=False)
-    cond = sv[:, 0] / np.maximum(sv[:, -1], 1e-300)
-    ok &= np.isfinite(cond) & (cond < max_condition)
-    return ok
+    pts0 = np.ascontiguousarray(pts0)
+    return homographies_ok(H, pts0, float(max_scale), float(max_condition))
 
 
 def corner_error(H_est: np.ndarray, H_true: np.ndarray, pts: np.ndarray) -> float:
