@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from ..match_features import build_matcher, confs, make_data
+from ..ogul.box_kernels import warm_up
 from ..synth.facade_pair import make_facade_pair, matcher_data
 from ..utils.io import empty_objects
 from ..utils.weights import add_weights_option
@@ -197,6 +198,14 @@ def format_wxbs(rows: list[dict], warm: bool = False) -> str:
     return "\n".join(lines)
 
 
+def _first_call_line() -> str:
+    """The compiled box stage's first call in this process, which no per-pair time includes."""
+    return (
+        f"box stage kernels: first call {warm_up():.2f} s (numba compile, or load from its "
+        "cache), made when the matcher is built; not in the times above"
+    )
+
+
 def cli(argv: list[str] | None = None) -> list[dict]:
     """Print the OGuL/NN time table (synthetic pairs, or ``--pairs wxbs``)."""
     p = argparse.ArgumentParser(prog="ogul benchmark speed", description=__doc__)
@@ -238,6 +247,7 @@ def cli(argv: list[str] | None = None) -> list[dict]:
             a.root, a.work_dir, a.weights_dir, feats, a.repeats, a.limit, a.threads, a.warm
         )
         print(format_wxbs(rows, a.warm))
+        print(_first_call_line())
         return rows
     rows = run(
         tuple(int(x) for x in a.keypoints.split(",")),
@@ -256,4 +266,5 @@ def cli(argv: list[str] | None = None) -> list[dict]:
         print(line + "".join(f" {1e3 * r['stages'].get(n, 0.0):12.1f}" for n in names))
     if names:
         print("(stage columns: OGuL's ms per stage in its fastest run; NN runs similarity + top-2)")
+    print(_first_call_line())
     return rows

@@ -13,7 +13,15 @@ import time
 import numba
 import numpy as np
 
-from ..geometry.quad_kernels import iou_pair, quad_area, quad_is_valid
+from ..geometry.quad_kernels import (
+    intersection_areas,
+    iou_pair,
+    iou_pairs,
+    quad_area,
+    quad_is_valid,
+    valid_quads,
+)
+from .homography_kernels import homographies_ok
 
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
 
@@ -189,8 +197,9 @@ def greedy_pairs(
 
 
 def warm_up() -> float:
-    """Run the kernels once on a tiny input (compile them, or load them from the cache); the
-    seconds this process's first call took (later calls run nothing)."""
+    """Run the box stage's kernels (and the quad kernels of ``geometry.quads``) once on a tiny
+    input, which compiles them or loads them from the cache; the seconds this process's first
+    call took (later calls run nothing)."""
     if not _FIRST_CALL_S:
         t = time.perf_counter()
         q = np.array([[[0.0, 0], [4, 0], [4, 4], [0, 4]], [[1.0, 1], [5, 1], [5, 5], [1, 5]]])
@@ -205,5 +214,7 @@ def warm_up() -> float:
         )  # fmt: skip
         greedy_pairs(r[0], r[1], r[2], r[3], 2, 2, 2)
         lookup_labels(q[0], labels, np.array([-1.0, -1]), 2.0)
+        valid_quads(q, 1e-6), iou_pairs(q, q), intersection_areas(q, q)
+        homographies_ok(H, q, 8.0, 50.0)
         _FIRST_CALL_S.append(time.perf_counter() - t)
     return _FIRST_CALL_S[0]
