@@ -1,9 +1,9 @@
 """Compiled (numba) loops of box matching: hypothesis scoring and one-to-one greedy selection.
 
 ``score_pairs`` is ``object_matching.score_hypotheses``'s work in one loop over (hypothesis,
-image-0 box); ``greedy_pairs`` its greedy selection. Compiled once per environment
-(``cache=True``) and loaded on the first call of a process: ``warm_up`` makes that call on a
-tiny input, where a matcher is built, so that no pair pays for it.
+image-0 box); ``greedy_pairs`` the greedy selection of ``greedy_one_to_one``. Compiled once per
+environment (``cache=True``) and loaded on the first call of a process: ``warm_up`` makes that
+call on a tiny input, where a matcher is built, so that no pair pays for it.
 """
 
 from __future__ import annotations
@@ -179,12 +179,10 @@ def score_pairs(
 
 @numba.njit(cache=True, error_model="numpy")
 def greedy_pairs(
-    hyp: np.ndarray, i0: np.ndarray, i1: np.ndarray, iou: np.ndarray, n_hyp: int, m0: int, m1: int
+    hyp: np.ndarray, i0: np.ndarray, i1: np.ndarray, order: np.ndarray, n_hyp: int, m0: int, m1: int
 ) -> np.ndarray:
-    """Per hypothesis, one-to-one pairs greedily by descending IoU, the earlier pair on ties."""
-    n = len(hyp)
-    keep = np.zeros(n, np.bool_)
-    order = np.argsort(-iou, kind="mergesort")  # stable: ties keep their order
+    """Per hypothesis, one-to-one pairs taken greedily in ``order`` (best first)."""
+    keep = np.zeros(len(hyp), np.bool_)
     taken0 = np.zeros(n_hyp * m0, np.bool_)
     taken1 = np.zeros(n_hyp * m1, np.bool_)
     for r in order:
@@ -212,7 +210,7 @@ def warm_up() -> float:
             H, q, np.arange(2), q, np.ones(2, bool), box, np.array([0.0, 0, 5, 5]), labels,
             np.array([-1.0, -1]), 2.0, none, none, 0.5
         )  # fmt: skip
-        greedy_pairs(r[0], r[1], r[2], r[3], 2, 2, 2)
+        greedy_pairs(r[0], r[1], r[2], np.argsort(-r[3], kind="stable"), 2, 2, 2)
         lookup_labels(q[0], labels, np.array([-1.0, -1]), 2.0)
         valid_quads(q, 1e-6), iou_pairs(q, q), intersection_areas(q, q)
         homographies_ok(H, q, 8.0, 50.0)

@@ -46,10 +46,14 @@ def singular_values3(a: np.ndarray) -> tuple[float, float]:
 def _frame(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
     """Hartley frame of points: centroid (cx, cy) and scale s (mean distance -> sqrt(2))."""
     n = len(x)
-    cx, cy = x.sum() / n, y.sum() / n
-    d = 0.0
+    cx = cy = d = 0.0
     for i in range(n):
-        d += math.sqrt((x[i] - cx) ** 2 + (y[i] - cy) ** 2)
+        cx += x[i]
+        cy += y[i]
+    cx, cy = cx / n, cy / n
+    for i in range(n):
+        dx, dy = x[i] - cx, y[i] - cy
+        d += math.sqrt(dx * dx + dy * dy)
     return cx, cy, math.sqrt(2.0) / max(d / n, 1e-12)
 
 
@@ -66,9 +70,14 @@ def homographies_ok(
     hn, tmp = np.empty((3, 3)), np.empty((3, 3))
     for b in range(nb):
         h = H[b]
-        if not (np.isfinite(h).all() and np.isfinite(pts0[b]).all()):
-            continue
         x, y = pts0[b, :, 0], pts0[b, :, 1]
+        finite = True
+        for k in range(9):
+            finite &= math.isfinite(h[k // 3, k % 3])
+        for i in range(n):
+            finite &= math.isfinite(x[i]) and math.isfinite(y[i])
+        if not finite:
+            continue
         det = (
             h[0, 0] * (h[1, 1] * h[2, 2] - h[1, 2] * h[2, 1])
             - h[0, 1] * (h[1, 0] * h[2, 2] - h[1, 2] * h[2, 0])

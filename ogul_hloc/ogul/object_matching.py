@@ -106,15 +106,9 @@ def greedy_one_to_one(
     same pairs as the iterated mutual best."""
     if len(hyp) == 0:
         return np.zeros(0, bool)
-    return greedy_pairs(
-        np.asarray(hyp, np.int64),
-        np.asarray(i0, np.int64),
-        np.asarray(i1, np.int64),
-        np.asarray(iou, np.float64),
-        int(n_hyp),
-        int(m0),
-        int(m1),
-    )
+    order = np.argsort(-np.asarray(iou, np.float64), kind="stable")  # best first, ties: earlier
+    h, a, b = (np.asarray(x, np.int64) for x in (hyp, i0, i1))
+    return greedy_pairs(h, a, b, order, int(n_hyp), int(m0), int(m1))
 
 
 def score_hypotheses(
