@@ -7,6 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ogul_hloc.benchmarks import speed
 from ogul_hloc.geometry.quads import quad_iou, quad_iou_pairs
 from ogul_hloc.ogul import box_kernels, homography_kernels
 from ogul_hloc.ogul.homography import homography_ok, project
@@ -165,6 +166,8 @@ def test_warm_up_compiles_what_the_box_stage_calls():
     assert len(out) >= 1
     assert {k: len(f.signatures) for k, f in _kernels().items()} == before
     assert min(before.values()) == 1 and box_kernels.warm_up() > 0
+    # the speed benchmark reports that first call on its own line, with the same seconds
+    assert f"first call {box_kernels.warm_up():.2f} s" in speed._first_call_line()
 
 
 def _kernels() -> dict:
