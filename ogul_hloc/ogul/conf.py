@@ -84,6 +84,11 @@ default_conf: dict[str, Any] = {
         "additional_matches": True,  # NN matches among the features not guided-matched
         "fallback_nn": True,  # a pair with no homography gets plain NN matches
         "fallback_ratio_threshold": 0.95,  # their ratio test (None: ratio_threshold)
+        # epipolar-checked fallback (ogul.epipolar; None: off): NN-ratio matches plus the
+        # mutual NN matches within this many px (Sampson) of an F fitted to the NN-ratio ones
+        "fallback_epipolar_px": None,
+        "fallback_epipolar_min_inliers": 20,  # F's inliers needed (else the fallback above)
+        "fallback_epipolar_ratio": 0.8,  # the ratio test of those NN-ratio (mutual) matches
         "keep_confident_nn": True,  # confident NN matches kept before guided ones (False: paper)
         "keep_mutual_nn": False,  # every mutual NN match kept before guided ones (ALIKED)
     },

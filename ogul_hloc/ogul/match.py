@@ -24,10 +24,12 @@ import torch
 
 from .. import logger
 from ..utils.io import InputError
+from ..utils.nn import topk_rows_cols
 from .candidates import Candidates, PairEvidence, check_candidates, evidence_rules, refine_kept
 from .conf import flat_conf
+from .epipolar import epipolar_fallback
 from .guided import nn_on_remaining, similarity_matrix
-from .nn_checks import keeps_nn, kept_nn
+from .nn_checks import full_nn, keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
 from .safety import apply_guided_refit
 from .verify import (
@@ -93,8 +95,10 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
         r_cand[chk.kept_ids] = _guided_pass(st, chk, kp0, kp1, sim, c, ev, clock.lap)
     clock.lap("guided")
     n_kept = len(chk.boxes)
-    if c["additional_matches"] or (n_kept == 0 and c["fallback_nn"]):
-        _nn_pass(st, sim, len(kp1), chk.top, n_kept, c)
+    fallback = n_kept == 0 and c["fallback_nn"]
+    if not (fallback and _epipolar_pass(st, kp0, kp1, sim, chk.top, c)):
+        if c["additional_matches"] or fallback:
+            _nn_pass(st, sim, len(kp1), chk.top, n_kept, c)
     clock.lap("nn")
     name0, name1 = names or (None, None)
     logger.debug(
@@ -219,6 +223,27 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict) -> None:
     st.m0[add] = a0[add]
     st.s0[add] = a_s[add]
     st.source[add.numpy()] = SOURCE_ADDITIONAL
+
+
+def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict) -> bool:
+    """The epipolar-checked fallback (``ogul.epipolar``) of a pair without a kept homography;
+    False (nothing set) when it is off or its F has too few inliers."""
+    px = c["fallback_epipolar_px"]
+    if px is None or not len(kp0) or not len(kp1):
+        return False
+    top = topk_rows_cols(sim, 2) if top is None else top
+    ratio_nn, mutual_nn = full_nn(top, len(kp0), c["fallback_epipolar_ratio"])
+    m0 = epipolar_fallback(
+        kp0, kp1, ratio_nn, mutual_nn, float(px), int(c["fallback_epipolar_min_inliers"])
+    )
+    if m0 is None:
+        return False
+    rows = np.nonzero(m0 >= 0)[0]
+    r, m = torch.from_numpy(rows), torch.from_numpy(m0[rows])
+    st.m0[r] = m
+    st.s0[r] = ((sim[r, m] + 1) / 2).to(st.s0.dtype)
+    st.source[rows] = SOURCE_ADDITIONAL
+    return True
 
 
 class _Clock:

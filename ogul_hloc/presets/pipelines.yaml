@@ -149,6 +149,34 @@ sift+ogul-refit50-mfb:
     preset: ogul
     output: matches-ogul-refit50-mfb
     model: {guided_refit_px: 1.5, fallback_ratio_threshold: null, refit_min_fraction: 0.5}
+# issue 24, session 2026-12-23c: the epipolar-checked fallback (ogul.epipolar) of a pair
+# without a kept homography: every NN-ratio match plus the mutual NN matches within PX px of
+# an F fitted to the NN-ratio ones (needs 20 inliers, else the 0.95 fallback; -m: else mutual)
+sift+ogul-efb:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb
+    model: {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20}
+sift+ogul-efb-m:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb-m
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, fallback_ratio_threshold: null}
+sift+ogul-efb15:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb15
+    model: {fallback_epipolar_px: 1.5, fallback_epipolar_min_inliers: 20}
+sift+ogul-efb3:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb3
+    model: {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 20}
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
