@@ -3,14 +3,30 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 
 from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
 from ogul_hloc.ogul import match_ogul
-from ogul_hloc.ogul.epipolar import epipolar_fallback, fit_fundamental, sampson_distance
+from ogul_hloc.ogul.epipolar import (
+    consistent_with_fit,
+    epipolar_fallback,
+    fit_fundamental,
+    sampson_distance,
+)
+from ogul_hloc.synth.facade_pair import make_facade_pair
 from ogul_hloc.utils.io import empty_objects
 
 torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def night_pair_h() -> tuple[dict, dict, dict, dict]:
+    """A synthetic night facade pair with boxes (OGuL keeps homographies on it)."""
+    s = make_facade_pair(1, grid=(3, 4), n_points=1500, n_clutter=1000, desc_noise1=3.0)
+    f0 = {"keypoints": s["kp0"], "descriptors": s["desc0"]}
+    f1 = {"keypoints": s["kp1"], "descriptors": s["desc1"]}
+    return f0, f1, s["objects0"], s["objects1"]
 
 
 def _skew(t: np.ndarray) -> np.ndarray:
@@ -152,3 +168,39 @@ def test_fit_fundamental_degenerate_input_is_none():
     p = np.zeros((20, 2))
     assert fit_fundamental(p[:5], p[:5], 2.0) is None
     assert fit_fundamental(p, p, 2.0) is None
+
+
+def test_consistent_with_fit_judges_other_matches_by_the_fitted_f():
+    """F fitted to true matches of the scene: true matches of other points pass, matches to a
+    random keypoint mostly fail; too few fitting matches: None."""
+    s = scene_pair(3)
+    g = s["gt"]
+    n0 = len(s["kp0"])
+    fit = np.full(n0, -1)
+    fit[g[:200, 0]] = g[:200, 1]
+    test = np.full(n0, -1)
+    test[g[200:, 0]] = g[200:, 1]
+    ok = consistent_with_fit(s["kp0"], s["kp1"], fit, test, 2.0, 20)
+    assert ok[g[200:, 0]].mean() > 0.95 and not ok[test < 0].any()
+    rng = np.random.default_rng(0)
+    wrong = np.full(n0, -1)
+    wrong[g[200:, 0]] = rng.integers(0, len(s["kp1"]), len(g) - 200)
+    bad = consistent_with_fit(s["kp0"], s["kp1"], fit, wrong, 2.0, 20)
+    assert bad[g[200:, 0]].mean() < 0.1
+    few = np.where(np.arange(n0) < 10, fit, -1)
+    assert consistent_with_fit(s["kp0"], s["kp1"], few, test, 2.0, 20) is None
+
+
+def test_additional_epipolar_check_drops_only_additional_matches(night_pair_h):
+    """With homographies kept, ``additional_epipolar_px`` removes additional NN matches only:
+    every guided match stays, and the additional ones left are a subset of those without it."""
+    f0, f1, o0, o1 = night_pair_h
+    base = match_ogul(f0, f1, o0, o1)
+    out = match_ogul(f0, f1, o0, o1, conf={"additional_epipolar_px": 2.0})
+    src0, src1 = base["diagnostics"]["match_source"], out["diagnostics"]["match_source"]
+    m0, m1 = base["matches0"].numpy(), out["matches0"].numpy()
+    assert len(base["diagnostics"]["homographies"]) > 0
+    assert np.array_equal(m1[src0 != 2], m0[src0 != 2])
+    kept_add = src1 == 2
+    assert np.array_equal(m1[kept_add], m0[kept_add]) and (src0[kept_add] == 2).all()
+    assert kept_add.sum() < (src0 == 2).sum()

@@ -89,6 +89,9 @@ default_conf: dict[str, Any] = {
         "fallback_epipolar_px": None,
         "fallback_epipolar_min_inliers": 20,  # F's inliers needed (else the fallback above)
         "fallback_epipolar_ratio": 0.8,  # the ratio test of those NN-ratio (mutual) matches
+        # with a kept homography: additional NN matches kept only within this many px of an F
+        # fitted to the kept NN and verified guided matches (None: off; min_inliers as above)
+        "additional_epipolar_px": None,
         "keep_confident_nn": True,  # confident NN matches kept before guided ones (False: paper)
         "keep_mutual_nn": False,  # every mutual NN match kept before guided ones (ALIKED)
     },

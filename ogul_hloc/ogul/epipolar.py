@@ -5,6 +5,8 @@ NN-ratio matches (mutual, ratio 0.8) are few and precise, mutual NN matches many
 a fixed random state) and, where enough of them agree with it, returns every NN-ratio match
 plus the mutual NN matches within ``px`` (Sampson distance) of it. A planar pair gives a
 degenerate F, still consistent with the plane's matches, which is all a filter needs.
+``consistent_with_fit`` is the same check for any two match sets (OGuL's additional NN
+matches against the kept NN and verified guided ones, ``additional_epipolar_px``).
 """
 
 from __future__ import annotations
@@ -56,6 +58,31 @@ def fit_fundamental(p0: np.ndarray, p1: np.ndarray, px: float) -> np.ndarray | N
     return F
 
 
+def consistent_with_fit(
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    fit_m0: np.ndarray,
+    test_m0: np.ndarray,
+    px: float,
+    min_inliers: int,
+) -> np.ndarray | None:
+    """(N0,) True where ``test_m0`` is a match within ``px`` (Sampson) of the F fitted to the
+    matches ``fit_m0`` (matches0, -1: none); None when that F has fewer than ``min_inliers``
+    inliers among them (or cannot be fitted)."""
+    idx = np.nonzero(fit_m0 >= 0)[0]
+    if len(idx) < max(int(min_inliers), 8):
+        return None
+    p0, p1 = kp0[idx], kp1[fit_m0[idx]]
+    F = fit_fundamental(p0, p1, px)
+    if F is None or int((sampson_distance(F, p0, p1) < px).sum()) < min_inliers:
+        return None
+    ok = np.zeros(len(test_m0), bool)
+    rows = np.nonzero(test_m0 >= 0)[0]
+    if len(rows):
+        ok[rows] = sampson_distance(F, kp0[rows], kp1[test_m0[rows]]) < px
+    return ok
+
+
 def epipolar_fallback(
     kp0: np.ndarray,
     kp1: np.ndarray,
@@ -67,16 +94,10 @@ def epipolar_fallback(
     """matches0 (N0,): every NN-ratio match ``ratio_nn`` plus each mutual NN match
     ``mutual_nn`` within ``px`` of the F fitted to the NN-ratio matches; None (the caller's
     other fallback) when that F has fewer than ``min_inliers`` inliers among them."""
-    idx = np.nonzero(ratio_nn >= 0)[0]
-    if len(idx) < max(int(min_inliers), 8):
-        return None
-    p0, p1 = kp0[idx], kp1[ratio_nn[idx]]
-    F = fit_fundamental(p0, p1, px)
-    if F is None or int((sampson_distance(F, p0, p1) < px).sum()) < min_inliers:
+    extra = np.where(ratio_nn < 0, mutual_nn, -1)
+    ok = consistent_with_fit(kp0, kp1, ratio_nn, extra, px, min_inliers)
+    if ok is None:
         return None
     out = np.asarray(ratio_nn, np.int64).copy()
-    add = np.nonzero((mutual_nn >= 0) & (out < 0))[0]
-    if len(add):
-        ok = sampson_distance(F, kp0[add], kp1[mutual_nn[add]]) < px
-        out[add[ok]] = mutual_nn[add[ok]]
+    out[ok] = mutual_nn[ok]
     return out

@@ -27,7 +27,7 @@ from ..utils.io import InputError
 from ..utils.nn import topk_rows_cols
 from .candidates import Candidates, PairEvidence, check_candidates, evidence_rules, refine_kept
 from .conf import flat_conf
-from .epipolar import epipolar_fallback
+from .epipolar import consistent_with_fit, epipolar_fallback
 from .guided import nn_on_remaining, similarity_matrix
 from .nn_checks import full_nn, keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
@@ -98,7 +98,7 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
     fallback = n_kept == 0 and c["fallback_nn"]
     if not (fallback and _epipolar_pass(st, kp0, kp1, sim, chk.top, c)):
         if c["additional_matches"] or fallback:
-            _nn_pass(st, sim, len(kp1), chk.top, n_kept, c)
+            _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, kp0, kp1, chk.trusted)
     clock.lap("nn")
     name0, name1 = names or (None, None)
     logger.debug(
@@ -208,8 +208,10 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     return radius
 
 
-def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict) -> None:
-    """NN matches among the features that guided matching left unmatched."""
+def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1, trusted) -> None:
+    """NN matches among the features that guided matching left unmatched (with
+    ``additional_epipolar_px``, and a kept homography: only those consistent with the F of
+    the kept NN and verified guided matches, ``trusted``: the kept homographies' verification)."""
     ratio = c["nn"]["ratio_threshold"]
     if n_kept == 0 and c["fallback_ratio_threshold"] is not None:
         ratio = c["fallback_ratio_threshold"]
@@ -220,6 +222,23 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict) -> None:
         sim, used0, used1, ratio, c["nn"]["distance_threshold"], c["nn"]["do_mutual_check"], top
     )
     add = (a0 >= 0) & (st.m0 < 0)
+    px = c["additional_epipolar_px"]
+    if n_kept and px is not None and add.any():
+        hid = np.asarray(st.g["homography"])
+        verified = (st.source == SOURCE_ADDITIONAL) | (
+            (st.source == SOURCE_GUIDED) & np.asarray(trusted, bool)[np.maximum(hid, 0)]
+        )
+        fit = np.where(verified, st.m0.numpy(), -1)
+        ok = consistent_with_fit(
+            kp0,
+            kp1,
+            fit,
+            torch.where(add, a0, torch.full_like(a0, -1)).numpy(),
+            float(px),
+            int(c["fallback_epipolar_min_inliers"]),
+        )
+        if ok is not None:
+            add &= torch.from_numpy(ok)
     st.m0[add] = a0[add]
     st.s0[add] = a_s[add]
     st.source[add.numpy()] = SOURCE_ADDITIONAL

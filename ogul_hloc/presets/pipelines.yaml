@@ -151,7 +151,8 @@ sift+ogul-refit50-mfb:
     model: {guided_refit_px: 1.5, fallback_ratio_threshold: null, refit_min_fraction: 0.5}
 # issue 24, session 2026-12-23c: the epipolar-checked fallback (ogul.epipolar) of a pair
 # without a kept homography: every NN-ratio match plus the mutual NN matches within PX px of
-# an F fitted to the NN-ratio ones (needs 20 inliers, else the 0.95 fallback; -m: else mutual)
+# an F fitted to the NN-ratio ones (needs 20 inliers, else the 0.95 fallback; -m: else mutual;
+# efb15 / efb3: at 1.5 / 3 px)
 sift+ogul-efb:
   base: sift+ogul
   matcher:
@@ -177,6 +178,15 @@ sift+ogul-efb3:
     preset: ogul
     output: matches-ogul-efb3
     model: {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 20}
+# efb-a: efb, and on a pair with homographies the additional NN matches kept only within
+# 2 px of an F fitted to the kept NN and verified guided matches
+sift+ogul-efb-a:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb-a
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, additional_epipolar_px: 2.0}
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
