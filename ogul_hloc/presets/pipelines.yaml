@@ -150,43 +150,53 @@ sift+ogul-refit50-mfb:
     output: matches-ogul-refit50-mfb
     model: {guided_refit_px: 1.5, fallback_ratio_threshold: null, refit_min_fraction: 0.5}
 # issue 24, session 2026-12-23c: the epipolar-checked fallback (ogul.epipolar) of a pair
-# without a kept homography: every NN-ratio match plus the mutual NN matches within PX px of
-# an F fitted to the NN-ratio ones (needs 20 inliers, else the 0.95 fallback; -m: else mutual;
-# efb15 / efb3: at 1.5 / 3 px)
+# without a kept homography: every NN-ratio match plus the mutual NN matches within 2 px of an
+# F fitted to the NN-ratio ones, where it has 20 inliers among them (efb) or 12 (efb12), else
+# the 0.95 fallback (-m: else mutual NN); -p15 / -p3: at 1.5 / 3 px; -a: also on a pair with
+# homographies, additional NN matches kept only within 2 px of an F fitted to the kept NN and
+# verified guided matches
 sift+ogul-efb:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb
-    model: {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20}
-sift+ogul-efb-m:
-  base: sift+ogul
-  matcher:
-    preset: ogul
-    output: matches-ogul-efb-m
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, fallback_ratio_threshold: null}
-sift+ogul-efb15:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20}
+sift+ogul-efb12:
   base: sift+ogul
   matcher:
     preset: ogul
-    output: matches-ogul-efb15
-    model: {fallback_epipolar_px: 1.5, fallback_epipolar_min_inliers: 20}
-sift+ogul-efb3:
-  base: sift+ogul
-  matcher:
-    preset: ogul
-    output: matches-ogul-efb3
-    model: {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 20}
-# efb-a: efb, and on a pair with homographies the additional NN matches kept only within
-# 2 px of an F fitted to the kept NN and verified guided matches
-sift+ogul-efb-a:
-  base: sift+ogul
-  matcher:
-    preset: ogul
-    output: matches-ogul-efb-a
+    output: matches-ogul-efb12
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, additional_epipolar_px: 2.0}
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12}
+sift+ogul-efb12-m:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-m
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_ratio_threshold: null}
+sift+ogul-efb12-p15:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p15
+    model:
+      {fallback_epipolar_px: 1.5, fallback_epipolar_min_inliers: 12}
+sift+ogul-efb12-p3:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p3
+    model:
+      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12}
+sift+ogul-efb12-a:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-a
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, additional_epipolar_px: 2.0}
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
