@@ -204,3 +204,15 @@ def test_additional_epipolar_check_drops_only_additional_matches(night_pair_h):
     kept_add = src1 == 2
     assert np.array_equal(m1[kept_add], m0[kept_add]) and (src0[kept_add] == 2).all()
     assert kept_add.sum() < (src0 == 2).sum()
+
+
+def test_union_mode_is_the_ratio_fallback_plus_the_epipolar_matches():
+    """fallback_epipolar_union: every match of the 0.95 fallback, plus each F-consistent mutual
+    NN match (``epipolar_fallback``'s), nothing else."""
+    s = scene_pair(0)
+    ratio, mutual, nn95 = _nn(s, 0.8), _nn(s, None), _nn(s, 0.95)
+    conf = {"fallback_epipolar_px": 2.0, "fallback_epipolar_min_inliers": 20}
+    out = _ogul(s, {**conf, "fallback_epipolar_union": True})
+    epi = epipolar_fallback(s["kp0"], s["kp1"], ratio, mutual, 2.0, 20)
+    assert np.array_equal(out, np.where(nn95 >= 0, nn95, epi))
+    assert (out >= 0).sum() > max((nn95 >= 0).sum(), (epi >= 0).sum())

@@ -89,6 +89,9 @@ default_conf: dict[str, Any] = {
         "fallback_epipolar_px": None,
         "fallback_epipolar_min_inliers": 20,  # F's inliers needed (else the fallback above)
         "fallback_epipolar_ratio": 0.8,  # the ratio test of those NN-ratio (mutual) matches
+        # True: the ratio fallback's matches (fallback_ratio_threshold) plus the F-consistent
+        # mutual NN ones; False: the NN-ratio matches plus those
+        "fallback_epipolar_union": False,
         # with a kept homography: additional NN matches kept only within this many px of an F
         # fitted to the kept NN and verified guided matches (None: off; min_inliers as above)
         "additional_epipolar_px": None,

@@ -96,9 +96,12 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
     clock.lap("guided")
     n_kept = len(chk.boxes)
     fallback = n_kept == 0 and c["fallback_nn"]
-    if not (fallback and _epipolar_pass(st, kp0, kp1, sim, chk.top, c)):
-        if c["additional_matches"] or fallback:
-            _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, kp0, kp1, chk.trusted)
+    union = bool(c["fallback_epipolar_union"])
+    done = fallback and not union and _epipolar_pass(st, kp0, kp1, sim, chk.top, c)
+    if not done and (c["additional_matches"] or fallback):
+        _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, kp0, kp1, chk.trusted)
+    if fallback and union:  # the fallback's matches plus the F-consistent mutual NN ones
+        _epipolar_pass(st, kp0, kp1, sim, chk.top, c)
     clock.lap("nn")
     name0, name1 = names or (None, None)
     logger.debug(
@@ -245,8 +248,9 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1
 
 
 def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict) -> bool:
-    """The epipolar-checked fallback (``ogul.epipolar``) of a pair without a kept homography;
-    False (nothing set) when it is off or its F has too few inliers."""
+    """The epipolar-checked fallback (``ogul.epipolar``) of a pair without a kept homography,
+    on the rows still unmatched; False (nothing set) when it is off or its F has too few
+    inliers."""
     px = c["fallback_epipolar_px"]
     if px is None or not len(kp0) or not len(kp1):
         return False
@@ -257,7 +261,7 @@ def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict) -> bool:
     )
     if m0 is None:
         return False
-    rows = np.nonzero(m0 >= 0)[0]
+    rows = np.nonzero((m0 >= 0) & (st.m0.numpy() < 0))[0]
     r, m = torch.from_numpy(rows), torch.from_numpy(m0[rows])
     st.m0[r] = m
     st.s0[r] = ((sim[r, m] + 1) / 2).to(st.s0.dtype)

@@ -197,6 +197,28 @@ sift+ogul-efb12-a:
     output: matches-ogul-efb12-a
     model:
       {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, additional_epipolar_px: 2.0}
+# -u: the 0.95 fallback's matches plus the F-consistent mutual NN ones (fallback_epipolar_union)
+sift+ogul-efb-u:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb-u
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, fallback_epipolar_union: true}
+sift+ogul-efb12-u:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-u
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true}
+sift+ogul-efb12-p3-u:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p3-u
+    model:
+      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true}
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
