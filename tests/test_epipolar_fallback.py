@@ -216,3 +216,19 @@ def test_union_mode_is_the_ratio_fallback_plus_the_epipolar_matches():
     epi = epipolar_fallback(s["kp0"], s["kp1"], ratio, mutual, 2.0, 20)
     assert np.array_equal(out, np.where(nn95 >= 0, nn95, epi))
     assert (out >= 0).sum() > max((nn95 >= 0).sum(), (epi >= 0).sum())
+
+
+def test_union_else_mutual_gives_mutual_nn_without_an_f():
+    """fallback_epipolar_else_mutual: with too few NN-ratio matches for F, exactly mutual NN;
+    with an F, the same output as the union mode alone."""
+    s = scene_pair(2, noise=2.2)
+    ratio, mutual = _nn(s, 0.8), _nn(s, None)
+    n_ratio = int((ratio >= 0).sum())
+    conf = {"fallback_epipolar_px": 2.0, "fallback_epipolar_union": True}
+    conf["fallback_epipolar_else_mutual"] = True
+    out = _ogul(s, {**conf, "fallback_epipolar_min_inliers": n_ratio + 1})
+    assert np.array_equal(out, mutual)
+    s = scene_pair(0)
+    conf["fallback_epipolar_min_inliers"] = 20
+    conf_u = {**conf, "fallback_epipolar_else_mutual": False}
+    assert np.array_equal(_ogul(s, conf), _ogul(s, conf_u))

@@ -92,6 +92,7 @@ default_conf: dict[str, Any] = {
         # True: the ratio fallback's matches (fallback_ratio_threshold) plus the F-consistent
         # mutual NN ones; False: the NN-ratio matches plus those
         "fallback_epipolar_union": False,
+        "fallback_epipolar_else_mutual": False,  # union: too few F inliers gives mutual NN
         # with a kept homography: additional NN matches kept only within this many px of an F
         # fitted to the kept NN and verified guided matches (None: off; min_inliers as above)
         "additional_epipolar_px": None,

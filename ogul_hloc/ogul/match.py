@@ -101,7 +101,7 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
     if not done and (c["additional_matches"] or fallback):
         _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, kp0, kp1, chk.trusted)
     if fallback and union:  # the fallback's matches plus the F-consistent mutual NN ones
-        _epipolar_pass(st, kp0, kp1, sim, chk.top, c)
+        _epipolar_pass(st, kp0, kp1, sim, chk.top, c, c["fallback_epipolar_else_mutual"])
     clock.lap("nn")
     name0, name1 = names or (None, None)
     logger.debug(
@@ -247,10 +247,10 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1
     st.source[add.numpy()] = SOURCE_ADDITIONAL
 
 
-def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict) -> bool:
+def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict, else_mutual=False) -> bool:
     """The epipolar-checked fallback (``ogul.epipolar``) of a pair without a kept homography,
-    on the rows still unmatched; False (nothing set) when it is off or its F has too few
-    inliers."""
+    on the rows still unmatched; False when it is off or its F has too few inliers (then
+    nothing is set, or with ``else_mutual`` the mutual NN matches)."""
     px = c["fallback_epipolar_px"]
     if px is None or not len(kp0) or not len(kp1):
         return False
@@ -259,14 +259,16 @@ def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict) -> bool:
     m0 = epipolar_fallback(
         kp0, kp1, ratio_nn, mutual_nn, float(px), int(c["fallback_epipolar_min_inliers"])
     )
-    if m0 is None:
+    if m0 is None and not else_mutual:
         return False
+    found = m0 is not None
+    m0 = mutual_nn if m0 is None else m0
     rows = np.nonzero((m0 >= 0) & (st.m0.numpy() < 0))[0]
     r, m = torch.from_numpy(rows), torch.from_numpy(m0[rows])
     st.m0[r] = m
     st.s0[r] = ((sim[r, m] + 1) / 2).to(st.s0.dtype)
     st.source[rows] = SOURCE_ADDITIONAL
-    return True
+    return found
 
 
 class _Clock:

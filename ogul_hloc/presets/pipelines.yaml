@@ -219,6 +219,17 @@ sift+ogul-efb12-p3-u:
     output: matches-ogul-efb12-p3-u
     model:
       {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true}
+# -um: -u, and a pair whose F has too few inliers gets mutual NN (fallback_epipolar_else_mutual)
+sift+ogul-efb12-p3-um:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p3-um
+    model:
+      fallback_epipolar_px: 3.0
+      fallback_epipolar_min_inliers: 12
+      fallback_epipolar_union: true
+      fallback_epipolar_else_mutual: true
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
