@@ -27,8 +27,9 @@ from ..utils.io import InputError
 from ..utils.nn import topk_rows_cols
 from .candidates import Candidates, PairEvidence, check_candidates, evidence_rules, refine_kept
 from .conf import flat_conf
+from .epipolar import consistent_with_fit, epipolar_fallback
 from .guided import nn_on_remaining, similarity_matrix
-from .nn_checks import keeps_nn, kept_nn
+from .nn_checks import full_nn, keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
 from .safety import apply_guided_refit
 from .verify import (
@@ -94,8 +95,14 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
         r_cand[chk.kept_ids] = _guided_pass(st, chk, kp0, kp1, sim, c, ev, clock.lap)
     clock.lap("guided")
     n_kept = len(chk.boxes)
-    if c["additional_matches"] or (n_kept == 0 and c["fallback_nn"]):
-        _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, full_top)
+    fallback = n_kept == 0 and c["fallback_nn"]
+    union = bool(c["fallback_epipolar_union"])
+    done = fallback and not union and _epipolar_pass(st, kp0, kp1, sim, chk.top, c, False, full_top)
+    if not done and (c["additional_matches"] or fallback):
+        _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, kp0, kp1, chk.trusted, full_top)
+    if fallback and union:  # the fallback's matches plus the F-consistent mutual NN ones
+        else_mutual = c["fallback_epipolar_else_mutual"]
+        _epipolar_pass(st, kp0, kp1, sim, chk.top, c, else_mutual, full_top)
     clock.lap("nn")
     name0, name1 = names or (None, None)
     logger.debug(
@@ -224,8 +231,13 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     return radius
 
 
-def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, full_top=None) -> None:
-    """NN matches among the features that guided matching left unmatched."""
+def _nn_pass(
+    st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1, trusted, full_top=None
+) -> None:
+    """NN matches among the features that guided matching left unmatched (with
+    ``additional_epipolar_px``, and a kept homography: only those consistent with the F of
+    the kept NN and verified guided matches, ``trusted``: the kept homographies' verification;
+    ``full_top``: the similarity's top-2 lists, ``TopK``)."""
     ratio = c["nn"]["ratio_threshold"]
     if n_kept == 0 and c["fallback_ratio_threshold"] is not None:
         ratio = c["fallback_ratio_threshold"]
@@ -243,9 +255,53 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, full_top
         full_top,
     )
     add = (a0 >= 0) & (st.m0 < 0)
+    px = c["additional_epipolar_px"]
+    if n_kept and px is not None and add.any():
+        hid = np.asarray(st.g["homography"])
+        verified = (st.source == SOURCE_ADDITIONAL) | (
+            (st.source == SOURCE_GUIDED) & np.asarray(trusted, bool)[np.maximum(hid, 0)]
+        )
+        fit = np.where(verified, st.m0.numpy(), -1)
+        ok = consistent_with_fit(
+            kp0,
+            kp1,
+            fit,
+            torch.where(add, a0, torch.full_like(a0, -1)).numpy(),
+            float(px),
+            int(c["fallback_epipolar_min_inliers"]),
+        )
+        if ok is not None:
+            add &= torch.from_numpy(ok)
     st.m0[add] = a0[add]
     st.s0[add] = a_s[add]
     st.source[add.numpy()] = SOURCE_ADDITIONAL
+
+
+def _epipolar_pass(
+    st, kp0, kp1, sim: torch.Tensor, top, c: dict, else_mutual=False, full_top=None
+) -> bool:
+    """The epipolar-checked fallback (``ogul.epipolar``) of a pair without a kept homography,
+    on the rows still unmatched; False when it is off or its F has too few inliers (then
+    nothing is set, or with ``else_mutual`` the mutual NN matches)."""
+    px = c["fallback_epipolar_px"]
+    if px is None or not len(kp0) or not len(kp1):
+        return False
+    if top is None:  # the lists the NN pass uses too (made once, ``TopK``)
+        top = full_top() if full_top is not None else topk_rows_cols(sim, 2)
+    ratio_nn, mutual_nn = full_nn(top, len(kp0), c["fallback_epipolar_ratio"])
+    m0 = epipolar_fallback(
+        kp0, kp1, ratio_nn, mutual_nn, float(px), int(c["fallback_epipolar_min_inliers"])
+    )
+    if m0 is None and not else_mutual:
+        return False
+    found = m0 is not None
+    m0 = mutual_nn if m0 is None else m0
+    rows = np.nonzero((m0 >= 0) & (st.m0.numpy() < 0))[0]
+    r, m = torch.from_numpy(rows), torch.from_numpy(m0[rows])
+    st.m0[r] = m
+    st.s0[r] = ((sim[r, m] + 1) / 2).to(st.s0.dtype)
+    st.source[rows] = SOURCE_ADDITIONAL
+    return found
 
 
 class _Clock:

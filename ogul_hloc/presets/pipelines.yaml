@@ -149,6 +149,87 @@ sift+ogul-refit50-mfb:
     preset: ogul
     output: matches-ogul-refit50-mfb
     model: {guided_refit_px: 1.5, fallback_ratio_threshold: null, refit_min_fraction: 0.5}
+# issue 24, session 2026-12-23c: the epipolar-checked fallback (ogul.epipolar) of a pair
+# without a kept homography: every NN-ratio match plus the mutual NN matches within 2 px of an
+# F fitted to the NN-ratio ones, where it has 20 inliers among them (efb) or 12 (efb12), else
+# the 0.95 fallback (-m: else mutual NN); -p15 / -p3: at 1.5 / 3 px; -a: also on a pair with
+# homographies, additional NN matches kept only within 2 px of an F fitted to the kept NN and
+# verified guided matches
+sift+ogul-efb:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20}
+sift+ogul-efb12:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12}
+sift+ogul-efb12-m:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-m
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_ratio_threshold: null}
+sift+ogul-efb12-p15:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p15
+    model:
+      {fallback_epipolar_px: 1.5, fallback_epipolar_min_inliers: 12}
+sift+ogul-efb12-p3:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p3
+    model:
+      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12}
+sift+ogul-efb12-a:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-a
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, additional_epipolar_px: 2.0}
+# -u: the 0.95 fallback's matches plus the F-consistent mutual NN ones (fallback_epipolar_union)
+sift+ogul-efb-u:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb-u
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, fallback_epipolar_union: true}
+sift+ogul-efb12-u:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-u
+    model:
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true}
+sift+ogul-efb12-p3-u:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p3-u
+    model:
+      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true}
+# -um: -u, and a pair whose F has too few inliers gets mutual NN (fallback_epipolar_else_mutual)
+sift+ogul-efb12-p3-um:
+  base: sift+ogul
+  matcher:
+    preset: ogul
+    output: matches-ogul-efb12-p3-um
+    model:
+      fallback_epipolar_px: 3.0
+      fallback_epipolar_min_inliers: 12
+      fallback_epipolar_union: true
+      fallback_epipolar_else_mutual: true
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
