@@ -44,6 +44,7 @@ from tqdm import tqdm
 from .. import logger
 from ..methods import METHODS
 from ..ogul.homography import project, transfer_errors
+from ..utils.geometry import usac_params
 from ..utils.io import read_image, read_objects
 from . import wxbs, wxbs_diagnose
 
@@ -359,7 +360,7 @@ def estimate_homography(p0: np.ndarray, p1: np.ndarray, state: int = 0) -> np.nd
     None with < 4 matches or when OpenCV fails on them."""
     if len(p0) < 4:
         return None
-    params = wxbs.usac_params(
+    params = usac_params(
         state,
         threshold=USAC["threshold"],
         confidence=USAC["confidence"],

@@ -18,12 +18,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from .. import logger, match_features, pipeline
 from ..methods import METHODS, method_conf
 from ..orchestrate import Stages
+from ..utils.geometry import fit_fundamental_usac, usac_params
 from ..utils.io import read_objects
 from ..utils.parsers import parse_image_list, write_pairs
 from ..utils.weights import add_weights_option
@@ -94,38 +94,12 @@ def symmetric_epipolar_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -
     return np.sqrt(d)
 
 
-def usac_params(state: int = 0, **settings: Any) -> cv2.UsacParams:
-    """The benchmark's USAC settings (MAGSAC score, sigma LO, 0.25 px, 0.999, 100000
-    iterations) at one random state (``cv2.setRNGSeed`` does not reach the USAC flags);
-    ``settings`` override ``cv2.UsacParams`` attributes by name."""
-    p = cv2.UsacParams()
-    p.score = cv2.SCORE_METHOD_MAGSAC
-    p.loMethod = cv2.LOCAL_OPTIM_SIGMA
-    p.threshold = 0.25
-    p.confidence = 0.999
-    p.maxIterations = 100000
-    p.randomGeneratorState = int(state)
-    for name, value in settings.items():
-        setattr(p, name, value)
-    return p
-
-
 def estimate_f(p0: np.ndarray, p1: np.ndarray, state: int = 0) -> np.ndarray | None:
     """F with OpenCV USAC (``usac_params(state)``); None when < 8 matches or when OpenCV
     fails on the matches (an F failure: recall 0)."""
-    if len(p0) < 8:
-        return None
-    try:
-        F, mask = cv2.findFundamentalMat(
-            np.ascontiguousarray(p0, np.float64),
-            np.ascontiguousarray(p1, np.float64),
-            usac_params(state),
-        )
-    except cv2.error as e:
-        logger.warning("F estimation failed on %d matches (%s): recall 0", len(p0), e)
-        return None
-    if F is None or F.shape != (3, 3) or not np.isfinite(F).all():
-        return None
+    F, why = fit_fundamental_usac(p0, p1, usac_params(state))
+    if F is None and len(p0) >= 8 and why != "no F":
+        logger.warning("F estimation failed on %d matches (%s): recall 0", len(p0), why)
     return F
 
 

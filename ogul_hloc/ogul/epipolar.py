@@ -11,10 +11,10 @@ matches against the kept NN and verified guided ones, ``additional_epipolar_px``
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from .. import logger
+from ..utils.geometry import fit_fundamental_usac, usac_params
 
 USAC_ITERATIONS = 2000  # a modest cap: the NN-ratio matches are mostly inliers
 USAC_CONFIDENCE = 0.999
@@ -37,24 +37,12 @@ def sampson_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.ndarra
 def fit_fundamental(p0: np.ndarray, p1: np.ndarray, px: float) -> np.ndarray | None:
     """F fitted to p0 -> p1 by USAC MAGSAC at threshold ``px``; None when fewer than 8 pairs
     or when OpenCV fails on them (degenerate input raises ``cv2.error``)."""
-    if len(p0) < 8:
-        return None
-    p = cv2.UsacParams()
-    p.score = cv2.SCORE_METHOD_MAGSAC
-    p.loMethod = cv2.LOCAL_OPTIM_SIGMA
-    p.threshold = float(px)
-    p.confidence = USAC_CONFIDENCE
-    p.maxIterations = USAC_ITERATIONS
-    p.randomGeneratorState = USAC_STATE
-    try:
-        F, _ = cv2.findFundamentalMat(
-            np.ascontiguousarray(p0, np.float64), np.ascontiguousarray(p1, np.float64), p
-        )
-    except cv2.error as err:
-        logger.debug(f"epipolar fallback: no F ({str(err).strip().splitlines()[-1]})")
-        return None
-    if F is None or F.shape != (3, 3) or not np.isfinite(F).all():
-        return None
+    params = usac_params(
+        USAC_STATE, threshold=float(px), confidence=USAC_CONFIDENCE, maxIterations=USAC_ITERATIONS
+    )
+    F, why = fit_fundamental_usac(p0, p1, params)
+    if F is None and len(p0) >= 8 and why != "no F":
+        logger.debug(f"epipolar fallback: no F ({why})")
     return F
 
 

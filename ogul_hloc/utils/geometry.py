@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import cv2
 import numpy as np
 import pycolmap
 
@@ -57,3 +60,37 @@ def rotation_translation_error(R_est, t_est, R_gt, t_gt) -> tuple[float, float]:
     cos = (np.trace(R_est @ R_gt.T) - 1) / 2
     dr = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
     return dt, dr
+
+
+def usac_params(state: int = 0, **settings: Any) -> cv2.UsacParams:
+    """OpenCV USAC settings (MAGSAC score, sigma LO, 0.25 px, 0.999, 100000 iterations) at one
+    random state (``cv2.setRNGSeed`` does not reach the USAC flags); ``settings`` override
+    ``cv2.UsacParams`` attributes by name."""
+    p = cv2.UsacParams()
+    p.score = cv2.SCORE_METHOD_MAGSAC
+    p.loMethod = cv2.LOCAL_OPTIM_SIGMA
+    p.threshold = 0.25
+    p.confidence = 0.999
+    p.maxIterations = 100000
+    p.randomGeneratorState = int(state)
+    for name, value in settings.items():
+        setattr(p, name, value)
+    return p
+
+
+def fit_fundamental_usac(
+    p0: np.ndarray, p1: np.ndarray, params: cv2.UsacParams
+) -> tuple[np.ndarray | None, str | None]:
+    """(F, None) fitted to p0 -> p1 by USAC with ``params``; (None, why) with fewer than 8
+    pairs, when OpenCV fails on them (degenerate input raises ``cv2.error``) or gives no F."""
+    if len(p0) < 8:
+        return None, f"{len(p0)} matches"
+    try:
+        F, _ = cv2.findFundamentalMat(
+            np.ascontiguousarray(p0, np.float64), np.ascontiguousarray(p1, np.float64), params
+        )
+    except cv2.error as err:
+        return None, str(err).strip().splitlines()[-1]
+    if F is None or F.shape != (3, 3) or not np.isfinite(F).all():
+        return None, "no F"
+    return F, None
