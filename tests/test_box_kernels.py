@@ -10,7 +10,12 @@ import numpy as np
 from ogul_hloc.benchmarks import speed
 from ogul_hloc.geometry.quads import quad_iou, quad_iou_pairs
 from ogul_hloc.ogul import box_kernels, homography_kernels
-from ogul_hloc.ogul.homography import homography_ok, project
+from ogul_hloc.ogul.homography import (
+    fit_homographies,
+    homography_from_quads,
+    homography_ok,
+    project,
+)
 from ogul_hloc.ogul.object_matching import greedy_one_to_one, match_boxes, score_hypotheses
 from ogul_hloc.synth.facade_pair import make_facade_pair
 
@@ -157,6 +162,59 @@ def test_singular_values_of_3x3_match_lapack():
         assert abs(hi - sv[0]) <= 1e-13 * sv[0] and abs(lo - sv[-1]) <= 1e-13 * sv[0]
 
 
+def test_quad_homographies_equal_opencv_and_reject_degenerate_quads():
+    rng = np.random.default_rng(5)
+    q0, q1 = _random_quads(rng, 300), _random_quads(rng, 300)
+    H, ok = homography_from_quads(q0, q1)
+    assert ok.all()
+    for a, b, h in zip(q0, q1, H):
+        ref = cv2.getPerspectiveTransform(np.float32(a), np.float32(b)).astype(np.float64)
+        # both exact on their corners: compare where they send the corners (float32 inputs)
+        assert np.abs(project(h, a)[0] - b).max() < 1e-6
+        assert np.abs(project(ref, a)[0] - b).max() < 1e-2
+    line = np.array([[0.0, 0], [1, 0], [2, 0], [3, 0]])  # collinear corners: singular system
+    bad0 = np.stack([line, np.full((4, 2), np.nan), np.zeros((4, 2))])
+    _, ok = homography_from_quads(bad0, q1[:3])
+    assert not ok.any()
+
+
+def test_batched_dlt_equals_the_svd_null_vector_of_the_masked_rows():
+    rng = np.random.default_rng(6)
+    p0 = rng.uniform(0, 800, (40, 30, 2))
+    Ht = np.array([[1.1, 0.02, 5], [0.01, 0.9, -3], [1e-4, 2e-5, 1]])
+    p1 = project(Ht, p0.reshape(-1, 2))[0].reshape(p0.shape) + rng.normal(0, 0.7, p0.shape)
+    mask = rng.random((40, 30)) < 0.6
+    mask[0] = False
+    mask[1] = np.arange(30) < 3  # fewer than 4 pairs
+    p0[2, 4] = np.nan  # a non-finite point counts as masked
+    H, ok = fit_homographies(p0, p1, mask)
+    assert ok.tolist() == [False, False] + [True] * 38
+    for b in range(2, 40):
+        m = mask[b] & np.isfinite(p0[b]).all(1)
+        ref = _svd_dlt(p0[b, m], p1[b, m])
+        assert np.abs(H[b] - ref).max() <= 1e-9 * np.abs(ref).max()
+
+
+def _svd_dlt(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Normalised DLT by the SVD of its rows (the textbook form, no normal equations)."""
+
+    def frame(p):
+        c = p.mean(0)
+        s = np.sqrt(2) / np.linalg.norm(p - c, axis=1).mean()
+        return np.array([[s, 0, -s * c[0]], [0, s, -s * c[1]], [0, 0, 1]])
+
+    t0, t1 = frame(a), frame(b)
+    x0 = np.c_[a, np.ones(len(a))] @ t0.T
+    x1 = np.c_[b, np.ones(len(b))] @ t1.T
+    rows = []
+    for (u, v, w), (x, y, z) in zip(x0, x1):
+        rows += [[0, 0, 0, -z * u, -z * v, -z * w, y * u, y * v, y * w]]
+        rows += [[z * u, z * v, z * w, 0, 0, 0, -x * u, -x * v, -x * w]]
+    h = np.linalg.svd(np.array(rows))[2][-1].reshape(3, 3)
+    H = np.linalg.inv(t1) @ h @ t0
+    return H / H[2, 2]
+
+
 def test_warm_up_compiles_what_the_box_stage_calls():
     # after the warm-up, matching a facade pair adds no specialization: no pair compiles
     box_kernels.warm_up()
@@ -177,4 +235,6 @@ def _kernels() -> dict:
         "greedy_pairs": box_kernels.greedy_pairs,
         "valid_quads": box_kernels.valid_quads,
         "homographies_ok": homography_kernels.homographies_ok,
+        "quad_homographies": homography_kernels.quad_homographies,
+        "dlt_normal_equations": homography_kernels.dlt_normal_equations,
     }

@@ -21,7 +21,7 @@ from ..geometry.quad_kernels import (
     quad_is_valid,
     valid_quads,
 )
-from .homography_kernels import homographies_ok
+from .homography_kernels import dlt_normal_equations, homographies_ok, quad_homographies
 
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
 
@@ -213,6 +213,7 @@ def warm_up() -> float:
         greedy_pairs(r[0], r[1], r[2], np.argsort(-r[3], kind="stable"), 2, 2, 2)
         lookup_labels(q[0], labels, np.array([-1.0, -1]), 2.0)
         valid_quads(q, 1e-6), iou_pairs(q, q), intersection_areas(q, q)
-        homographies_ok(H, q, 8.0, 50.0)
+        homographies_ok(H, q, 8.0, 50.0), quad_homographies(q, q)
+        dlt_normal_equations(q, q, np.ones((2, 4), bool))
         _FIRST_CALL_S.append(time.perf_counter() - t)
     return _FIRST_CALL_S[0]

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .conf import default_conf
-from .homography_kernels import homographies_ok
+from .homography_kernels import dlt_normal_equations, homographies_ok, quad_homographies
 
 LIMITS = default_conf["homography"]  # max_scale, max_condition
 
@@ -81,31 +81,11 @@ def _solve(A: np.ndarray) -> np.ndarray:
 
 
 def homography_from_quads(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Homographies (B,3,3) mapping the corners of (B,4,2) quads q0 onto q1, and ok (B,)."""
-    q0 = np.asarray(q0, np.float64).reshape(-1, 4, 2)
-    q1 = np.asarray(q1, np.float64).reshape(-1, 4, 2)
-    if len(q0) == 0:
-        return np.zeros((0, 3, 3)), np.zeros(0, bool)
-    finite = np.isfinite(q0).all((1, 2)) & np.isfinite(q1).all((1, 2))
-    q0, q1 = np.nan_to_num(q0), np.nan_to_num(q1)
-    T0, T1 = normalization_transform(q0), normalization_transform(q1)
-    x0 = to_homogeneous(q0) @ np.swapaxes(T0, -1, -2)
-    x1 = to_homogeneous(q1) @ np.swapaxes(T1, -1, -2)
-    # 4 points give 8 rows: with h33 = 1 in the normalised frames (h33 = 0 would send the
-    # quad's centroid to infinity) an 8x8 linear system, singular exactly when degenerate
-    A = dlt_rows(x0, x1)
-    A8, b = A[..., :8], -A[..., 8]
-    det = np.linalg.det(A8)
-    ok = finite & (np.abs(det) > 1e-9)
-    h = np.zeros((len(A), 9))
-    h[:, 8] = 1.0
-    if ok.any():
-        h[ok, :8] = np.linalg.solve(A8[ok], b[ok][..., None])[..., 0]
-    ok &= np.isfinite(h).all(1)
-    Hn = np.nan_to_num(h).reshape(-1, 3, 3)
-    H = np.linalg.inv(T1) @ Hn @ T0
-    H = H / _scale(H)[:, None, None]
-    return H, ok
+    """Homographies (B,3,3) mapping the corners of (B,4,2) quads q0 onto q1, and ok (B,)
+    (compiled: ``homography_kernels.quad_homographies``; the identity where not ok)."""
+    q0 = np.ascontiguousarray(q0, np.float64).reshape(-1, 4, 2)
+    q1 = np.ascontiguousarray(q1, np.float64).reshape(-1, 4, 2)
+    return quad_homographies(q0, q1)
 
 
 def _scale(H: np.ndarray) -> np.ndarray:
@@ -161,18 +141,15 @@ def fit_homographies(
     """Batched unweighted normalised DLT: (B,N,2) point pairs where mask (B,N) is True.
 
     Returns (B,3,3) homographies and ok (B,): at least 4 finite pairs and a finite solution.
+    The normal equations are compiled (``homography_kernels.dlt_normal_equations``).
     """
-    p0 = np.asarray(p0, np.float64)
-    p1 = np.asarray(p1, np.float64)
-    m = np.asarray(mask, bool) & np.isfinite(p0).all(-1) & np.isfinite(p1).all(-1)
-    p0, p1 = np.nan_to_num(p0), np.nan_to_num(p1)
-    wts = m.astype(np.float64)
-    T0, T1 = normalization_transform(p0, wts), normalization_transform(p1, wts)
-    x0 = to_homogeneous(p0) @ np.swapaxes(T0, -1, -2)
-    x1 = to_homogeneous(p1) @ np.swapaxes(T1, -1, -2)
-    A = dlt_rows(x0, x1) * np.repeat(wts, 2, axis=1)[..., None]
-    h = _solve(A)
-    H = np.linalg.inv(T1) @ h.reshape(-1, 3, 3) @ T0
+    p0 = np.ascontiguousarray(p0, np.float64)
+    p1 = np.ascontiguousarray(p1, np.float64)
+    mask = np.ascontiguousarray(mask, bool)
+    m = mask & np.isfinite(p0).all(-1) & np.isfinite(p1).all(-1)
+    ata, T0, T1 = dlt_normal_equations(p0, p1, mask)
+    _, v = np.linalg.eigh(ata)  # eigenvalues ascending: the null vector first
+    H = np.linalg.inv(T1) @ v[..., :, 0].reshape(-1, 3, 3) @ T0
     H = H / _scale(H)[:, None, None]
     ok = (m.sum(1) >= 4) & np.isfinite(H).all((1, 2))
     return np.nan_to_num(H), ok

@@ -114,3 +114,169 @@ def homographies_ok(
         cond = hi / max(lo, 1e-300)
         out[b] = np.isfinite(cond) and cond < max_condition
     return out
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _solve8(a: np.ndarray, rhs: np.ndarray) -> float:
+    """Solve the 8x8 system a x = rhs in place (x in rhs) by Gaussian elimination with partial
+    pivoting; returns det(a) (0 where a pivot is exactly 0, rhs then undefined)."""
+    det = 1.0
+    for c in range(8):
+        p = c
+        for r in range(c + 1, 8):
+            if abs(a[r, c]) > abs(a[p, c]):
+                p = r
+        if a[p, c] == 0.0:
+            return 0.0
+        if p != c:
+            det = -det
+            for k in range(8):
+                a[c, k], a[p, k] = a[p, k], a[c, k]
+            rhs[c], rhs[p] = rhs[p], rhs[c]
+        det *= a[c, c]
+        for r in range(c + 1, 8):
+            f = a[r, c] / a[c, c]
+            if f != 0.0:
+                for k in range(c, 8):
+                    a[r, k] -= f * a[c, k]
+                rhs[r] -= f * rhs[c]
+    for c in range(7, -1, -1):
+        v = rhs[c]
+        for k in range(c + 1, 8):
+            v -= a[c, k] * rhs[k]
+        rhs[c] = v / a[c, c]
+    return det
+
+
+@numba.njit(cache=True, error_model="numpy")
+def quad_homographies(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(B, 3, 3) homographies mapping the corners of (B, 4, 2) quads q0 onto q1, and ok (B,):
+    ``homography.homography_from_quads``.
+
+    Per quad: Hartley frames of both corner sets, the 8x8 DLT system with h33 = 1 in the
+    normalised frames (h33 = 0 would send the centroid to infinity), ok where the corners are
+    finite, |det| > 1e-9 and the solution is finite; then H = T1^-1 Hn T0, scaled to H[2,2] = 1
+    (or to unit Frobenius norm, sign kept, where H[2,2] is ~0). A quad that is not ok gets the
+    identity.
+    """
+    nb = q0.shape[0]
+    H = np.zeros((nb, 3, 3))
+    ok = np.zeros(nb, np.bool_)
+    a, rhs, hn = np.empty((8, 8)), np.empty(8), np.empty(9)
+    for b in range(nb):
+        H[b, 0, 0] = H[b, 1, 1] = H[b, 2, 2] = 1.0
+        finite = True
+        for i in range(4):
+            for j in range(2):
+                finite &= math.isfinite(q0[b, i, j]) and math.isfinite(q1[b, i, j])
+        if not finite:
+            continue
+        cx0, cy0, s0 = _frame(q0[b, :, 0], q0[b, :, 1])
+        cx1, cy1, s1 = _frame(q1[b, :, 0], q1[b, :, 1])
+        for i in range(4):  # x1 ~ H x0 in the frames: two rows per corner
+            u, v = s0 * (q0[b, i, 0] - cx0), s0 * (q0[b, i, 1] - cy0)
+            x, y = s1 * (q1[b, i, 0] - cx1), s1 * (q1[b, i, 1] - cy1)
+            r = 2 * i
+            a[r, 0], a[r, 1], a[r, 2] = 0.0, 0.0, 0.0
+            a[r, 3], a[r, 4], a[r, 5] = -u, -v, -1.0
+            a[r, 6], a[r, 7], rhs[r] = y * u, y * v, -y
+            a[r + 1, 0], a[r + 1, 1], a[r + 1, 2] = u, v, 1.0
+            a[r + 1, 3], a[r + 1, 4], a[r + 1, 5] = 0.0, 0.0, 0.0
+            a[r + 1, 6], a[r + 1, 7], rhs[r + 1] = -x * u, -x * v, x
+        det = _solve8(a, rhs)
+        if not abs(det) > 1e-9:
+            continue
+        good = True
+        for k in range(8):
+            hn[k] = rhs[k]
+            good &= math.isfinite(rhs[k])
+        hn[8] = 1.0
+        if not good:
+            continue
+        # T1^-1 Hn T0 with T = [[s, 0, -s cx], [0, s, -s cy], [0, 0, 1]]
+        fro = 0.0
+        for r in range(3):
+            for c in range(3):
+                t = (
+                    hn[3 * r + c] * s0
+                    if c < 2
+                    else hn[3 * r + 2] - s0 * (hn[3 * r] * cx0 + hn[3 * r + 1] * cy0)
+                )
+                H[b, r, c] = t
+        for c in range(3):
+            H[b, 0, c] = H[b, 0, c] / s1 + cx1 * H[b, 2, c]
+            H[b, 1, c] = H[b, 1, c] / s1 + cy1 * H[b, 2, c]
+        for r in range(3):
+            for c in range(3):
+                fro += H[b, r, c] * H[b, r, c]
+        fro = math.sqrt(fro)
+        h33 = H[b, 2, 2]
+        scale = h33 if abs(h33) > 1e-8 * fro else max(fro, 1e-300)
+        for r in range(3):
+            for c in range(3):
+                H[b, r, c] /= scale
+        ok[b] = True
+    return H, ok
+
+
+@numba.njit(cache=True, error_model="numpy")
+def _masked_frame(p: np.ndarray, m: np.ndarray) -> tuple[float, float, float]:
+    """Hartley frame (cx, cy, s) of the points p (N, 2) where m (N,) is True."""
+    cnt, cx, cy, d = 0.0, 0.0, 0.0, 0.0
+    for i in range(len(p)):
+        if m[i]:
+            cnt += 1.0
+            cx += p[i, 0]
+            cy += p[i, 1]
+    cnt = max(cnt, 1e-300)
+    cx, cy = cx / cnt, cy / cnt
+    for i in range(len(p)):
+        if m[i]:
+            dx, dy = p[i, 0] - cx, p[i, 1] - cy
+            d += math.sqrt(dx * dx + dy * dy)
+    return cx, cy, math.sqrt(2.0) / max(d / cnt, 1e-12)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def dlt_normal_equations(
+    p0: np.ndarray, p1: np.ndarray, mask: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """AᵀA (B, 9, 9) of the normalised DLT of (B, N, 2) point pairs where mask (B, N) is True
+    (and both points finite), and the Hartley transforms T0, T1 (B, 3, 3) of each side:
+    ``homography.fit_homographies``, without forming A."""
+    nb, n = p0.shape[0], p0.shape[1]
+    ata = np.zeros((nb, 9, 9))
+    t0, t1 = np.zeros((nb, 3, 3)), np.zeros((nb, 3, 3))
+    m = np.empty(n, np.bool_)
+    r1, r2 = np.empty(9), np.empty(9)
+    for b in range(nb):
+        for i in range(n):
+            m[i] = (
+                mask[b, i]
+                and math.isfinite(p0[b, i, 0])
+                and math.isfinite(p0[b, i, 1])
+                and math.isfinite(p1[b, i, 0])
+                and math.isfinite(p1[b, i, 1])
+            )
+        cx0, cy0, s0 = _masked_frame(p0[b], m)
+        cx1, cy1, s1 = _masked_frame(p1[b], m)
+        for t, cx, cy, s in ((t0, cx0, cy0, s0), (t1, cx1, cy1, s1)):
+            t[b, 0, 0] = t[b, 1, 1] = s
+            t[b, 0, 2], t[b, 1, 2], t[b, 2, 2] = -s * cx, -s * cy, 1.0
+        a = ata[b]
+        for i in range(n):
+            if not m[i]:
+                continue
+            u, v = s0 * p0[b, i, 0] - s0 * cx0, s0 * p0[b, i, 1] - s0 * cy0
+            x, y = s1 * p1[b, i, 0] - s1 * cx1, s1 * p1[b, i, 1] - s1 * cy1
+            r1[0], r1[1], r1[2], r1[3], r1[4], r1[5] = 0.0, 0.0, 0.0, -u, -v, -1.0
+            r1[6], r1[7], r1[8] = y * u, y * v, y
+            r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = u, v, 1.0, 0.0, 0.0, 0.0
+            r2[6], r2[7], r2[8] = -x * u, -x * v, -x
+            for j in range(9):
+                for k in range(j, 9):
+                    a[j, k] += r1[j] * r1[k] + r2[j] * r2[k]
+        for j in range(9):
+            for k in range(j):
+                a[j, k] = a[k, j]
+    return ata, t0, t1
