@@ -122,6 +122,44 @@ def test_decode_and_per_class_nms_keep_overlapping_classes():
     assert len(boxes) == 2 and sorted(cls.tolist()) == [0, 1]
 
 
+def test_per_class_thresholds_filter_each_class_and_load_per_mode(tmp_path):
+    """Each class keeps only its scores at or above its own calibrated threshold; an explicit
+    threshold overrides them all; a checkpoint's per-class thresholds load for its mode."""
+    rng = np.random.default_rng(1)
+    x = np.arange(40, dtype=np.float32)[:, None] * 100  # far apart: NMS keeps all
+    b = np.hstack([x, x * 0, x + 8, x * 0 + 8])
+    s = rng.uniform(0.05, 0.95, 40).astype(np.float32)
+    c = np.arange(40) % 2
+
+    class Fixed:
+        classes = ("window", "door")
+        score_threshold = 0.3
+        class_thresholds = (0.3, 0.7)
+
+        def detect_single(self, image, scale, thr, with_classes=False):
+            keep = s >= thr  # decode's own cut at the lowest threshold
+            return b[keep], s[keep], c[keep]
+
+    img = rng.integers(0, 255, (64, 64, 3), np.uint8)
+    _, sc, cl = detect(img, Fixed(), scales=(1.0,), return_classes=True)
+    want = (s >= np.where(c == 0, 0.3, 0.7)).sum()
+    assert len(sc) == want and (sc[cl == 1] >= 0.7).all() and (sc[cl == 0] >= 0.3).all()
+    assert ((s >= 0.3) & (s < 0.7) & (c == 1)).any()  # some door is really cut
+    _, sc, _ = detect(img, Fixed(), scales=(1.0,), score_threshold=0.1, return_classes=True)
+    assert len(sc) == (s >= 0.1).sum()
+
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, build_model({**SMALL, "n_classes": 2}), {"steps": 0}, ["window", "door"])
+    ck = torch.load(path, weights_only=False)
+    ck["score_thresholds"] = {"plain": 0.25}
+    ck["class_thresholds"] = {"plain": {"window": 0.25, "door": 0.6}}
+    torch.save(ck, path)
+    assert WindowDetector.from_file(path).class_thresholds == (0.25, 0.6)
+    del ck["class_thresholds"]
+    torch.save(ck, path)  # an older checkpoint: one threshold for every class
+    assert WindowDetector.from_file(path).class_thresholds == (0.25, 0.25)
+
+
 def test_warm_start_keeps_the_window_detector(tmp_path):
     """A 4-class model warm-started from single-class weights gives the same window heat and
     box channels; a single-class checkpoint (no ``classes`` key) still loads as one class."""

@@ -82,11 +82,15 @@ class WindowDetector:
         flip_scales: tuple[float, ...] = (),
         device: str | torch.device | None = None,
         classes: tuple[str, ...] = ("window",),
+        class_thresholds: dict[str, float] | None = None,
     ):
         self.device = resolve_device(device)
         self.classes = tuple(classes)  # names of the heatmap channels (BOX_CLASSES order)
         self.model = model.eval().to(self.device)
         self.score_threshold = float(score_threshold)
+        # per class, its own calibrated operating threshold (a class not named: score_threshold)
+        ct = class_thresholds or {}
+        self.class_thresholds = tuple(float(ct.get(c, score_threshold)) for c in self.classes)
         self.base_size = base_size
         self.meta = meta or {}
         # scales at which the mirrored image is run too and the two outputs are averaged
@@ -122,7 +126,12 @@ class WindowDetector:
             logger.warning(f"{path}: no threshold calibrated for {mode}; using {thr:.3f}")
         model = fuse_batchnorm(model.eval())
         classes = tuple(ckpt.get("classes", ("window",)))
-        return cls(model, thr, base_size, ckpt.get("meta", {}), flip_scales, device, classes)
+        per_class = ckpt.get("class_thresholds", {}).get(mode)
+        if per_class is not None and "window" in per_class:
+            per_class = {**per_class, "window": thr}  # windows: the mode's own threshold
+        return cls(
+            model, thr, base_size, ckpt.get("meta", {}), flip_scales, device, classes, per_class
+        )
 
     @torch.no_grad()
     def detect_single(
@@ -171,14 +180,17 @@ def detect(
     """Detect windows at several scales, merge with NMS; boxes (M,4) xyxy f32, scores (M,) f32.
 
     `detector` is a detector object or a registry name ('windownet', 'mser');
-    `score_threshold` None uses the detector's calibrated operating threshold. NMS runs per
-    class; ``return_classes`` adds the class index (M,) int64 into ``detector.classes``
-    (0 for single-class detectors).
+    `score_threshold` None uses the detector's calibrated operating thresholds (one per class
+    where calibrated so). NMS runs per class; ``return_classes`` adds the class index (M,)
+    int64 into ``detector.classes`` (0 for single-class detectors).
     """
     if isinstance(detector, str):
         detector = get_detector(detector)
     image = as_rgb(image_rgb_uint8)
     thr = detector.score_threshold if score_threshold is None else float(score_threshold)
+    per_class = getattr(detector, "class_thresholds", None) if score_threshold is None else None
+    if per_class:
+        thr = min(per_class)
     empty = np.zeros((0, 4), np.float32), np.zeros(0, np.float32)
     if return_classes:
         empty = (*empty, np.zeros(0, np.int64))
@@ -198,6 +210,9 @@ def detect(
     boxes = np.concatenate(all_b).astype(np.float32).reshape(-1, 4)
     scores = np.concatenate(all_s).astype(np.float32)
     cls = np.concatenate(all_c).astype(np.int64)
+    if per_class:
+        ok = scores >= np.asarray(per_class, np.float32)[cls]
+        boxes, scores, cls = boxes[ok], scores[ok], cls[ok]
     if len(boxes) == 0:
         return empty
     # per-class NMS: shift each class's boxes far apart so they never overlap

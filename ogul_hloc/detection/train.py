@@ -33,6 +33,8 @@ from .labelme import Sample, load_samples, load_split
 from .model import STRIDE, build_model
 
 DEFAULT_CONFIG = {"widths": [16, 32, 80, 160, 224], "blocks": [0, 1, 2, 3, 2], "neck": 48}
+# a class other than windows gets its own operating threshold with at least this many val boxes
+MIN_CLASS_GT = 30
 
 
 # ----------------------------------------------------------------------------- augmentation
@@ -725,10 +727,12 @@ def calibrate_sets(
     val_sets: list[tuple[Path, list[str], str]],
     out_json: Path | None = None,
     beta: float = 4.0,
+    per_class: bool = True,
 ) -> dict:
     """Choose the operating threshold on val sets (root, image stems, label format): max F_beta
     of windows at IoU 0.5 pooled over the sets (×1+×2), stored in the checkpoint with per-set,
-    per-class AP50 / recall50 in its meta."""
+    per-class AP50 / recall50 in its meta; with ``per_class``, each other class with at least
+    ``MIN_CLASS_GT`` val boxes gets its own max-F_beta threshold (the rest: the windows')."""
     from .datasets import label_file, read_labels
     from .detector import WindowDetector, detect
     from .evaluate import choose_threshold, evaluate_detections
@@ -755,7 +759,13 @@ def calibrate_sets(
 
     pw, gw = of_class(0)
     thr = choose_threshold(pw, gw, beta=beta)
+    thrs = {cname: thr for cname in det.classes}
+    for k, cname in enumerate(det.classes[1:], 1):
+        p, g = of_class(k)
+        if per_class and sum(len(v) for v in g.values()) >= MIN_CLASS_GT:
+            thrs[cname] = choose_threshold(p, g, beta=beta)
     res: dict = {"score_threshold": thr, "beta": beta, "time_per_image_s": t_total / n}
+    res["class_thresholds"] = thrs
     for ds in sorted(set(tag.values())):
         res[ds] = {}
         for k, cname in enumerate(det.classes):
@@ -763,12 +773,13 @@ def calibrate_sets(
             keys = [key for key in gts if tag[key] == ds]
             if not sum(len(g[key]) for key in keys):
                 continue
-            r = evaluate_detections({q: p[q] for q in keys}, {q: g[q] for q in keys}, thr)
+            r = evaluate_detections({q: p[q] for q in keys}, {q: g[q] for q in keys}, thrs[cname])
             res[ds][cname] = {"ap50": r["ap50"], "recall50": r["recall50"], "n_gt": r["n_gt"]}
     ckpt = torch.load(weights, map_location="cpu", weights_only=False)
     ckpt["score_threshold"] = thr
     ckpt["flip_scales"] = []
     ckpt["score_thresholds"] = {"plain": thr}
+    ckpt["class_thresholds"] = {"plain": thrs}
     ckpt["meta"]["validation"] = res
     _atomic_save(ckpt, Path(weights))
     if out_json:
@@ -840,6 +851,11 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--no-calibrate", action="store_true")
     ap.add_argument("--calibrate-only", action="store_true")
     ap.add_argument("--beta", type=float, default=4.0, help="F_beta for the operating threshold")
+    ap.add_argument(
+        "--one-threshold",
+        action="store_true",
+        help="multi-class: the windows' threshold for every class (else one per class)",
+    )
     ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint")
     ap.add_argument(
         "--flip-scales",
@@ -917,7 +933,8 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
-        calibrate_sets(args.out, val, args.out.with_suffix(".val.json"), args.beta)
+        out_json = args.out.with_suffix(".val.json")
+        calibrate_sets(args.out, val, out_json, args.beta, not args.one_threshold)
 
 
 if __name__ == "__main__":
