@@ -119,3 +119,18 @@ def test_cold_runs_read_the_images_again_and_warm_runs_do_not(tmp_path):
         _, stages = speed._time_pair([m], data, repeats=2, cold=cold)
         assert m.evidence_cache.reads == reads
         assert (stages[0].get("image reading", 0.0) > 0) == cold
+
+
+def test_a_pair_without_boxes_makes_the_top_lists_once_under_top_k(monkeypatch):
+    """Without a box candidate, NN's top-2 lists are made once, and charged to "top-k" (not to
+    the NN pass that uses them)."""
+    from ogul_hloc.match_features import build_matcher, confs
+    from ogul_hloc.ogul import match
+
+    calls = []
+    real = match.topk_rows_cols
+    monkeypatch.setattr(match, "topk_rows_cols", lambda *a: calls.append(1) or real(*a))
+    out = build_matcher(confs["ogul"])(speed.synthetic_pair(600, 0))
+    assert len(calls) == 1
+    t = out["timings"]
+    assert t["top-k"] > 0 and "boxes" in t and (out["matches0"] >= 0).sum() > 50

@@ -96,6 +96,9 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
     clock.lap("guided")
     n_kept = len(chk.boxes)
     fallback = n_kept == 0 and c["fallback_nn"]
+    if chk.top is None and (c["additional_matches"] or fallback):
+        full_top()  # no candidate made NN's top-2 lists; the NN pass needs them (as NN does)
+        clock.lap("top-k")
     union = bool(c["fallback_epipolar_union"])
     done = fallback and not union and _epipolar_pass(st, kp0, kp1, sim, chk.top, c, False, full_top)
     if not done and (c["additional_matches"] or fallback):
