@@ -145,6 +145,8 @@ def run_detection_benchmark(
         det = det or get_detector(dname)
         classes = tuple(getattr(det, "classes", ("window",)))
         thr = det.score_threshold
+        # each class is judged at its own operating threshold where the detector has one
+        class_thr = dict(zip(classes, getattr(det, "class_thresholds", None) or ()))
         preds, t_total = {}, 0.0
         todo = names + (parts.get("night_render") or [])
         for key in tqdm(todo, desc=f"detect {dname}", leave=False):
@@ -173,7 +175,10 @@ def run_detection_benchmark(
                 continue
             sp = {k: preds[k] for k in sub}
             entry[part] = {
-                BOX_CLASSES[k]: _class_metrics(sp, gts, masks, k, thr)
+                BOX_CLASSES[k]: {
+                    **_class_metrics(sp, gts, masks, k, class_thr.get(BOX_CLASSES[k], thr)),
+                    "score_threshold": class_thr.get(BOX_CLASSES[k], thr),
+                }
                 for k in known
                 if any((gts[n][1] == k).any() for n in sub)
             }
@@ -207,7 +212,8 @@ def _print_table(result: dict) -> None:
                     continue
                 print(f"{dname:<11}{part:<13}{cname:<8}{p['n_gt']:>6}{_fmt(p['ap50']):>7}"
                       f"{_fmt(p['ap75']):>7}{_fmt(p['recall50']):>7}{_fmt(p['precision50']):>7}"
-                      f"{_fmt(p['facade_precision50']):>7}{e['score_threshold']:>7.3f}"
+                      f"{_fmt(p['facade_precision50']):>7}"
+                      f"{p.get('score_threshold', e['score_threshold']):>7.3f}"
                       f"{e['time_per_image_s']:>7.3f}")  # fmt: skip
 
 
