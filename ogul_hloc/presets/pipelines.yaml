@@ -43,13 +43,6 @@ sift+adalam: {features: sift, matcher: adalam}
 sift+ogul: {features: sift, matcher: ogul, objects: "<objects>"}
 aliked+nn-mutual: {features: aliked-n16, matcher: NN-mutual}
 aliked+ogul: {features: aliked-n16, matcher: ogul-aliked, objects: "<objects>"}
-# issue 27: ECC refinement on crops of at most 25k pixels instead of 100k (4x fewer)
-sift+ogul-ecc25k:
-  base: sift+ogul
-  matcher: {preset: ogul, output: matches-ogul-ecc25k, model: {ecc_max_pixels: 25000}}
-aliked+ogul-ecc25k:
-  base: aliked+ogul
-  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-ecc25k, model: {ecc_max_pixels: 25000}}
 
 # ablations (paper tables 2-4, and the additions beyond the paper)
 # boxes of one source only (their own object store)
