@@ -71,11 +71,20 @@ def _demo(argv: list[str]) -> int:
     p.add_argument(
         "--pairs", default="poses", choices=("poses", "retrieval"), help="how queries are paired"
     )
+    p.add_argument(
+        "--ransac-states",
+        type=int,
+        default=1,
+        help="localize every query N times (PnP RANSAC seeds 0..N-1, same matches and model); "
+        "the table gives the mean recall over the states",
+    )
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     a = p.parse_args(argv)
+    if a.ransac_states < 1:
+        p.error("--ransac-states must be at least 1")
     seeds = [int(x) for x in a.seeds.split(",") if x] if a.seeds else None
     methods = [m for m in a.methods.split(",") if m]
-    demo.main(a.out, methods, a.city, a.weights_dir, seeds, a.pairs, a.verbose)
+    demo.main(a.out, methods, a.city, a.weights_dir, seeds, a.pairs, a.verbose, a.ransac_states)
     if a.city == "tiny":  # beside the table it qualifies
         print(TINY_NOTE)
     return 0

@@ -24,10 +24,12 @@ def run_city(
     weights_dir: str | Path | None = None,
     pairs: str = "poses",
     verbose: bool = False,
+    ransac_states: int = 1,
 ) -> dict[str, dict]:
     """Generate (or reuse) one city under out/city and run each method; method -> summary.
 
     ``pairs``: query pairs from the ground-truth poses ("poses") or retrieved ("retrieval").
+    ``ransac_states``: each query localized with PnP seeds 0..N-1 on the same matches and model.
     """
     from .synth import generate_city
 
@@ -35,6 +37,7 @@ def run_city(
     for method in methods:
         conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
         conf["pairs"] = {"query": pairs}
+        conf["localization"] = {**conf.get("localization", {}), "ransac_states": ransac_states}
         conf["verbose"] = verbose
         pipeline.check_weights(pipeline.resolve(conf))  # every method's, before any work
         confs[method] = conf
@@ -59,7 +62,14 @@ def _results(summaries: dict[str, dict]) -> dict:
         methods[m] |= {"timings": s["timings"], "num_points3D": s["num_points3D"]}
         if "retrieval_recall" in s:
             methods[m]["retrieval_recall"] = s["retrieval_recall"]
+        if "ransac_states" in s:  # the keys above are state 0's
+            methods[m]["ransac_states"] = s["ransac_states"]
     return {"methods": methods, "thresholds": [list(t) for t in evaluate.THRESHOLDS]}
+
+
+def _judged(summary: dict, cond: str) -> dict | None:
+    """A method's summary of one condition: the mean over RANSAC states where there are several."""
+    return summary.get("ransac_states", summary).get(cond)
 
 
 def seed_statistics(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict]:
@@ -69,7 +79,7 @@ def seed_statistics(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict]:
     for m in methods:
         out[m] = {}
         for cond in ("day", "night"):
-            rec = [s[m][cond]["recall"] for s in per_seed.values() if cond in s[m]]
+            rec = [_judged(s[m], cond)["recall"] for s in per_seed.values() if cond in s[m]]
             if not rec:
                 continue
             r = 100 * np.asarray(rec, float)
@@ -85,7 +95,13 @@ def seed_statistics(per_seed: dict[int, dict[str, dict]]) -> dict[str, dict]:
 
 def format_city_table(summaries: dict[str, dict]) -> str:
     """The recall table of one city, with the retrieval recall when pairs were retrieved."""
-    table = evaluate.format_table(summaries)
+    states = next(
+        (s["ransac_states"]["seeds"] for s in summaries.values() if "ransac_states" in s), None
+    )
+    rows = {m: {c: _judged(s, c) for c in ("day", "night") if c in s} for m, s in summaries.items()}
+    table = evaluate.format_table(rows)
+    if states is not None:
+        table = f"mean over PnP RANSAC seeds {states}\n" + table
     rec = next((s["retrieval_recall"] for s in summaries.values() if "retrieval_recall" in s), None)
     if rec is not None:
         cells = [
@@ -115,6 +131,7 @@ def main(
     seeds: list[int] | tuple[int, ...] | None = None,
     pairs: str = "poses",
     verbose: bool = False,
+    ransac_states: int = 1,
 ) -> dict:
     """Generate (or reuse) the city under out/city and run each method; write results.json.
 
@@ -122,6 +139,8 @@ def main(
     mean / spread over seeds in out/results.json ("seeds") and out/results.txt. ``pairs``:
     "poses" (query pairs from the ground-truth poses) or "retrieval" (vocabulary tree; the
     retrieval recall is reported beside the table). ``verbose``: COLMAP's own log lines.
+    ``ransac_states`` N > 1: every query localized N times (PnP seeds 0..N-1, same matches and
+    model); the tables give the mean recall over the states, results.json each state's.
     """
     from .synth import CITY_CONFS
 
@@ -129,7 +148,9 @@ def main(
     city_conf = copy.deepcopy(CITY_CONFS[city]) if isinstance(city, str) else dict(city)
     if not seeds:
         results = _results(
-            summaries := run_city(out, methods, city_conf, weights_dir, pairs, verbose)
+            summaries := run_city(
+                out, methods, city_conf, weights_dir, pairs, verbose, ransac_states
+            )
         )
         table = format_city_table(summaries)
     else:
@@ -137,13 +158,16 @@ def main(
         for seed in seeds:
             sub = out / f"seed{seed}"
             city_s = {**city_conf, "seed": seed}
-            per_seed[seed] = run_city(sub, methods, city_s, weights_dir, pairs, verbose)
+            per_seed[seed] = run_city(
+                sub, methods, city_s, weights_dir, pairs, verbose, ransac_states
+            )
             (sub / "results.json").write_text(json.dumps(_results(per_seed[seed]), indent=2))
             tables.append(f"seed {seed}\n" + format_city_table(per_seed[seed]))
         stats = seed_statistics(per_seed)
         results = {"seeds": list(seeds), "statistics": stats}
         results["per_seed"] = {str(s): _results(v) for s, v in per_seed.items()}
         table = "\n\n".join([*tables, format_seed_table(stats, list(seeds))])
+    results["ransac_states"] = int(ransac_states)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(table)
     (out / "results.txt").write_text(table + "\n")

@@ -77,6 +77,47 @@ def main(results: str | Path, gt: str | Path, night_key: str = "night", out: Pat
     return summary
 
 
+def summarize_states(
+    errors: list[dict[str, tuple[float, float]]],
+    seeds: list[int],
+    night_key: str = "night",
+    thresholds=THRESHOLDS,
+) -> dict:
+    """The queries localized at several RANSAC states (one ``pose_errors`` per seed).
+
+    Per query: the fraction of states within each threshold and the median errors over the
+    states; per condition: each state's recall, their mean and the median of the queries'
+    median errors.
+    """
+    names = list(errors[0])
+    e = np.array([[s[n] for n in names] for s in errors], float).reshape(len(errors), -1, 2)
+    th = np.asarray(thresholds, float)
+    ok = (e[..., None, 0] <= th[:, 0]) & (e[..., None, 1] <= th[:, 1])  # state, query, thr
+    med = np.median(e, axis=0)  # query, (t, R)
+    out: dict = {"seeds": [int(s) for s in seeds], "per_query": {}}
+    for i, n in enumerate(names):
+        out["per_query"][n] = {
+            "fraction": ok[:, i].mean(0).tolist(),
+            "median_t": float(med[i, 0]),
+            "median_R": float(med[i, 1]),
+            "errors": e[:, i].tolist(),
+        }
+    index = {n: i for i, n in enumerate(names)}
+    for cond, group in split_day_night(names, night_key).items():
+        if not group:
+            continue
+        sel = [index[n] for n in group]
+        rec = ok[:, sel].mean(1)  # state, thr
+        out[cond] = {
+            "num": len(sel),
+            "recall": rec.mean(0).tolist(),
+            "recall_states": rec.tolist(),
+            "median_t": float(np.median(med[sel, 0])),
+            "median_R": float(np.median(med[sel, 1])),
+        }
+    return out
+
+
 def format_table(rows: dict[str, dict], thresholds=THRESHOLDS) -> str:
     """A text table of method -> {day, night} recall summaries."""
     head = " / ".join(f"{t}m,{r}°" for t, r in thresholds)

@@ -35,7 +35,8 @@ class QueryLocalizer:
 
     def __init__(self, reconstruction: pycolmap.Reconstruction, conf: dict | None = None):
         self.rec = reconstruction
-        self.conf = {"ransac": {"max_error": 12.0}, "min_inliers": 6, **(conf or {})}
+        self.conf = {"ransac": {"max_error": 12.0}, "min_inliers": 6, "ransac_seed": 0}
+        self.conf.update(conf or {})
         self._p3d: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self.name_to_id = {im.name: iid for iid, im in reconstruction.images.items()}
 
@@ -96,7 +97,7 @@ class QueryLocalizer:
         pts2d = kpq[q_idx] + 0.5
         est = pycolmap.AbsolutePoseEstimationOptions()
         est.ransac.max_error = float(self.conf["ransac"]["max_error"])
-        est.ransac.random_seed = 0
+        est.ransac.random_seed = int(self.conf["ransac_seed"])  # 0: the table's one draw
         # e.g. {"refine_focal_length": True, "refine_extra_params": True} for photos whose
         # intrinsics are only a guess (no EXIF focal), as in hloc's demo
         ref = pycolmap.AbsolutePoseRefinementOptions()
@@ -253,7 +254,8 @@ def main(
 
     ``RESULTS_logs.pkl`` holds hloc's logs: top-level ``features``, ``matches``,
     ``retrieval`` (paths) and ``loc`` = {query: ``query_log(...)``}. ``config``:
-    ``min_inliers``, ``refinement`` (pycolmap options), ``verbose`` and ``pose_consensus``
+    ``min_inliers``, ``refinement`` (pycolmap options), ``verbose``, ``ransac_seed`` (PnP's
+    RANSAC random seed, default 0) and ``pose_consensus``
     (keep the pose most retrieved images agree on, ``QueryLocalizer.estimate_consensus``;
     off: one PnP on all correspondences pooled, as hloc without covisibility clustering).
     """
@@ -340,6 +342,7 @@ def cli(argv: list[str] | None = None) -> Path:
         action="store_true",
         help="keep the pose most retrieved images agree on (for retrieved pairs)",
     )
+    p.add_argument("--ransac-seed", type=int, default=0, help="PnP's RANSAC random seed")
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     args = p.parse_args(argv)
     return main(
@@ -350,5 +353,9 @@ def cli(argv: list[str] | None = None) -> Path:
         args.matches,
         args.results,
         args.ransac_thresh,
-        config={"verbose": args.verbose, "pose_consensus": args.pose_consensus},
+        config={
+            "verbose": args.verbose,
+            "pose_consensus": args.pose_consensus,
+            "ransac_seed": args.ransac_seed,
+        },
     )

@@ -226,17 +226,31 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
     other = retrieval_recall is not None  # retrieved query pairs: other stores
     qtag = run.tag + ("_retrieval" if other else "")
     loc_matches = run.match(loc_pairs, "retrieval_query" if other else "query", "match_query")
-    with run.stage("localize"):
-        results = localize_sfm.main(
+    lc = conf["localization"]
+    loc_conf = {"verbose": conf["verbose"], "pose_consensus": _consensus(conf, retrieved)}
+
+    def localize(seed: int, results: Path) -> Path:
+        return localize_sfm.main(
             sfm,
             queries_file,
             loc_pairs,
             features,
             loc_matches,
-            outputs / f"results_{qtag}.txt",
-            ransac_thresh=conf["localization"]["ransac_thresh"],
-            config={"verbose": conf["verbose"], "pose_consensus": _consensus(conf, retrieved)},
+            results,
+            ransac_thresh=lc["ransac_thresh"],
+            config=dict(loc_conf, ransac_seed=seed),
         )
+
+    seed0 = int(lc.get("ransac_seed", 0))
+    with run.stage("localize"):
+        results = localize(seed0, outputs / f"results_{qtag}.txt")
+    num_states = int(lc.get("ransac_states", 1))
+    state_results = [results]
+    if num_states > 1:  # the same matches and model: only PnP's RANSAC draw changes
+        with run.stage("localize_states"):
+            for k in range(1, num_states):
+                path = outputs / f"results_{qtag}_ransac{seed0 + k}.txt"
+                state_results.append(localize(seed0 + k, path))
     summary: dict[str, Any] = {"name": conf["name"], "results": str(results)}
     summary["timings"] = run.timings
     if retrieval_recall is not None:
@@ -244,6 +258,10 @@ def _run(conf: dict, dataset: Path, outputs: Path) -> dict:
     gt_file = dataset / "gt_poses.txt"
     if gt_file.exists():
         summary.update(evaluate.main(results, gt_file, conf["night_key"]))
+        if num_states > 1:
+            seeds = list(range(seed0, seed0 + num_states))
+            errors = [evaluate.pose_errors(r, gt_file) for r in state_results]
+            summary["ransac_states"] = evaluate.summarize_states(errors, seeds, conf["night_key"])
     summary["num_points3D"] = sfm.num_points3D()
     (outputs / f"summary_{qtag}.json").write_text(json.dumps(summary, indent=2, default=str))
     logger.info("Stage times: %s", {k: round(v, 2) for k, v in run.timings.items()})

@@ -123,9 +123,27 @@ def test_reconstruct_from_unposed_photos_as_a_process(tmp_path):
 
 
 def test_demo_as_a_process(tmp_path):
-    _ogul("demo", "--out", tmp_path, "--city", "tiny", "--methods", "sift+nn-mutual", cwd=tmp_path)
+    """The demo with --ransac-states 2: state 0's keys as before, each state's beside them."""
+    p = _ogul("demo", "--out", tmp_path, "--city", "tiny", "--methods", "sift+nn-mutual",
+              "--ransac-states", 2, cwd=tmp_path)  # fmt: skip
     res = json.loads((tmp_path / "results.json").read_text())
-    assert "sift+nn-mutual" in res["methods"]
+    assert res["ransac_states"] == 2
+    m = res["methods"]["sift+nn-mutual"]
+    st = m["ransac_states"]
+    assert st["seeds"] == [0, 1] and "mean over PnP RANSAC seeds [0, 1]" in p.stdout
+    for cond in ("day", "night"):
+        assert st[cond]["recall_states"][0] == m[cond]["recall"]  # state 0: today's table
+        assert st[cond]["recall"] == pytest.approx(
+            [sum(r) / 2 for r in zip(*st[cond]["recall_states"])]
+        )
+    assert len(st["per_query"]) == 4
+    for q in st["per_query"].values():
+        assert len(q["errors"]) == 2 and all(f in (0.0, 0.5, 1.0) for f in q["fraction"])
+    outputs = tmp_path / "outputs"
+    assert len(list(outputs.glob("results_*_ransac1.txt"))) == 1
+    assert not list(outputs.glob("results_*_ransac2.txt"))
+    bad = run_ogul("demo", "--out", tmp_path, "--ransac-states", 0, cwd=tmp_path)
+    assert bad.returncode == 2 and "--ransac-states" in bad.stderr
 
 
 def test_reconstruct_without_a_model_is_a_one_line_error(city):

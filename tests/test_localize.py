@@ -115,3 +115,20 @@ def test_consensus_scores_each_candidate_with_the_intrinsics_it_refined():
     t, r = _error(ret["cam_from_world"], truth)
     assert t < 0.2 and r < 0.5, (t, r)
     assert abs(guess.params[0] - 500.0) < 5.0, guess.params
+
+
+def test_ransac_seed_is_a_conf_key_and_seed_0_is_the_default_draw():
+    """Two equal consensus sets (20 right, 20 look-alike correspondences): which pose PnP's
+    RANSAC keeps depends on its draw. Seed 0 (the default) is reproduced exactly, and other
+    seeds find the other pose."""
+    cam, kpq, q_idx, xyz, _, truth = _scene(num_right=(20,), num_wrong=(20,))
+
+    def pose(conf):
+        ret = QueryLocalizer(pycolmap.Reconstruction(), conf).estimate(cam, kpq, q_idx, xyz)
+        return np.asarray(ret["cam_from_world"].matrix())
+
+    default = pose(None)
+    np.testing.assert_array_equal(pose({"ransac_seed": 0}), default)
+    np.testing.assert_array_equal(pose(None), default)  # one draw per seed
+    errors = [_error(pycolmap.Rigid3d(pose({"ransac_seed": s})), truth)[0] for s in range(8)]
+    assert min(errors) < 0.1 and max(errors) > 5.0, errors  # both poses among the seeds

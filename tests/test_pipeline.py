@@ -264,3 +264,22 @@ def test_seed_statistics_mean_and_spread():
     assert st["night"]["num_seeds"] == 2
     table = format_seed_table(seed_statistics(per_seed), [0, 1])
     assert "[0, 1]" in table and " 60.0 ± 10.0" in table
+
+
+def test_summarize_states_fractions_means_and_medians():
+    """Per query the fraction of RANSAC states within each threshold; per condition each
+    state's recall and their mean, and the median of the queries' median errors."""
+    from ogul_hloc.evaluate import summarize_states
+
+    s0 = {"day/a": (0.1, 1.0), "day/b": (0.3, 1.0), "night/c": (10.0, 20.0)}
+    s1 = {"day/a": (1.0, 1.0), "day/b": (0.2, 1.0), "night/c": (0.1, 0.5)}
+    st = summarize_states([s0, s1], [0, 1])
+    assert st["seeds"] == [0, 1]
+    assert st["per_query"]["day/a"]["fraction"] == [0.5, 0.5, 1.0]
+    assert st["per_query"]["day/b"]["fraction"] == [0.5, 1.0, 1.0]
+    assert st["per_query"]["night/c"]["fraction"] == [0.5, 0.5, 0.5]
+    assert st["per_query"]["day/a"]["median_t"] == pytest.approx(0.55)
+    assert st["day"]["recall_states"] == [[0.5, 1.0, 1.0], [0.5, 0.5, 1.0]]
+    assert st["day"]["recall"] == [0.5, 0.75, 1.0]
+    assert st["night"]["recall"] == [0.5, 0.5, 0.5] and st["night"]["num"] == 1
+    assert st["day"]["median_t"] == pytest.approx((0.55 + 0.25) / 2)

@@ -22,8 +22,10 @@ default:
     retrieval_num_matched: 10  # of which matched and localized against
   triangulation: {max_error: 4.0}
   # pose_consensus: the pose most retrieved images agree on (localize_sfm); null: on when
-  # the query pairs are retrieved, off for pairs from the ground-truth poses
-  localization: {ransac_thresh: 12.0, pose_consensus: null}
+  # the query pairs are retrieved, off for pairs from the ground-truth poses; ransac_seed: PnP's
+  # RANSAC random seed; ransac_states N > 1: each query localized again with seeds 1..N-1 on
+  # the same matches and model (summary "ransac_states"; the state-0 keys stay those of seed 0)
+  localization: {ransac_thresh: 12.0, pose_consensus: null, ransac_seed: 0, ransac_states: 1}
   night_key: night
   # show COLMAP's own log lines (pycolmap SIFT, triangulation, localization); off: quiet
   verbose: false
