@@ -219,7 +219,7 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
         grow = c["grow_refined"]
         hulls = [dilated_polygon(h, grow, 0.0) if r else h for h, r in zip(hulls, refined)]
     if c["keep_mutual_outside"] and chk.mut_nn is not None:
-        pre0, pre1 = _keep_outside(st, kp0, chk.mut_nn, hulls, sim, c, pre0, pre1)
+        pre0, pre1 = _keep_outside(kp0, chk.mut_nn, hulls, len(kp1), c, pre0, pre1)
     g = guided_with_trust(
         kp0, kp1, sim.numpy(), Hs, hulls, c, trusted, pre0, pre1, chk.mut_nn, radius
     )
@@ -233,23 +233,17 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     return radius
 
 
-def _keep_outside(st, kp0, mut_nn: np.ndarray, hulls, sim, c: dict, pre0, pre1):
-    """Every mutual NN match whose image-0 keypoint is outside all kept homographies' supports
-    (``outside_supports``), kept before the guided matches, which then cannot take its image-1
-    keypoint (a homography replaces only NN matches on its plane); the used rows / columns."""
-    n1 = sim.shape[1]
+def _keep_outside(kp0, mut_nn: np.ndarray, hulls, n1: int, c: dict, pre0, pre1):
+    """The rows / columns guided matching may not take: those already kept plus every mutual
+    NN match whose image-0 keypoint is outside all kept homographies' supports
+    (``outside_supports``). A homography then replaces only NN matches on its plane; the NN
+    pass finds those reserved matches again (mutual on the full matrix, both ends free)."""
     pre0 = np.zeros(len(kp0), bool) if pre0 is None else pre0
     pre1 = np.zeros(n1, bool) if pre1 is None else pre1
     keep = outside_supports(kp0, mut_nn, hulls, c) & ~pre0
     keep[keep] = ~pre1[mut_nn[keep]]
-    rows = np.nonzero(keep)[0]
-    cols = mut_nn[rows]
-    r, m = torch.from_numpy(rows), torch.from_numpy(cols)
-    st.m0[r] = m
-    st.s0[r] = ((sim[r, m] + 1) / 2).to(st.s0.dtype)
-    st.source[rows] = SOURCE_ADDITIONAL
     pre0, pre1 = pre0 | keep, pre1.copy()
-    pre1[cols] = True
+    pre1[mut_nn[keep]] = True
     return pre0, pre1
 
 
