@@ -98,9 +98,6 @@ default_conf: dict[str, Any] = {
         "additional_epipolar_px": None,
         "keep_confident_nn": True,  # confident NN matches kept before guided ones (False: paper)
         "keep_mutual_nn": False,  # every mutual NN match kept before guided ones (ALIKED)
-        # every mutual NN match outside all kept homographies' supports kept before guided ones
-        # (a verified homography replaces only NN matches on its plane; issue 24, off)
-        "keep_mutual_outside": False,
     },
 }
 

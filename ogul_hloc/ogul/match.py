@@ -29,7 +29,7 @@ from .candidates import Candidates, PairEvidence, check_candidates, evidence_rul
 from .conf import flat_conf
 from .epipolar import consistent_with_fit, epipolar_fallback
 from .guided import nn_on_remaining, similarity_matrix
-from .nn_checks import full_nn, keeps_nn, kept_nn, outside_supports
+from .nn_checks import full_nn, keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
 from .safety import apply_guided_refit
 from .verify import (
@@ -221,8 +221,6 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     if c["grow_refined"]:  # a refined homography holds beyond its boxes
         grow = c["grow_refined"]
         hulls = [dilated_polygon(h, grow, 0.0) if r else h for h, r in zip(hulls, refined)]
-    if c["keep_mutual_outside"] and chk.mut_nn is not None:
-        pre0, pre1 = _keep_outside(kp0, chk.mut_nn, hulls, len(kp1), c, pre0, pre1)
     g = guided_with_trust(
         kp0, kp1, sim.numpy(), Hs, hulls, c, trusted, pre0, pre1, chk.mut_nn, radius
     )
@@ -234,20 +232,6 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     st.source[gm] = SOURCE_GUIDED
     st.g = g
     return radius
-
-
-def _keep_outside(kp0, mut_nn: np.ndarray, hulls, n1: int, c: dict, pre0, pre1):
-    """The rows / columns guided matching may not take: those already kept plus every mutual
-    NN match whose image-0 keypoint is outside all kept homographies' supports
-    (``outside_supports``). A homography then replaces only NN matches on its plane; the NN
-    pass finds those reserved matches again (mutual on the full matrix, both ends free)."""
-    pre0 = np.zeros(len(kp0), bool) if pre0 is None else pre0
-    pre1 = np.zeros(n1, bool) if pre1 is None else pre1
-    keep = outside_supports(kp0, mut_nn, hulls, c) & ~pre0
-    keep[keep] = ~pre1[mut_nn[keep]]
-    pre0, pre1 = pre0 | keep, pre1.copy()
-    pre1[mut_nn[keep]] = True
-    return pre0, pre1
 
 
 def _nn_pass(

@@ -88,19 +88,6 @@ def kept_nn(
     return out
 
 
-def outside_supports(kp0: np.ndarray, mut_nn: np.ndarray, hulls: list, conf: dict) -> np.ndarray:
-    """(N0,) True for the mutual NN matches whose image-0 keypoint lies outside every support
-    (each hull dilated by ``support_margin`` and ``support_margin_px``, as guided matching's)."""
-    out = np.asarray(mut_nn) >= 0
-    rel, px = conf["support_margin"], conf["support_margin_px"]
-    for hull in hulls:
-        idx = np.nonzero(out)[0]
-        if not len(idx):
-            break
-        out[idx[in_support(kp0[idx], hull, rel, px)]] = False
-    return out
-
-
 def keeps_nn(conf: dict) -> bool:
     """Whether NN matches are kept before guided matching (they are additional matches)."""
     keep = conf["keep_confident_nn"] or conf["keep_mutual_nn"]

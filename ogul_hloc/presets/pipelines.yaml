@@ -232,25 +232,6 @@ sift+ogul-efb12-p3-um:
       fallback_epipolar_min_inliers: 12
       fallback_epipolar_union: true
       fallback_epipolar_else_mutual: true
-# -ko: a kept homography replaces only NN matches on its plane: every mutual NN match outside
-# all kept homographies' supports stays (keep_mutual_outside; issue 24, measured, off)
-sift+ogul-ko:
-  base: sift+ogul
-  matcher:
-    preset: ogul
-    output: matches-ogul-ko
-    model: {keep_mutual_outside: true}
-sift+ogul-efb12-p3-um-ko:
-  base: sift+ogul
-  matcher:
-    preset: ogul
-    output: matches-ogul-efb12-p3-um-ko
-    model:
-      fallback_epipolar_px: 3.0
-      fallback_epipolar_min_inliers: 12
-      fallback_epipolar_union: true
-      fallback_epipolar_else_mutual: true
-      keep_mutual_outside: true
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
