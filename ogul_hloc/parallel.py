@@ -241,11 +241,9 @@ class StageActor:
     """The body of a Ray worker: its payload is built once (lazily, again after a restart)."""
 
     def __init__(self, factory: WorkerFactory, threads: int, device: str):
-        import cv2
-        import torch
+        from .utils.threads import set_threads
 
-        torch.set_num_threads(threads)
-        cv2.setNumThreads(threads)
+        set_threads(threads)
         self.factory, self.device, self.worker = factory, device, None
 
     def setup(self) -> dict:

@@ -134,3 +134,25 @@ def test_a_pair_without_boxes_makes_the_top_lists_once_under_top_k(monkeypatch):
     assert len(calls) == 1
     t = out["timings"]
     assert t["top-k"] > 0 and "boxes" in t and (out["matches0"] >= 0).sum() > 50
+
+
+def test_one_thread_count_for_torch_opencv_and_blas():
+    """``threads(n)`` holds torch, OpenCV and numpy's BLAS at n inside the block and restores
+    them after it (timings at one thread are one core's, whichever library computes)."""
+    import cv2
+    import torch
+    from threadpoolctl import threadpool_info
+
+    from ogul_hloc.utils.threads import threads
+
+    def blas() -> set[int]:
+        return {i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+
+    np.ones((4, 4)) @ np.ones((4, 4))  # numpy's BLAS is loaded
+    before = (torch.get_num_threads(), cv2.getNumThreads(), blas())
+    with threads(2):
+        assert (torch.get_num_threads(), cv2.getNumThreads(), blas()) == (2, 2, {2})
+        with threads(1):
+            assert (torch.get_num_threads(), cv2.getNumThreads(), blas()) == (1, 1, {1})
+        assert (torch.get_num_threads(), cv2.getNumThreads(), blas()) == (2, 2, {2})
+    assert (torch.get_num_threads(), cv2.getNumThreads(), blas()) == before

@@ -12,7 +12,6 @@ box descriptors, OGuL and NN), so it needs no weights and runs anywhere.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import json
 import os
@@ -21,13 +20,13 @@ import time
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 
 from .. import detect_objects, extract_features, logger, match_features, parallel
 from ..utils.io import list_images
 from ..utils.store import StoreWriter
+from ..utils.threads import threads as thread_limit
 from .faults import item_differences, store_items
 
 STAGES = ("extract", "detect", "match", "match-nn")
@@ -42,22 +41,6 @@ PROJECTION_WORKERS = (1, 2, 8, 32, 128, 512, 2048)
 # --------------------------------------------------------------------------------------------
 # Workload
 # --------------------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def torch_threads(n: int | None):
-    """torch and OpenCV intra-op threads set to n inside the block (None: unchanged)."""
-    if n is None:
-        yield
-        return
-    old_t, old_c = torch.get_num_threads(), cv2.getNumThreads()
-    torch.set_num_threads(n)
-    cv2.setNumThreads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(old_t)
-        cv2.setNumThreads(old_c)
 
 
 def _write_list(path: Path, names: list[str]) -> Path:
@@ -96,7 +79,7 @@ def make_workload(work: Path, n_extract: int, n_detect: int, neighbours: int) ->
     extract_features.main(
         extract_features.confs["sift"], images, image_list=db, feature_path=w["features"]
     )
-    with torch_threads(1):
+    with thread_limit(1):
         detect_objects.main(
             detect_objects.confs["windownet-raw"],
             images,
@@ -168,7 +151,7 @@ def measure_stage(stage: str, w: dict, work: Path, workers: list[int], threads: 
     }
     same_items = ref_items
     if torch.get_num_threads() != threads:
-        with torch_threads(threads):
+        with thread_limit(threads):
             same, t_same = _timed(run_stage, stage, w, runs / f"{stage}-single-{threads}t.h5")
         same_items = store_items(same)
         res[f"single_process_{threads}thread_items_per_s"] = n / t_same
@@ -470,7 +453,9 @@ def cli(argv: list[str] | None = None) -> dict:
     p.add_argument("--neighbours", type=int, default=4, help="pairs per image along the street")
     p.add_argument("--ingest-items", type=int, default=4000, help="items of the ingest ceiling")
     p.add_argument("--chunk-sizes", default="1,4,16,64", help="'' skips the batching runs")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    p.add_argument(
+        "--threads", type=int, default=1, help="threads per worker (torch, OpenCV, BLAS each)"
+    )
     a = p.parse_args(argv)
     workers = _ints(a.workers)
     if not workers or min(workers) < 1:

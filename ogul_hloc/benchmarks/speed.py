@@ -14,12 +14,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from ..match_features import build_matcher, confs, make_data
 from ..ogul.box_kernels import warm_up
 from ..synth.facade_pair import make_facade_pair, matcher_data
 from ..utils.io import empty_objects
+from ..utils.threads import set_threads
 from ..utils.weights import add_weights_option
 from . import wxbs
 
@@ -99,7 +99,7 @@ def _time_pair(
 def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 5, threads: int = 1):
     """Rows of {keypoints, boxes, nn_s, ogul_s, ratio, stages} measured in one run (stages:
     OGuL's seconds per stage in its fastest run)."""
-    torch.set_num_threads(threads)
+    set_threads(threads)
     nn = build_matcher(confs["NN-ratio"])
     ogul = build_matcher(confs["ogul"])
     rows = []
@@ -135,7 +135,7 @@ def wxbs_run(
     seconds per pair (the sum over pairs of each pair's fastest run, over the pairs), OGuL's
     images included (``warm``: cached, as in a pipeline where each image is in many pairs);
     stages: OGuL's seconds per pair and stage (fastest runs)."""
-    torch.set_num_threads(threads)
+    set_threads(threads)
     root, work = Path(root), Path(work)
     if not root.is_dir():
         raise FileNotFoundError(f"WxBS root {root} is not a folder (give --root DIR)")
