@@ -309,3 +309,24 @@ def test_workers_load_zlib_and_pillow_before_pycolmap(cluster, tmp_path):
 
         with Image.open(r["png"]) as im:
             im.load()  # a truncated PNG raises here
+
+
+def test_scale_benchmark_as_a_process(tmp_path):
+    """``ogul benchmark scale`` on a tiny workload: a worker's NN matches are the single
+    process's, and the report says each worker ran one thread."""
+    import json
+
+    from .conftest import run_ogul
+
+    out = tmp_path / "scale.json"
+    p = run_ogul(
+        "benchmark", "scale", "--out", out, "--workers", "1", "--stage", "match-nn",
+        "--extract-images", "4", "--detect-images", "4", "--neighbours", "1",
+        "--ingest-items", "50", "--chunk-sizes", "", "--threads", "1", timeout=300,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(out.read_text())
+    stage = res["stages"]["match-nn"]
+    assert stage["identical"] and stage["items"] > 0 and min(stage["items_per_s"]) > 0
+    assert res["machine"]["worker_threads"] == 1
+    assert "match-nn" in p.stdout and "identical True" in p.stdout
