@@ -160,6 +160,49 @@ def test_per_class_thresholds_filter_each_class_and_load_per_mode(tmp_path):
     assert WindowDetector.from_file(path).class_thresholds == (0.25, 0.25)
 
 
+def test_calibration_gives_a_class_with_enough_val_boxes_its_own_threshold(tmp_path, monkeypatch):
+    """``calibrate_sets``: windows get the windows' max-F threshold; doors get their own where
+    val has enough door boxes (else the windows'); the detector loads both."""
+    from ogul_hloc.detection import train as tr
+    from ogul_hloc.detection.detector import WEIGHTS_PATH
+    from ogul_hloc.detection.evaluate import choose_threshold
+
+    root = tmp_path / "d"
+    (root / "images").mkdir(parents=True)
+    (root / "labels").mkdir()
+    for i in range(2):
+        img, boxes = render_facade(30 + i, (160, 220), rows=2, cols=3)
+        h, w = img.shape[:2]
+        rows = [(0 if k else 5, (b[0] + b[2] + 1) / 2 / w, (b[1] + b[3] + 1) / 2 / h,
+                 (b[2] - b[0]) / w, (b[3] - b[1]) / h) for k, b in enumerate(boxes)]  # fmt: skip
+        cv2.imwrite(str(root / "images" / f"img_{i}.jpg"), img[..., ::-1])
+        write_yolo(root / "labels" / f"img_{i}.txt", rows)  # one box a door (YOLO 5)
+    model, _ = initial_model(WEIGHTS_PATH, None, None, n_classes=2)
+    weights = tmp_path / "m.pt"
+    save_checkpoint(weights, model, {"steps": 0}, ["window", "door"])
+    val = [(root, ["img_0", "img_1"], "yolo")]
+    monkeypatch.setattr(tr, "MIN_CLASS_GT", 2)
+    res = tr.calibrate_sets(weights, val, beta=4.0)
+    det = WindowDetector.from_file(weights, flip_scales=())
+    preds = {}
+    for st in ("img_0", "img_1"):
+        img = cv2.imread(str(root / "images" / f"{st}.jpg"))[..., ::-1]
+        b, sc, c = detect(img, det, (1.0, 2.0), score_threshold=0.02, return_classes=True)
+        preds[st] = (b[c == 1], sc[c == 1])
+    gts = {}
+    for st in ("img_0", "img_1"):
+        img = cv2.imread(str(root / "images" / f"{st}.jpg"))
+        bx, cl = read_yolo_boxes(root / "labels" / f"{st}.txt", img.shape[1], img.shape[0])
+        gts[st] = bx[cl == 1]
+    door = choose_threshold(preds, gts, beta=4.0)
+    assert res["class_thresholds"] == {"window": res["score_threshold"], "door": door}
+    assert det.class_thresholds == (res["score_threshold"], door)
+    assert door != res["score_threshold"]  # the random door channel scores otherwise
+    monkeypatch.setattr(tr, "MIN_CLASS_GT", 3)  # 2 door boxes are too few
+    res = tr.calibrate_sets(weights, val, beta=4.0)
+    assert res["class_thresholds"]["door"] == res["score_threshold"]
+
+
 def test_warm_start_keeps_the_window_detector(tmp_path):
     """A 4-class model warm-started from single-class weights gives the same window heat and
     box channels; a single-class checkpoint (no ``classes`` key) still loads as one class."""
