@@ -232,6 +232,15 @@ sift+ogul-efb12-p3-um:
       fallback_epipolar_min_inliers: 12
       fallback_epipolar_union: true
       fallback_epipolar_else_mutual: true
+# issue 24, session 2026-12-24 (SIFT day/0011, measured): guided matches of an ECC-refined
+# homography searched within 2 px (rr2) or 1.5 px (rr15) of its projections instead of 5: on
+# the city its near misses (an undetected partner replaced by a keypoint 1-4 px away) go
+sift+ogul-rr2:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-rr2, model: {r_search_refined: 2.0}}
+sift+ogul-rr15:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-rr15, model: {r_search_refined: 1.5}}
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
