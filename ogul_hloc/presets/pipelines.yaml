@@ -241,6 +241,15 @@ sift+ogul-rr2:
 sift+ogul-rr15:
   base: sift+ogul
   matcher: {preset: ogul, output: matches-ogul-rr15, model: {r_search_refined: 1.5}}
+# issue 24, session 2026-12-24 (grown support): an ECC-refined homography's support grows by
+# 0.25 (g25) or 0 (g0) x sqrt(hull area) instead of 0.5: on the city most keypoints a refined
+# homography guides lie off its plane (median GT error 37 px)
+sift+ogul-g25:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-g25, model: {grow_refined: 0.25}}
+sift+ogul-g0:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-g0, model: {grow_refined: 0.0}}
 aliked+ogul-refit:
   base: aliked+ogul
   matcher:
