@@ -42,20 +42,12 @@ def translation(d: np.ndarray) -> np.ndarray:
     return np.array([[1.0, 0, d[0]], [0, 1.0, d[1]], [0, 0, 1.0]])
 
 
-def normalization_transform(pts: np.ndarray, weights: np.ndarray | None = None) -> np.ndarray:
-    """(..., 3, 3) Hartley transforms: centroid to origin, mean distance sqrt(2).
-
-    ``weights`` (..., N), e.g. a 0/1 mask of padded points, weight the centroid and distance.
-    """
-    if weights is None:
-        c = pts.mean(-2)
-    else:
-        cnt = np.maximum(weights.sum(-1), 1e-300)
-        c = (pts * weights[..., None]).sum(-2) / cnt[..., None]
+def normalization_transform(pts: np.ndarray) -> np.ndarray:
+    """(..., 3, 3) Hartley transforms: centroid to origin, mean distance sqrt(2)."""
+    c = pts.mean(-2)
     dx, dy = pts[..., 0] - c[..., None, 0], pts[..., 1] - c[..., None, 1]
     dist = np.sqrt(dx * dx + dy * dy)  # = the norm over the last axis, on x and y arrays
-    d = dist.mean(-1) if weights is None else (dist * weights).sum(-1) / cnt
-    s = np.sqrt(2) / np.maximum(d, 1e-12)
+    s = np.sqrt(2) / np.maximum(dist.mean(-1), 1e-12)
     T = np.zeros(pts.shape[:-2] + (3, 3))
     T[..., 0, 0] = s
     T[..., 1, 1] = s
@@ -145,9 +137,8 @@ def fit_homographies(
     """
     p0 = np.ascontiguousarray(p0, np.float64)
     p1 = np.ascontiguousarray(p1, np.float64)
-    mask = np.ascontiguousarray(mask, bool)
-    m = mask & np.isfinite(p0).all(-1) & np.isfinite(p1).all(-1)
-    ata, T0, T1 = dlt_normal_equations(p0, p1, mask)
+    m = np.asarray(mask, bool) & np.isfinite(p0).all(-1) & np.isfinite(p1).all(-1)
+    ata, T0, T1 = dlt_normal_equations(p0, p1, m)
     _, v = np.linalg.eigh(ata)  # eigenvalues ascending: the null vector first
     H = np.linalg.inv(T1) @ v[..., :, 0].reshape(-1, 3, 3) @ T0
     H = H / _scale(H)[:, None, None]

@@ -44,14 +44,15 @@ def singular_values3(a: np.ndarray) -> tuple[float, float]:
 
 @numba.njit(cache=True, error_model="numpy")
 def _frame(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
-    """Hartley frame of points: centroid (cx, cy) and scale s (mean distance -> sqrt(2))."""
-    n = len(x)
+    """Hartley frame of points: centroid (cx, cy) and scale s (mean distance -> sqrt(2));
+    no point: (0, 0, sqrt(2) / 1e-12)."""
+    n = max(len(x), 1)
     cx = cy = d = 0.0
-    for i in range(n):
+    for i in range(len(x)):
         cx += x[i]
         cy += y[i]
     cx, cy = cx / n, cy / n
-    for i in range(n):
+    for i in range(len(x)):
         dx, dy = x[i] - cx, y[i] - cy
         d += math.sqrt(dx * dx + dy * dy)
     return cx, cy, math.sqrt(2.0) / max(d / n, 1e-12)
@@ -220,63 +221,40 @@ def quad_homographies(q0: np.ndarray, q1: np.ndarray) -> tuple[np.ndarray, np.nd
 
 
 @numba.njit(cache=True, error_model="numpy")
-def _masked_frame(p: np.ndarray, m: np.ndarray) -> tuple[float, float, float]:
-    """Hartley frame (cx, cy, s) of the points p (N, 2) where m (N,) is True."""
-    cnt, cx, cy, d = 0.0, 0.0, 0.0, 0.0
-    for i in range(len(p)):
-        if m[i]:
-            cnt += 1.0
-            cx += p[i, 0]
-            cy += p[i, 1]
-    cnt = max(cnt, 1e-300)
-    cx, cy = cx / cnt, cy / cnt
-    for i in range(len(p)):
-        if m[i]:
-            dx, dy = p[i, 0] - cx, p[i, 1] - cy
-            d += math.sqrt(dx * dx + dy * dy)
-    return cx, cy, math.sqrt(2.0) / max(d / cnt, 1e-12)
-
-
-@numba.njit(cache=True, error_model="numpy")
 def dlt_normal_equations(
-    p0: np.ndarray, p1: np.ndarray, mask: np.ndarray
+    p0: np.ndarray, p1: np.ndarray, valid: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """AᵀA (B, 9, 9) of the normalised DLT of (B, N, 2) point pairs where mask (B, N) is True
-    (and both points finite), and the Hartley transforms T0, T1 (B, 3, 3) of each side:
+    """AᵀA (B, 9, 9) of the normalised DLT of (B, N, 2) point pairs where valid (B, N) is True
+    (both points finite), and the Hartley transforms T0, T1 (B, 3, 3) of each side:
     ``homography.fit_homographies``, without forming A."""
     nb, n = p0.shape[0], p0.shape[1]
     ata = np.zeros((nb, 9, 9))
     t0, t1 = np.zeros((nb, 3, 3)), np.zeros((nb, 3, 3))
-    m = np.empty(n, np.bool_)
+    x0, y0, x1, y1 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     r1, r2 = np.empty(9), np.empty(9)
     for b in range(nb):
+        k = 0  # the valid pairs, gathered in order
         for i in range(n):
-            m[i] = (
-                mask[b, i]
-                and math.isfinite(p0[b, i, 0])
-                and math.isfinite(p0[b, i, 1])
-                and math.isfinite(p1[b, i, 0])
-                and math.isfinite(p1[b, i, 1])
-            )
-        cx0, cy0, s0 = _masked_frame(p0[b], m)
-        cx1, cy1, s1 = _masked_frame(p1[b], m)
+            if valid[b, i]:
+                x0[k], y0[k], x1[k], y1[k] = p0[b, i, 0], p0[b, i, 1], p1[b, i, 0], p1[b, i, 1]
+                k += 1
+        cx0, cy0, s0 = _frame(x0[:k], y0[:k])
+        cx1, cy1, s1 = _frame(x1[:k], y1[:k])
         for t, cx, cy, s in ((t0, cx0, cy0, s0), (t1, cx1, cy1, s1)):
             t[b, 0, 0] = t[b, 1, 1] = s
             t[b, 0, 2], t[b, 1, 2], t[b, 2, 2] = -s * cx, -s * cy, 1.0
         a = ata[b]
-        for i in range(n):
-            if not m[i]:
-                continue
-            u, v = s0 * p0[b, i, 0] - s0 * cx0, s0 * p0[b, i, 1] - s0 * cy0
-            x, y = s1 * p1[b, i, 0] - s1 * cx1, s1 * p1[b, i, 1] - s1 * cy1
+        for i in range(k):
+            u, v = s0 * x0[i] - s0 * cx0, s0 * y0[i] - s0 * cy0
+            x, y = s1 * x1[i] - s1 * cx1, s1 * y1[i] - s1 * cy1
             r1[0], r1[1], r1[2], r1[3], r1[4], r1[5] = 0.0, 0.0, 0.0, -u, -v, -1.0
             r1[6], r1[7], r1[8] = y * u, y * v, y
             r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = u, v, 1.0, 0.0, 0.0, 0.0
             r2[6], r2[7], r2[8] = -x * u, -x * v, -x
             for j in range(9):
-                for k in range(j, 9):
-                    a[j, k] += r1[j] * r1[k] + r2[j] * r2[k]
+                for q in range(j, 9):
+                    a[j, q] += r1[j] * r1[q] + r2[j] * r2[q]
         for j in range(9):
-            for k in range(j):
-                a[j, k] = a[k, j]
+            for q in range(j):
+                a[j, q] = a[q, j]
     return ata, t0, t1
