@@ -96,16 +96,16 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
     clock.lap("guided")
     n_kept = len(chk.boxes)
     fallback = n_kept == 0 and c["fallback_nn"]
-    if chk.top is None and (c["additional_matches"] or fallback):
-        full_top()  # no candidate made NN's top-2 lists; the NN pass needs them (as NN does)
+    top = chk.top
+    if top is None and (c["additional_matches"] or fallback):
+        top = full_top()  # no candidate made NN's top-2 lists; the NN pass needs them (as NN does)
         clock.lap("top-k")
     union = bool(c["fallback_epipolar_union"])
-    done = fallback and not union and _epipolar_pass(st, kp0, kp1, sim, chk.top, c, False, full_top)
+    done = fallback and not union and _epipolar_pass(st, kp0, kp1, sim, top, c, False)
     if not done and (c["additional_matches"] or fallback):
-        _nn_pass(st, sim, len(kp1), chk.top, n_kept, c, kp0, kp1, chk.trusted, full_top)
+        _nn_pass(st, sim, len(kp1), top, n_kept, c, kp0, kp1, chk.trusted)
     if fallback and union:  # the fallback's matches plus the F-consistent mutual NN ones
-        else_mutual = c["fallback_epipolar_else_mutual"]
-        _epipolar_pass(st, kp0, kp1, sim, chk.top, c, else_mutual, full_top)
+        _epipolar_pass(st, kp0, kp1, sim, top, c, c["fallback_epipolar_else_mutual"])
     clock.lap("nn")
     name0, name1 = names or (None, None)
     logger.debug(
@@ -234,13 +234,11 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     return radius
 
 
-def _nn_pass(
-    st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1, trusted, full_top=None
-) -> None:
+def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1, trusted) -> None:
     """NN matches among the features that guided matching left unmatched (with
     ``additional_epipolar_px``, and a kept homography: only those consistent with the F of
     the kept NN and verified guided matches, ``trusted``: the kept homographies' verification;
-    ``full_top``: the similarity's top-2 lists, ``TopK``)."""
+    ``top``: the similarity's top-2 lists, ``TopK``)."""
     ratio = c["nn"]["ratio_threshold"]
     if n_kept == 0 and c["fallback_ratio_threshold"] is not None:
         ratio = c["fallback_ratio_threshold"]
@@ -255,7 +253,6 @@ def _nn_pass(
         c["nn"]["distance_threshold"],
         c["nn"]["do_mutual_check"],
         top,
-        full_top,
     )
     add = (a0 >= 0) & (st.m0 < 0)
     px = c["additional_epipolar_px"]
@@ -280,17 +277,14 @@ def _nn_pass(
     st.source[add.numpy()] = SOURCE_ADDITIONAL
 
 
-def _epipolar_pass(
-    st, kp0, kp1, sim: torch.Tensor, top, c: dict, else_mutual=False, full_top=None
-) -> bool:
+def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict, else_mutual=False) -> bool:
     """The epipolar-checked fallback (``ogul.epipolar``) of a pair without a kept homography,
-    on the rows still unmatched; False when it is off or its F has too few inliers (then
-    nothing is set, or with ``else_mutual`` the mutual NN matches)."""
+    on the rows still unmatched (``top``: the similarity's top-2 lists, as the NN pass's); False
+    when it is off or its F has too few inliers (then nothing is set, or with ``else_mutual``
+    the mutual NN matches)."""
     px = c["fallback_epipolar_px"]
     if px is None or not len(kp0) or not len(kp1):
         return False
-    if top is None:  # the lists the NN pass uses too (made once, ``TopK``)
-        top = full_top() if full_top is not None else topk_rows_cols(sim, 2)
     ratio_nn, mutual_nn = full_nn(top, len(kp0), c["fallback_epipolar_ratio"])
     m0 = epipolar_fallback(
         kp0, kp1, ratio_nn, mutual_nn, float(px), int(c["fallback_epipolar_min_inliers"])
