@@ -146,7 +146,8 @@ def run_detection_benchmark(
         classes = tuple(getattr(det, "classes", ("window",)))
         thr = det.score_threshold
         # each class is judged at its own operating threshold where the detector has one
-        class_thr = dict(zip(classes, getattr(det, "class_thresholds", None) or ()))
+        own = dict(zip(classes, getattr(det, "class_thresholds", None) or ()))
+        class_thr = {k: own.get(BOX_CLASSES[k], thr) for k in range(len(BOX_CLASSES))}
         preds, t_total = {}, 0.0
         todo = names + (parts.get("night_render") or [])
         for key in tqdm(todo, desc=f"detect {dname}", leave=False):
@@ -176,8 +177,8 @@ def run_detection_benchmark(
             sp = {k: preds[k] for k in sub}
             entry[part] = {
                 BOX_CLASSES[k]: {
-                    **_class_metrics(sp, gts, masks, k, class_thr.get(BOX_CLASSES[k], thr)),
-                    "score_threshold": class_thr.get(BOX_CLASSES[k], thr),
+                    **_class_metrics(sp, gts, masks, k, class_thr[k]),
+                    "score_threshold": class_thr[k],
                 }
                 for k in known
                 if any((gts[n][1] == k).any() for n in sub)

@@ -19,11 +19,8 @@ def set_threads(n: int) -> None:
 
 
 @contextlib.contextmanager
-def threads(n: int | None) -> Iterator[None]:
-    """Every pool at n threads inside the block, as before after it (None: unchanged)."""
-    if n is None:
-        yield
-        return
+def threads(n: int) -> Iterator[None]:
+    """Every pool at n threads inside the block, as before after it."""
     old_t, old_c = torch.get_num_threads(), cv2.getNumThreads()
     with threadpool_limits(limits=int(n)):
         torch.set_num_threads(int(n))
