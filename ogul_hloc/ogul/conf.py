@@ -50,7 +50,7 @@ default_conf: dict[str, Any] = {
         "nn_check_radius": 20.0,  # agreement: |H(p0) - p1| below this (px)
     },
     "refinement": {  # verified homographies aligned on the images (needs images)
-        "refine": "ecc",  # "ecc" (direct alignment) or None
+        "refine": "ecc",  # "ecc" (direct alignment, ours), "opencv-ecc" (OpenCV's) or None
         "ecc_iterations": 50,  # ECC iterations at the evidence scale
         "ecc_eps": 1e-4,  # ECC convergence (parameter change)
         "ecc_blur": 3,  # Gaussian pre-filter of ECC's images (odd size, px)

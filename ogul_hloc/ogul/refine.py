@@ -1,11 +1,12 @@
 """Pixel-precise refinement of verified box homographies from image evidence.
 
 A box homography is fitted on detector corners (a few pixels of noise each). Here it is refined
-by direct alignment: OpenCV's ECC maximises the correlation of the two supports' contrast-
-normalised gradient magnitudes (invariant to the contrast reversals of day against night) over
-a full homography, starting from the box fit. The result is kept only when the evidence improves
-(``accept_refinement``) and it moves the support by less than ``refine_max_shift``·r_search;
-guided matching then searches within ``r_search_refined`` of its projections.
+by direct alignment: ECC (``ecc_align``, inverse compositional) maximises the correlation of
+the two supports' contrast-normalised gradient magnitudes (invariant to the contrast reversals
+of day against night) over a full homography, starting from the box fit. The result is kept
+only when the evidence improves (``accept_refinement``) and it moves the support by less than
+``refine_max_shift``·r_search; guided matching then searches within ``r_search_refined`` of its
+projections.
 """
 
 from __future__ import annotations
@@ -28,6 +29,108 @@ def _crop(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int]) -> tuple[np.nd
     lo = np.maximum(np.floor(lo).astype(int), 0)
     hi = np.minimum(np.ceil(hi).astype(int), [shape[1] - 1, shape[0] - 1])
     return lo, hi
+
+
+_DX = np.array([[-0.5, 0.0, 0.5]], np.float32)  # the central difference of the gradients
+
+
+def ecc_align(
+    template: np.ndarray,
+    image: np.ndarray,
+    mask: np.ndarray,
+    W: np.ndarray,
+    iterations: int = 50,
+    eps: float = 1e-4,
+    blur: int = 3,
+) -> np.ndarray | None:
+    """W (3, 3; template px to image px) refined by inverse-compositional ECC; None on divergence.
+
+    It maximises the enhanced correlation coefficient (Evangelidis and Psarakis, 2008) between
+    the template and the image warped by W, over the template pixels that W maps into ``mask``
+    at the start. The template's Jacobian and Hessian are computed once, so an iteration is one
+    warp and nine dot products. It stops when the correlation changes by less than ``eps``.
+    """
+    th, tw = template.shape
+    T, I = np.asarray(template, np.float32), np.asarray(image, np.float32)
+    if blur:
+        T, I = cv2.GaussianBlur(T, (blur, blur), 0, 0), cv2.GaussianBlur(I, (blur, blur), 0, 0)
+    W = np.asarray(W, np.float64) / W[2, 2]
+    inverse = cv2.WARP_INVERSE_MAP
+    dom = cv2.warpPerspective(mask.astype(np.uint8), W, (tw, th), flags=cv2.INTER_NEAREST | inverse)
+    dom[[0, -1], :], dom[:, [0, -1]] = 0, 0  # no gradient on the template's border
+    idx = np.flatnonzero(dom)
+    if len(idx) < 256:
+        return None
+    gx = cv2.filter2D(T, -1, _DX).ravel()[idx]
+    gy = cv2.filter2D(T, -1, _DX.T).ravel()[idx]
+    # the warp's parameters act on coordinates centred on the template, of unit half-size
+    L, c = 0.5 * max(th, tw), np.array([(tw - 1) / 2, (th - 1) / 2])
+    u = ((idx % tw).astype(np.float32) - np.float32(c[0])) / np.float32(L)
+    v = ((idx // tw).astype(np.float32) - np.float32(c[1])) / np.float32(L)
+    r = gx * u + gy * v
+    G = np.stack([gx * u, gx * v, gx, gy * u, gy * v, gy, -r * u, -r * v]) * np.float32(L)
+    G -= G.mean(1, keepdims=True)  # the Jacobian of the zero-mean template
+    ir = T.ravel()[idx]
+    ir = ir - ir.mean()
+    try:
+        Hinv = np.linalg.inv((G @ G.T).astype(np.float64))
+    except np.linalg.LinAlgError:
+        return None
+    Gr = (G @ ir).astype(np.float64)
+    ir2 = float(ir @ ir)
+    HGr = Hinv @ Gr
+    lam_n = ir2 - Gr @ HGr
+    N = np.array([[1 / L, 0, -c[0] / L], [0, 1 / L, -c[1] / L], [0, 0, 1.0]])
+    N_inv = np.linalg.inv(N)
+    warped = np.empty((th, tw), np.float32)
+    rho = -1.0
+    for it in range(iterations):
+        cv2.warpPerspective(
+            I, W, (tw, th), dst=warped, flags=cv2.INTER_LINEAR | inverse,
+            borderMode=cv2.BORDER_REPLICATE,
+        )  # fmt: skip
+        iw = warped.ravel()[idx]
+        iw -= iw.mean()
+        iw2, corr = float(iw @ iw), float(ir @ iw)
+        if not (iw2 > 0 and ir2 > 0):
+            return None
+        last, rho = rho, corr / np.sqrt(iw2 * ir2)
+        if it and abs(rho - last) < eps:
+            break
+        Gw = (G @ iw).astype(np.float64)
+        lam_d = corr - Gw @ HGr
+        if not lam_d > 0:  # the step would lower the correlation
+            return None
+        dp = Hinv @ ((lam_n / lam_d) * Gw - Gr)
+        D = np.array([[1 + dp[0], dp[1], dp[2]], [dp[3], 1 + dp[4], dp[5]], [dp[6], dp[7], 1.0]])
+        try:  # the template moved by D: the image warp composes with its inverse
+            W = W @ (N_inv @ np.linalg.inv(D) @ N)
+        except np.linalg.LinAlgError:
+            return None
+        W /= W[2, 2]
+        if not np.isfinite(W).all():
+            return None
+    return W
+
+
+def _opencv_ecc(
+    template: np.ndarray, image: np.ndarray, W: np.ndarray, mask: np.ndarray, conf: dict
+) -> np.ndarray | None:
+    """``ecc_align``'s W by OpenCV's forward-additive ECC; None when it fails."""
+    crit = (
+        cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
+        conf["ecc_iterations"],
+        conf["ecc_eps"],
+    )
+    try:
+        _, W = cv2.findTransformECC(
+            np.ascontiguousarray(template), np.ascontiguousarray(image),
+            W.astype(np.float32), cv2.MOTION_HOMOGRAPHY, crit, mask, int(conf["ecc_blur"]),
+        )  # fmt: skip
+    except cv2.error as e:
+        logger.debug(f"ECC refinement failed: {e}")
+        return None
+    return W.astype(np.float64) if np.isfinite(W).all() else None
 
 
 def ecc_refine(
@@ -60,28 +163,16 @@ def ecc_refine(
         return None
     # ECC's warp maps template pixels to input pixels: the inverse of H between the crops
     W = S @ translation(-lo0) @ np.linalg.inv(H) @ translation(lo1) @ np.linalg.inv(S)
-    W = (W / W[2, 2]).astype(np.float32)
-    crit = (
-        cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
-        conf["ecc_iterations"],
-        conf["ecc_eps"],
-    )
-    try:
-        _, W = cv2.findTransformECC(
-            np.ascontiguousarray(template),
-            np.ascontiguousarray(image),
-            W,
-            cv2.MOTION_HOMOGRAPHY,
-            crit,
-            mask,
-            int(conf["ecc_blur"]),
+    W = W / W[2, 2]
+    if conf["refine"] == "opencv-ecc":
+        W = _opencv_ecc(template, image, W, mask, conf)
+    else:
+        W = ecc_align(
+            template, image, mask, W, conf["ecc_iterations"], conf["ecc_eps"], conf["ecc_blur"]
         )
-    except cv2.error as e:
-        logger.debug(f"ECC refinement failed: {e}")
+    if W is None:
         return None
-    if not np.isfinite(W).all():
-        return None
-    W = np.linalg.inv(S) @ W.astype(np.float64) @ S
+    W = np.linalg.inv(S) @ W @ S
     H_new = translation(lo1) @ np.linalg.inv(W) @ translation(-lo0)
     return H_new / H_new[2, 2] if abs(H_new[2, 2]) > 1e-12 else None
 
@@ -94,7 +185,7 @@ def refine_homography(
     conf: dict,
 ) -> tuple[np.ndarray, bool]:
     """(H refined, True) when the refinement is accepted, else (H, False)."""
-    if conf.get("refine") != "ecc" or ev0 is None or ev1 is None:
+    if conf.get("refine") not in ("ecc", "opencv-ecc") or ev0 is None or ev1 is None:
         return H, False
     H_new = ecc_refine(ev0, ev1, H, poly0, conf)
     if H_new is None:

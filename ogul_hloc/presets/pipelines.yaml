@@ -286,3 +286,11 @@ sift+ogul-mser: {base: sift+ogul, objects: mser-raw}
 sift+ogul-rawdesc: {base: sift+ogul, objects: windownet-raw}
 sift+ogul-aliked-desc: {base: sift+ogul, objects: windownet-aliked}
 sift+ogul-avgpool: {base: sift+ogul, objects: windownet-aliked-avg}
+# issue 27, session 2026-12-24b: refinement by OpenCV's forward-additive ECC (the aligner before
+# ogul.refine.ecc_align, which is inverse compositional), to measure the two side by side
+sift+ogul-cvecc:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-cvecc, model: {refine: opencv-ecc}}
+aliked+ogul-cvecc:
+  base: aliked+ogul
+  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-cvecc, model: {refine: opencv-ecc}}
