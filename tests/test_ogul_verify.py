@@ -21,7 +21,7 @@ from ogul_hloc.ogul.object_matching import (
     score_hypotheses,
     top_k_stable,
 )
-from ogul_hloc.ogul.refine import REFINE_DEFAULTS, refine_homography
+from ogul_hloc.ogul.refine import REFINE_DEFAULTS, ecc_align, refine_homography
 from ogul_hloc.ogul.verify import (
     STATUS_UNVERIFIED,
     dilated_polygon,
@@ -127,13 +127,14 @@ def test_feature_evidence_rejects_a_one_window_shift():
     assert out["verified"].tolist() == [True, False]
 
 
-def test_ecc_refinement_reduces_the_error_of_a_perturbed_homography(facade_pair):
+@pytest.mark.parametrize("aligner", ["ecc", "opencv-ecc"])
+def test_ecc_refinement_reduces_the_error_of_a_perturbed_homography(facade_pair, aligner):
     p = facade_pair
     ev0, ev1 = image_evidence(p["img0"], 0.5), image_evidence(p["img1"], 0.5)
     hull = convex_hull(p["q0"][[7, 8, 9, 13, 14, 15]].reshape(-1, 2))
     poly = dilated_polygon(hull, 0.25, 10.0)
     rng = np.random.default_rng(0)
-    conf = _conf(**REFINE_DEFAULTS)
+    conf = _conf(**{**REFINE_DEFAULTS, "refine": aligner})
     errs = []
     for _ in range(3):  # the box corners moved by up to 4 px: a detector's box fit
         noisy = p["q1"][[7, 8, 9, 13, 14, 15]] + rng.uniform(-4, 4, (6, 4, 2))
@@ -146,6 +147,31 @@ def test_ecc_refinement_reduces_the_error_of_a_perturbed_homography(facade_pair)
         assert ok and after < 0.5 * before and after < 1.5
     # without images nothing is refined
     assert refine_homography(None, None, p["H"], poly, conf) == (p["H"], False)
+
+
+def test_ecc_align_recovers_a_known_homography_across_a_contrast_change():
+    rng = np.random.default_rng(3)
+    noise = cv2.GaussianBlur(rng.random((200, 240), dtype=np.float32), (0, 0), 2.5)
+    image = 255 * (noise - noise.min()) / np.ptp(noise)
+    H = np.array([[1.03, 0.02, 4.0], [-0.015, 0.98, -3.0], [1e-4, -5e-5, 1.0]])  # template to image
+    # the template: the image seen through H, darker, contrast reversed, with noise
+    template = 200 - 0.6 * cv2.warpPerspective(
+        image, H, (240, 200), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
+    )
+    template += rng.normal(0, 2, template.shape).astype(np.float32)
+    mask = np.zeros(image.shape, np.uint8)
+    mask[30:-30, 30:-30] = 1
+    start = _translation([2.5, -2.0]) @ H  # 3 px off
+    pts = np.array([[40.0, 40], [200, 40], [200, 160], [40, 160]])
+
+    def err(W):
+        return np.abs(cv2.perspectiveTransform(pts[None], W)[0] - cv2.perspectiveTransform(
+            pts[None], H)[0]).max()  # fmt: skip
+
+    # ECC correlates: a contrast reversal is an anticorrelation it cannot climb, so it diverges
+    assert ecc_align(template, image, mask, start) is None
+    W = ecc_align(-template, image, mask, start)
+    assert err(start) > 2.5 and err(W) < 0.05
 
 
 def test_unverified_homography_never_replaces_an_nn_match():
