@@ -24,9 +24,11 @@ from ogul_hloc.ogul.object_matching import (
 from ogul_hloc.ogul.refine import REFINE_DEFAULTS, ecc_align, refine_homography
 from ogul_hloc.ogul.verify import (
     STATUS_UNVERIFIED,
+    contrast_weight,
     dilated_polygon,
     guided_with_trust,
     image_evidence,
+    orientation_field,
     score_candidates,
 )
 from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
@@ -172,6 +174,15 @@ def test_ecc_align_recovers_a_known_homography_across_a_contrast_change():
     assert ecc_align(template, image, mask, start) is None
     W = ecc_align(-template, image, mask, start)
     assert err(start) > 2.5 and err(W) < 0.05
+
+
+def test_contrast_weight_is_the_magnitude_of_the_orientation_field(facade_pair):
+    gray = facade_pair["img0"].astype(np.float32)
+    w = contrast_weight(gray)
+    assert w.dtype == np.float32 and w.shape == gray.shape
+    np.testing.assert_allclose(w, np.abs(orientation_field(gray)), atol=1e-6)
+    # flat wall: no weight; the weight saturates below 1 on the boxes' edges
+    assert w.min() == 0.0 and 0.5 < w.max() < 1.0
 
 
 def test_unverified_homography_never_replaces_an_nn_match():

@@ -17,7 +17,7 @@ import numpy as np
 from .. import logger
 from .conf import stage_defaults
 from .homography import homography_ok, project, translation
-from .verify import ImageEvidence, orientation_field, orientation_scores
+from .verify import ImageEvidence, contrast_weight, orientation_scores
 
 # refinement's defaults (keys documented in ``ogul.conf.default_conf``)
 REFINE_DEFAULTS = stage_defaults("refinement")
@@ -155,7 +155,7 @@ def ecc_refine(
     if s < 1.0:
         crop1 = cv2.resize(crop1, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
         crop0 = cv2.resize(crop0, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-    template, image = np.abs(orientation_field(crop1)), np.abs(orientation_field(crop0))
+    template, image = contrast_weight(crop1), contrast_weight(crop0)
     # the mask marks the valid pixels of the input image (image 0): its support
     mask = np.zeros(image.shape, np.uint8)
     cv2.fillPoly(mask, [np.round((poly0 - lo0) * s).astype(np.int32)], 1)

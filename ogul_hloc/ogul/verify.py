@@ -78,12 +78,9 @@ def candidate_diagnostics(
 # ---------------------------------------------------------------------------------------------
 
 
-def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
-    """Doubled-angle gradient orientation field (H, W) complex64, locally contrast-normalised.
-
-    z = exp(2iθ)·m / (m + local mean of m): a contrast reversal (a window lit at night, dark by
-    day) keeps z, and the weight saturates so that bright lights do not dominate.
-    """
+def _gradients(gray: np.ndarray, sigma: float, norm_size: int) -> tuple[np.ndarray, ...]:
+    """Sobel gradients gx, gy, their squared magnitude and its locally normalised weight
+    m / (m + local mean of m) of the grey image blurred by sigma."""
     g = np.asarray(gray, np.float32)
     if sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), sigma)
@@ -91,9 +88,24 @@ def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     m2 = gx * gx + gy * gy
     m = np.sqrt(m2)
-    w = m / (m + cv2.blur(m, (norm_size, norm_size)) + 1e-3)
+    return gx, gy, m2, m / (m + cv2.blur(m, (norm_size, norm_size)) + 1e-3)
+
+
+def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
+    """Doubled-angle gradient orientation field (H, W) complex64, locally contrast-normalised.
+
+    z = exp(2iθ)·m / (m + local mean of m): a contrast reversal (a window lit at night, dark by
+    day) keeps z, and the weight saturates so that bright lights do not dominate.
+    """
+    gx, gy, m2, w = _gradients(gray, sigma, norm_size)
     z = ((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)
     return (z * w).astype(np.complex64)
+
+
+def contrast_weight(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
+    """|orientation_field(gray)| (H, W) float32, without forming the complex field."""
+    _, _, m2, w = _gradients(gray, sigma, norm_size)
+    return w * (m2 / (m2 + 1e-6))
 
 
 @dataclass
