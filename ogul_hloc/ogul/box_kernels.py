@@ -65,16 +65,19 @@ def lookup_labels(
 @numba.njit(cache=True, error_model="numpy")
 def _under_probes(
     pq: np.ndarray,
-    labels: np.ndarray,
+    flat: np.ndarray,
+    h: int,
+    w: int,
     origin: np.ndarray,
     cell: float,
     valid1: np.ndarray,
     found: np.ndarray,
 ) -> int:
-    """The valid boxes of the label map under a quad's centre and its points halfway to the
-    corners, each once and in increasing order, into ``found``; returns how many."""
-    n_layers, h, w = labels.shape
-    flat = labels.reshape(n_layers, h * w)
+    """The valid boxes of the (layers, h * w) label map ``flat`` under a quad's centre and its
+    points halfway to the corners, each once and in increasing order, into ``found``; returns
+    how many. A cell's layers are filled from the first (``BoxIndex``): its first free layer
+    ends its boxes."""
+    n_layers = flat.shape[0]
     cx = (((pq[0, 0] + pq[1, 0]) + pq[2, 0]) + pq[3, 0]) / 4
     cy = (((pq[0, 1] + pq[1, 1]) + pq[2, 1]) + pq[3, 1]) / 4
     n = 0
@@ -85,7 +88,9 @@ def _under_probes(
             continue
         for layer in range(n_layers):
             j = flat[layer, c]
-            if j < 0 or not valid1[j]:
+            if j < 0:
+                break
+            if not valid1[j]:
                 continue
             m = n  # insert j in order, once
             while m > 0 and found[m - 1] > j:
@@ -131,7 +136,9 @@ def score_pairs(
     use_classes = len(class0) > 0
     pq = np.empty((4, 2))
     work, order = np.empty((5, 24)), np.empty(24, np.int64)
-    found = np.empty(5 * labels.shape[0], np.int64)
+    n_layers, h1, w1 = labels.shape
+    flat = labels.reshape(n_layers, h1 * w1)  # (once: a reshape per projection costs more)
+    found = np.empty(5 * n_layers, np.int64)
     cap = 64
     hyp, i0s, i1s = np.empty(cap, np.int64), np.empty(cap, np.int64), np.empty(cap, np.int64)
     ious = np.empty(cap)
@@ -156,7 +163,7 @@ def score_pairs(
             if not (bx1 > reach[0] and by1 > reach[1] and bx0 < reach[2] and by0 < reach[3]):
                 continue
             area0 = quad_area(pq)
-            n_found = _under_probes(pq, labels, origin, cell, valid1, found)
+            n_found = _under_probes(pq, flat, h1, w1, origin, cell, valid1, found)
             for f in range(n_found):
                 j = found[f]
                 if use_classes and class0[i0] != class1[j]:
@@ -175,6 +182,36 @@ def score_pairs(
                 hyp[n_out], i0s[n_out], i1s[n_out], ious[n_out] = h, i0, j, iou
                 n_out += 1
     return hyp[:n_out].copy(), i0s[:n_out].copy(), i1s[:n_out].copy(), ious[:n_out].copy()
+
+
+@numba.njit(cache=True, error_model="numpy")
+def top_k_rows(sim: np.ndarray, k: int) -> np.ndarray:
+    """(M, min(k, N)) each row's largest columns of (M, N) ``sim``, largest first, the lower
+    column first on ties and NaN last: the order of ``np.argsort(-sim, kind="stable")``."""
+    m, n = sim.shape
+    k = max(min(k, n), 0)
+    out = np.empty((m, k), np.int64)
+    vals = np.empty(k)
+    for r in range(m if k > 0 else 0):
+        filled = 0
+        for j in range(n):
+            v = sim[r, j]
+            if filled == k:  # j goes in only before the last kept column (ties: after it)
+                last = vals[k - 1]
+                if not (v > last or (np.isnan(last) and not np.isnan(v))):
+                    continue
+                pos = k - 1
+            else:
+                pos = filled
+                filled += 1
+            while pos > 0:
+                prev = vals[pos - 1]
+                if not (v > prev or (np.isnan(prev) and not np.isnan(v))):
+                    break
+                vals[pos], out[r, pos] = prev, out[r, pos - 1]
+                pos -= 1
+            vals[pos], out[r, pos] = v, j
+    return out
 
 
 @numba.njit(cache=True, error_model="numpy")
@@ -211,6 +248,7 @@ def warm_up() -> float:
             np.array([-1.0, -1]), 2.0, none, none, 0.5
         )  # fmt: skip
         greedy_pairs(r[0], r[1], r[2], np.argsort(-r[3], kind="stable"), 2, 2, 2)
+        top_k_rows(np.zeros((2, 2)), 1)
         lookup_labels(q[0], labels, np.array([-1.0, -1]), 2.0)
         valid_quads(q, 1e-6), iou_pairs(q, q), intersection_areas(q, q)
         homographies_ok(H, q, 8.0, 50.0), quad_homographies(q, q)

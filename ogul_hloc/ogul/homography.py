@@ -137,7 +137,8 @@ def fit_homographies(
     """
     p0 = np.ascontiguousarray(p0, np.float64)
     p1 = np.ascontiguousarray(p1, np.float64)
-    m = np.asarray(mask, bool) & np.isfinite(p0).all(-1) & np.isfinite(p1).all(-1)
+    finite = np.isfinite(p0) & np.isfinite(p1)  # (an x & y of views: .all(-1) is slower)
+    m = np.asarray(mask, bool) & finite[..., 0] & finite[..., 1]
     ata, T0, T1 = dlt_normal_equations(p0, p1, m)
     _, v = np.linalg.eigh(ata)  # eigenvalues ascending: the null vector first
     H = np.linalg.inv(T1) @ v[..., :, 0].reshape(-1, 3, 3) @ T0

@@ -10,7 +10,7 @@ from .. import logger
 from ..geometry.quads import is_valid_quad, quads_to_boxes
 from ..utils.classes import WINDOW
 from .box_index import BoxIndex
-from .box_kernels import greedy_pairs, score_pairs
+from .box_kernels import greedy_pairs, score_pairs, top_k_rows
 from .conf import stage_defaults
 from .homography import (
     fit_homographies,
@@ -49,21 +49,10 @@ def _normalize_desc(d: np.ndarray) -> np.ndarray:
 
 
 def top_k_stable(sim: np.ndarray, k: int) -> np.ndarray:
-    """Each row's k largest columns, largest first and the lower column first on ties.
-
-    The same as ``np.argsort(-sim, axis=1, kind="stable")[:, :k]``, from a partition: only the
-    rows with a tie at their k-th value are sorted in full.
-    """
-    neg = -np.asarray(sim, np.float64)
-    if k >= neg.shape[1] or len(neg) == 0:
-        return np.argsort(neg, axis=1, kind="stable")[:, :k]
-    part = np.argpartition(neg, k - 1, axis=1)[:, :k]
-    vals = np.take_along_axis(neg, part, 1)
-    top = np.take_along_axis(part, np.lexsort((part, vals), axis=1), 1)
-    tie = (neg <= vals.max(1, keepdims=True)).sum(1) > k  # a k-th value shared outside part
-    if tie.any():
-        top[tie] = np.argsort(neg[tie], axis=1, kind="stable")[:, :k]
-    return top
+    """Each row's k largest columns, largest first and the lower column first on ties: the
+    same as ``np.argsort(-sim, axis=1, kind="stable")[:, :k]`` (compiled,
+    ``box_kernels.top_k_rows``)."""
+    return top_k_rows(np.ascontiguousarray(sim, np.float64), int(k))
 
 
 def box_hypotheses(
@@ -327,11 +316,16 @@ def _local_optimization(
                 seen[key] = c
         if not active:
             break
-        # corners of each active candidate's support, padded by repeating its first box
-        n = max(len(out[c][0]) for c in active)
-        sel0 = np.stack([np.resize(out[c][0], n) for c in active])
-        sel1 = np.stack([np.resize(out[c][1], n) for c in active])
-        mask = np.repeat(np.arange(n)[None] < [[len(out[c][0])] for c in active], 4, axis=1)
+        # corners of each active candidate's support, padded by repeating its boxes in order
+        # (np.resize's padding; box 0 for an empty support)
+        lens = np.array([len(out[c][0]) for c in active], np.int64)
+        n = int(lens.max())
+        flat = np.arange(n)[None] % np.maximum(lens, 1)[:, None] + (np.cumsum(lens) - lens)[:, None]
+        flat[lens == 0] = lens.sum()
+        zero = [np.zeros(1, np.int64)]
+        sel0 = np.concatenate([out[c][0] for c in active] + zero)[flat]
+        sel1 = np.concatenate([out[c][1] for c in active] + zero)[flat]
+        mask = np.repeat(np.arange(n)[None] < lens[:, None], 4, axis=1)
         pts0 = q0[sel0].reshape(len(active), -1, 2)
         H_fit, ok = fit_homographies(pts0, q1[sel1].reshape(len(active), -1, 2), mask)
         ok[ok] &= homography_ok(H_fit[ok], pts0[ok], **lim)
@@ -343,12 +337,14 @@ def _local_optimization(
             fits, q0, q1, conf["iou_threshold"], free0, free1, index1=index1, classes=classes
         )
         keep = greedy_one_to_one(hyp, i0, i1, iou, len(fits), len(q0), len(q1))
-        hyp, i0, i1, iou = hyp[keep], i0[keep], i1[keep], iou[keep]
+        i0, i1, iou = i0[keep], i1[keep], iou[keep]
+        # the kept pairs are by hypothesis: each fit's support is one slice
+        ends = np.cumsum(np.bincount(hyp[keep], minlength=len(fits))).tolist()
         active = []
         for h, c in enumerate(ids):
-            sel = hyp == h
-            if sel.sum() > len(out[c][0]):
-                out[c] = (i0[sel], i1[sel], float(iou[sel].sum()))
+            s, e = ends[h - 1] if h else 0, ends[h]
+            if e - s > len(out[c][0]):
+                out[c] = (i0[s:e], i1[s:e], float(iou[s:e].sum()))
                 active.append(c)
     for c in sorted(alias):  # representatives come first, so chains resolve in order
         out[c] = out[alias[c]]
@@ -421,8 +417,9 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
     """
     hyp, i0, i1, iou = scored
     cands = []
+    hyp_kept = hyp[keep]
     for cand in ranked:
-        sel = keep[hyp[keep] == cand]
+        sel = keep[hyp_kept == cand]
         cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
     los = _local_optimization(cands, q0, q1, free0, free1, conf, index1, classes)
     anchors = [int(anchor_classes(np.zeros(len(lo[0])), lo[0], classes, 1)[0]) for lo in los]
