@@ -11,14 +11,15 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .box_kernels import lookup_labels
+from .box_kernels import alone_boxes, lookup_labels, stack_box
 
 
 class BoxIndex:
     """Label map of (M, 4, 2) quads: ``lookup(points) -> (P, layers) box indices or -1``.
 
     Overlapping boxes (a window inside a larger detection) get one label layer each where they
-    overlap: layers are added as the overlaps need them (``layers`` to start with).
+    overlap: a cell's layers hold the boxes covering it in increasing order, then -1; layers
+    are added as the overlaps need them (``layers`` to start with).
     """
 
     def __init__(
@@ -42,31 +43,22 @@ class BoxIndex:
         pts = np.round((q[ids] - self.origin) / self.cell).astype(np.int32)  # (B, 4, 2) cells
         p0, p1 = pts.min(1), pts.max(1) + 1
         # a box whose cell bounds meet no earlier box's lies on free cells of layer 0: it is
-        # drawn there directly (the same cells as through its own mask)
-        meets = (p0[:, None, 0] < p1[None, :, 0]) & (p0[None, :, 0] < p1[:, None, 0])
-        meets &= (p0[:, None, 1] < p1[None, :, 1]) & (p0[None, :, 1] < p1[:, None, 1])
-        alone = ~np.tril(meets, -1).any(1)
-        for b, k in enumerate(ids):
+        # drawn there directly; any other is drawn apart, then stacked cell by cell
+        alone = alone_boxes(p0, p1).tolist()
+        first, drawn = labels[0], None
+        for b, k in enumerate(ids.tolist()):
             if alone[b]:
-                cv2.fillConvexPoly(labels[0], pts[b], int(k))
+                cv2.fillConvexPoly(first, pts[b], k)
                 continue
-            (x0, y0), (x1, y1) = p0[b], p1[b]
-            mask = np.zeros((y1 - y0, x1 - x0), np.uint8)
-            cv2.fillConvexPoly(mask, pts[b] - p0[b], 1)
-            mask = mask.view(bool)
-            layer = 0
-            while True:  # the first free layer of each cell
-                if layer == len(labels):
-                    labels = np.concatenate([labels, np.full_like(labels[:1], -1)])
-                crop = labels[layer, y0:y1, x0:x1]
-                free = crop < 0
-                if free.all() or not (mask & ~free).any():  # every cell of the box is free here
-                    crop[mask] = k
-                    break
-                free &= mask
-                crop[free] = k
-                mask &= ~free
-                layer += 1
+            if drawn is None:
+                drawn = np.full(labels.shape[1:], -1, np.int32)
+            cv2.fillConvexPoly(drawn, pts[b], k)
+            need = stack_box(labels, drawn, p0[b], p1[b], k)  # the first free layer of each cell
+            if need > len(labels):
+                more = np.full((need - len(labels),) + labels.shape[1:], -1, np.int32)
+                labels = np.concatenate([labels, more])
+                first = labels[0]
+                stack_box(labels, drawn, p0[b], p1[b], k)
         self.labels = labels
 
     def lookup(self, points: np.ndarray) -> np.ndarray:

@@ -63,6 +63,46 @@ def lookup_labels(
 
 
 @numba.njit(cache=True, error_model="numpy")
+def alone_boxes(p0: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """(B,) whether each box's cell bounds [p0, p1) (B, 2) meet no earlier box's."""
+    alone = np.ones(len(p0), np.bool_)
+    for b in range(len(p0)):
+        for a in range(b):
+            if p0[a, 0] < p1[b, 0] and p0[b, 0] < p1[a, 0]:
+                if p0[a, 1] < p1[b, 1] and p0[b, 1] < p1[a, 1]:
+                    alone[b] = False
+                    break
+    return alone
+
+
+@numba.njit(cache=True, error_model="numpy")
+def stack_box(labels: np.ndarray, drawn: np.ndarray, lo: np.ndarray, hi: np.ndarray, k: int) -> int:
+    """Box k's cells (``drawn == k`` within [lo, hi), x then y) onto each cell's first free
+    layer of ``labels`` (L, h, w), cleared from ``drawn``; returns the layers that needs (when
+    more than L, nothing is changed)."""
+    n_layers = labels.shape[0]
+    need = 0
+    for y in range(lo[1], hi[1]):
+        for x in range(lo[0], hi[0]):
+            if drawn[y, x] == k:
+                d = 0
+                while d < n_layers and labels[d, y, x] >= 0:
+                    d += 1
+                need = max(need, d + 1)
+    if need > n_layers:
+        return need
+    for y in range(lo[1], hi[1]):
+        for x in range(lo[0], hi[0]):
+            if drawn[y, x] == k:
+                d = 0
+                while labels[d, y, x] >= 0:
+                    d += 1
+                labels[d, y, x] = k
+                drawn[y, x] = -1
+    return need
+
+
+@numba.njit(cache=True, error_model="numpy")
 def _under_probes(
     pq: np.ndarray,
     flat: np.ndarray,
@@ -249,6 +289,8 @@ def warm_up() -> float:
         )  # fmt: skip
         greedy_pairs(r[0], r[1], r[2], np.argsort(-r[3], kind="stable"), 2, 2, 2)
         top_k_rows(np.zeros((2, 2)), 1)
+        cells = np.array([[0, 0], [1, 1]], np.int32)
+        alone_boxes(cells, cells + 2), stack_box(labels, labels[0].copy(), cells[0], cells[1], 0)
         lookup_labels(q[0], labels, np.array([-1.0, -1]), 2.0)
         valid_quads(q, 1e-6), iou_pairs(q, q), intersection_areas(q, q)
         homographies_ok(H, q, 8.0, 50.0), quad_homographies(q, q)
