@@ -62,9 +62,33 @@ def sum24(v: np.ndarray) -> float:
 
 
 @numba.njit(cache=True, error_model="numpy")
+def edge_tolerances(q: np.ndarray, tol: np.ndarray) -> None:
+    """The side tests' tolerances of a (4, 2) quad's edges, -(edge length * EPS), into tol (4,)."""
+    for i in range(4):
+        n = (i + 1) % 4
+        tol[i] = -(math.hypot(q[n, 0] - q[i, 0], q[n, 1] - q[i, 1]) * EPS)
+
+
+@numba.njit(cache=True, error_model="numpy")
 def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.ndarray) -> float:
     """Area of the intersection of two convex CCW (4, 2) quads (scratch: work (5, 24) float,
-    order (24,) int).
+    order (24,) int): ``intersection_area_tol`` with their ``edge_tolerances``."""
+    tol_a, tol_b = work[3, 16:20], work[3, 20:24]  # (read before the area overwrites them)
+    edge_tolerances(a, tol_a)
+    edge_tolerances(b, tol_b)
+    return intersection_area_tol(a, b, tol_a, tol_b, work, order)
+
+
+@numba.njit(cache=True, error_model="numpy")
+def intersection_area_tol(
+    a: np.ndarray,
+    b: np.ndarray,
+    tol_a: np.ndarray,
+    tol_b: np.ndarray,
+    work: np.ndarray,
+    order: np.ndarray,
+) -> float:
+    """``intersection_area`` given both quads' ``edge_tolerances`` tol_a, tol_b (4,).
 
     The intersection is the convex hull of the vertices of each quad inside the other and of
     the edge-edge crossings (at most 24 candidates): sorted by angle around their mean (absent
@@ -73,13 +97,10 @@ def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.
     px, py, ang, term = work[0], work[1], work[2], work[3]
     ok = work[4]  # 1.0 where a candidate is present
     eax, eay, ebx, eby = term[0:4], term[4:8], term[8:12], term[12:16]  # (term: free till the end)
-    tol_a, tol_b = term[16:20], term[20:24]
-    for i in range(4):  # edge vectors and the tolerance of the side tests
+    for i in range(4):  # edge vectors
         n = (i + 1) % 4
         eax[i], eay[i] = a[n, 0] - a[i, 0], a[n, 1] - a[i, 1]
         ebx[i], eby[i] = b[n, 0] - b[i, 0], b[n, 1] - b[i, 1]
-        tol_a[i] = -(math.hypot(eax[i], eay[i]) * EPS)
-        tol_b[i] = -(math.hypot(ebx[i], eby[i]) * EPS)
     for i in range(4):  # a's vertex i inside b (left of or on every edge of b), and b's in a
         inside_a, inside_b = True, True
         for j in range(4):
@@ -132,8 +153,13 @@ def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.
 @numba.njit(cache=True, error_model="numpy")
 def iou_pair(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.ndarray) -> float:
     """IoU of two convex positively oriented (4, 2) quads (scratch: see intersection_area)."""
-    inter = intersection_area(a, b, work, order)
-    union = (quad_area(a) + quad_area(b)) - inter
+    return iou_of(intersection_area(a, b, work, order), quad_area(a), quad_area(b))
+
+
+@numba.njit(cache=True, error_model="numpy")
+def iou_of(inter: float, area_a: float, area_b: float) -> float:
+    """IoU of two quads of areas area_a, area_b whose intersection has area inter."""
+    union = (area_a + area_b) - inter
     return inter / max(union, 1e-12) if union > 0 else 0.0
 
 

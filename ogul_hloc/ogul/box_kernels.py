@@ -14,8 +14,10 @@ import numba
 import numpy as np
 
 from ..geometry.quad_kernels import (
+    edge_tolerances,
+    intersection_area_tol,
     intersection_areas,
-    iou_pair,
+    iou_of,
     iou_pairs,
     quad_area,
     quad_is_valid,
@@ -169,9 +171,10 @@ def score_pairs(
     quad must be in front (w > 0), meet the bounds ``reach`` of the boxes and be valid.
     """
     m1 = len(quads1)
-    area1 = np.empty(m1)
+    area1, tol1, tol0 = np.empty(m1), np.empty((m1, 4)), np.empty(4)
     for j in range(m1):
         area1[j] = quad_area(quads1[j])
+        edge_tolerances(quads1[j], tol1[j])
     ratio = iou_threshold / (1 + iou_threshold)
     use_classes = len(class0) > 0
     pq = np.empty((4, 2))
@@ -204,6 +207,7 @@ def score_pairs(
                 continue
             area0 = quad_area(pq)
             n_found = _under_probes(pq, flat, h1, w1, origin, cell, valid1, found)
+            tol0_ready = False  # (the projection's edge tolerances, at its first IoU)
             for f in range(n_found):
                 j = found[f]
                 if use_classes and class0[i0] != class1[j]:
@@ -213,7 +217,11 @@ def score_pairs(
                 bound = ux * uy
                 if not (bound > ratio * (area0 + area1[j]) and bound > 0):
                     continue
-                iou = iou_pair(pq, quads1[j], work, order)
+                if not tol0_ready:
+                    edge_tolerances(pq, tol0)
+                    tol0_ready = True
+                inter = intersection_area_tol(pq, quads1[j], tol0, tol1[j], work, order)
+                iou = iou_of(inter, area0, area1[j])
                 if not iou > iou_threshold:
                     continue
                 if n_out == len(hyp):

@@ -143,8 +143,9 @@ def fit_homographies(
     _, v = np.linalg.eigh(ata)  # eigenvalues ascending: the null vector first
     H = np.linalg.inv(T1) @ v[..., :, 0].reshape(-1, 3, 3) @ T0
     H = H / _scale(H)[:, None, None]
-    ok = (m.sum(1) >= 4) & np.isfinite(H).all((1, 2))
-    return np.nan_to_num(H), ok
+    finite = np.isfinite(H).all((1, 2))
+    ok = (m.sum(1) >= 4) & finite
+    return (H if finite.all() else np.nan_to_num(H)), ok
 
 
 def homography_ok(

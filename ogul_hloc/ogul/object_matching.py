@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -44,7 +45,8 @@ class BoxMatches:
 
 
 def _normalize_desc(d: np.ndarray) -> np.ndarray:
-    d = np.nan_to_num(np.asarray(d, np.float64))
+    d = np.asarray(d, np.float64)
+    d = d if np.isfinite(d).all() else np.nan_to_num(d)
     return d / np.maximum(np.linalg.norm(d, axis=0, keepdims=True), 1e-12)
 
 
@@ -305,8 +307,11 @@ def _local_optimization(
     alias: dict[int, int] = {}  # a candidate with the same box pairs as an earlier one
     for _ in range(int(conf["lo_iterations"])):
         seen: dict[bytes, int] = {}
+        sizes = Counter(len(out[c][0]) for c in active)
         for c in list(active):
             b0, b1 = out[c][0], out[c][1]
+            if sizes[len(b0)] == 1:  # no other candidate has as many pairs: none is the same
+                continue
             o = np.lexsort((b1, b0))
             key = np.stack([b0[o], b1[o]]).tobytes()
             if key in seen:
@@ -328,11 +333,14 @@ def _local_optimization(
         mask = np.repeat(np.arange(n)[None] < lens[:, None], 4, axis=1)
         pts0 = q0[sel0].reshape(len(active), -1, 2)
         H_fit, ok = fit_homographies(pts0, q1[sel1].reshape(len(active), -1, 2), mask)
-        ok[ok] &= homography_ok(H_fit[ok], pts0[ok], **lim)
-        ids = [c for c, good in zip(active, ok) if good]
+        if ok.all():  # (no copies)
+            ok &= homography_ok(H_fit, pts0, **lim)
+        else:
+            ok[ok] &= homography_ok(H_fit[ok], pts0[ok], **lim)
+        ids = [c for c, good in zip(active, ok.tolist()) if good]
         if not ids:
             break
-        fits = H_fit[ok]
+        fits = H_fit if len(ids) == len(ok) else H_fit[ok]
         hyp, i0, i1, iou = score_hypotheses(
             fits, q0, q1, conf["iou_threshold"], free0, free1, index1=index1, classes=classes
         )
