@@ -11,6 +11,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..geometry.quads import quads_to_boxes
 from .box_kernels import alone_boxes, lookup_labels, stack_box
 
 
@@ -33,6 +34,7 @@ class BoxIndex:
         valid = np.ones(len(q), bool) if valid is None else np.asarray(valid, bool)
         ids = np.nonzero(valid & np.isfinite(q).all((1, 2)))[0]
         self.cell = float(cell)
+        self.bounds = quads_to_boxes(q)  # (M, 4) x0, y0, x1, y1 of every quad
         if len(ids) == 0:
             self.origin, self.labels = np.zeros(2), -np.ones((1, 1, 1), np.int32)
             return

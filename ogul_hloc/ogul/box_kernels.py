@@ -154,7 +154,6 @@ def score_pairs(
     quads1: np.ndarray,
     valid1: np.ndarray,
     box1: np.ndarray,
-    reach: np.ndarray,
     labels: np.ndarray,
     origin: np.ndarray,
     cell: float,
@@ -168,13 +167,19 @@ def score_pairs(
     Candidates i1 are the ``valid1`` boxes of the label map (``BoxIndex.labels``, origin, cell)
     under the projection's probes, of the same class (class0 (M0,) / class1 (M1,); empty: no
     classes) and whose bounds ``box1`` overlap enough (``quads.may_exceed_iou``); the projected
-    quad must be in front (w > 0), meet the bounds ``reach`` of the boxes and be valid.
+    quad must be in front (w > 0), meet the bounds of the ``valid1`` boxes and be valid.
     """
     m1 = len(quads1)
     area1, tol1, tol0 = np.empty(m1), np.empty((m1, 4)), np.empty(4)
+    reach = np.array([np.inf, np.inf, -np.inf, -np.inf])  # x0, y0, x1, y1 of the valid boxes
     for j in range(m1):
         area1[j] = quad_area(quads1[j])
         edge_tolerances(quads1[j], tol1[j])
+        for k in range(4):  # (a NaN bound makes the reach NaN, as numpy's min / max do)
+            v = box1[j, k]
+            if valid1[j] and not np.isnan(reach[k]):
+                if np.isnan(v) or (v < reach[k] if k < 2 else v > reach[k]):
+                    reach[k] = v
     ratio = iou_threshold / (1 + iou_threshold)
     use_classes = len(class0) > 0
     pq = np.empty((4, 2))
@@ -292,8 +297,8 @@ def warm_up() -> float:
         none = np.zeros(0, np.int64)
         box = np.array([[0.0, 0, 4, 4], [1, 1, 5, 5]])
         r = score_pairs(
-            H, q, np.arange(2), q, np.ones(2, bool), box, np.array([0.0, 0, 5, 5]), labels,
-            np.array([-1.0, -1]), 2.0, none, none, 0.5
+            H, q, np.arange(2), q, np.ones(2, bool), box, labels, np.array([-1.0, -1]), 2.0,
+            none, none, 0.5
         )  # fmt: skip
         greedy_pairs(r[0], r[1], r[2], np.argsort(-r[3], kind="stable"), 2, 2, 2)
         top_k_rows(np.zeros((2, 2)), 1)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .. import logger
-from ..geometry.quads import is_valid_quad, quads_to_boxes
+from ..geometry.quads import is_valid_quad
 from ..utils.classes import WINDOW
 from .box_index import BoxIndex
 from .box_kernels import greedy_pairs, score_pairs, top_k_rows
@@ -116,8 +116,9 @@ def score_hypotheses(
     ``box_kernels.score_pairs``).
 
     Each projected box is compared with the detected boxes under its centre and under its
-    points halfway to the corners (a ``BoxIndex`` of quads1, built when not given): a detected
-    box more than half covered by the projection is among them, in practice.
+    points halfway to the corners (a ``BoxIndex`` of quads1, built when not given, gives them
+    and their bounds): a detected box more than half covered by the projection is among them,
+    in practice.
 
     Returns flat arrays hyp, i0, i1, iou, by hypothesis, then box0, then box1. Projected boxes
     that are flipped, non-convex or cross the line at infinity cannot support; with
@@ -129,15 +130,12 @@ def score_hypotheses(
         return empty
     valid0 = np.ones(m0, bool) if valid0 is None else np.asarray(valid0, bool)
     valid1 = np.ones(len(quads1), bool) if valid1 is None else np.asarray(valid1, bool)
-    idx1, sel0 = np.nonzero(valid1)[0], np.nonzero(valid0)[0]
-    if len(idx1) == 0 or len(sel0) == 0:
+    sel0 = np.nonzero(valid0)[0]
+    if not valid1.any() or len(sel0) == 0:
         return empty
     q0 = np.ascontiguousarray(quads0, np.float64).reshape(-1, 4, 2)
     q1 = np.ascontiguousarray(quads1, np.float64).reshape(-1, 4, 2)
     index1 = BoxIndex(q1, valid1) if index1 is None else index1
-    box1 = quads_to_boxes(q1)
-    # projected boxes that miss the bounds of every detected box cannot overlap one
-    reach = np.concatenate([box1[idx1, :2].min(0), box1[idx1, 2:].max(0)])
     c0, c1 = (np.zeros(0, np.int64),) * 2 if classes is None else classes
     return score_pairs(
         np.ascontiguousarray(H, np.float64).reshape(-1, 3, 3),
@@ -145,8 +143,7 @@ def score_hypotheses(
         sel0,
         q1,
         valid1,
-        box1,
-        reach,
+        index1.bounds,
         index1.labels,
         np.asarray(index1.origin, np.float64),
         float(index1.cell),
