@@ -232,6 +232,9 @@ def dlt_normal_equations(
     t0, t1 = np.zeros((nb, 3, 3)), np.zeros((nb, 3, 3))
     x0, y0, x1, y1 = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     r1, r2 = np.empty(9), np.empty(9)
+    # a row pair's zeros add exact zeros (to sums that are never -0): the block of rows 0-2 is
+    # r2 r2, of rows 3-5 r1 r1 (the same products: that block repeats the first), of 0-2 x 3-5
+    # zero, and only the last three columns take both rows
     for b in range(nb):
         k = 0  # the valid pairs, gathered in order
         for i in range(n):
@@ -251,9 +254,18 @@ def dlt_normal_equations(
             r1[6], r1[7], r1[8] = y * u, y * v, y
             r2[0], r2[1], r2[2], r2[3], r2[4], r2[5] = u, v, 1.0, 0.0, 0.0, 0.0
             r2[6], r2[7], r2[8] = -x * u, -x * v, -x
-            for j in range(9):
+            for j in range(3):
+                for q in range(j, 3):
+                    a[j, q] += r2[j] * r2[q]
+                for q in range(6, 9):
+                    a[j, q] += r2[j] * r2[q]
+                    a[j + 3, q] += r1[j + 3] * r1[q]
+            for j in range(6, 9):
                 for q in range(j, 9):
                     a[j, q] += r1[j] * r1[q] + r2[j] * r2[q]
+        for j in range(3):
+            for q in range(j, 3):
+                a[j + 3, q + 3] = a[j, q]
         for j in range(9):
             for q in range(j):
                 a[j, q] = a[q, j]

@@ -310,7 +310,7 @@ def _local_optimization(
             if sizes[len(b0)] == 1:  # no other candidate has as many pairs: none is the same
                 continue
             o = np.lexsort((b1, b0))
-            key = np.stack([b0[o], b1[o]]).tobytes()
+            key = b0[o].tobytes() + b1[o].tobytes()  # (as many pairs: the same split)
             if key in seen:
                 alias[c] = seen[key]
                 active.remove(c)
