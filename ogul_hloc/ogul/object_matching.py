@@ -158,7 +158,8 @@ class _LazyScores:
 
     Under ``max_projections`` every hypothesis is scored at once. Beyond, each is first scored
     on an evenly spread subset of the image-0 boxes; ``estimate`` ranks the unscored ones by
-    their free subset support (plus their generating pair when it is not in the subset).
+    their free subset support (plus their generating pair when it is not in the subset); once
+    ranked, a hypothesis is scored on the other boxes only.
     """
 
     def __init__(self, H, pairs, q0, q1, valid0, valid1, conf, index1, classes=None):
@@ -170,7 +171,7 @@ class _LazyScores:
         self.budget = int(conf["max_projections"])
         self.scored = np.zeros(nh, bool)
         self.parts: list[tuple[np.ndarray, ...]] = []
-        self.sub = None
+        self.sub, self.rest0 = None, valid0  # (rest0: the boxes a subset leaves unscored)
         if nh * m0 > self.budget and nh:
             ids = np.nonzero(valid0)[0]
             n_sub = int(np.clip(self.budget // nh, 8, len(ids)))
@@ -181,6 +182,7 @@ class _LazyScores:
                 H, q0, q1, self.args[2], mask, valid1, index1=index1, classes=classes
             )
             self.gen_outside = ~mask[pairs[:, 0]]
+            self.rest0 = valid0 & ~mask
         else:
             self.ensure(np.arange(nh))
 
@@ -192,7 +194,8 @@ class _LazyScores:
         return np.where(alive, est + self.gen_outside, -1.0)
 
     def ensure(self, ids: np.ndarray) -> None:
-        """Score the hypotheses ids on all boxes (once each)."""
+        """Score the hypotheses ids on all boxes (once each): the subset's pairs, when there
+        is one, and those of the other boxes, in the kernel's order (ids, box0, box1)."""
         ids = np.asarray(ids, np.int64)
         ids = ids[~self.scored[ids]]
         if len(ids) == 0:
@@ -203,11 +206,22 @@ class _LazyScores:
             q0,
             q1,
             thr,
-            self.valid0,
+            self.rest0,
             self.valid1,
             index1=self.index1,
             classes=self.classes,
         )
+        if self.sub is not None:
+            pos = np.full(len(self.H), -1)
+            pos[ids] = np.arange(len(ids))
+            at = pos[self.sub[0]]
+            known = at >= 0
+            hyp, i0, i1, iou = (
+                np.concatenate([x, y[known]])
+                for x, y in zip((hyp, i0, i1, iou), (at, *self.sub[1:]))
+            )
+            order = np.lexsort((i1, i0, hyp))
+            hyp, i0, i1, iou = hyp[order], i0[order], i1[order], iou[order]
         self.parts.append((ids[hyp], i0, i1, iou))
         self.scored[ids] = True
 
