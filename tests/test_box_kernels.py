@@ -233,6 +233,9 @@ def _kernels() -> dict:
     return {
         "score_pairs": box_kernels.score_pairs,
         "greedy_pairs": box_kernels.greedy_pairs,
+        "top_k_rows": box_kernels.top_k_rows,
+        "alone_boxes": box_kernels.alone_boxes,
+        "stack_box": box_kernels.stack_box,
         "valid_quads": box_kernels.valid_quads,
         "homographies_ok": homography_kernels.homographies_ok,
         "quad_homographies": homography_kernels.quad_homographies,

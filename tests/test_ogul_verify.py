@@ -246,6 +246,33 @@ def test_box_index_lookup_lists_every_box_under_a_point():
         assert 3 not in listed
 
 
+def test_box_index_layers_hold_each_cells_boxes_in_order():
+    # the label map against each box drawn alone by OpenCV: a cell's layers list the valid
+    # boxes covering it in increasing order, then -1 (stacks of up to 6 boxes, shared edges)
+    rng = np.random.default_rng(4)
+    s = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]], np.float64)
+    for trial in range(20):
+        m = int(rng.integers(5, 60))
+        q = rng.uniform(10, 150, (m, 1, 2)) + rng.uniform(2, 30, (m, 1, 1)) * s
+        q = q + rng.normal(0, 2, q.shape) * (trial % 2)
+        q = np.concatenate([q, q[: m // 3] * 0.97 + 1, q[:2], np.round(q[2:5])])
+        valid = rng.random(len(q)) > 0.1
+        index = BoxIndex(q, valid, cell=[2.0, 1.5][trial % 2])
+        _, h, w = index.labels.shape
+        pts = np.round((q - index.origin) / index.cell).astype(np.int32)
+        want = [[] for _ in range(h * w)]
+        for k in np.nonzero(valid)[0]:
+            alone = np.zeros((h, w), np.uint8)
+            cv2.fillConvexPoly(alone, pts[k], 1)
+            for c in np.flatnonzero(alone):
+                want[c].append(k)
+        got = index.labels.reshape(len(index.labels), -1).T
+        depth = max(3, max(len(x) for x in want))
+        assert index.labels.shape[0] == depth
+        for c in range(h * w):
+            assert got[c].tolist() == want[c] + [-1] * (depth - len(want[c]))
+
+
 def test_top_k_stable_is_the_stable_sort_with_ties():
     rng = np.random.default_rng(6)
     for trial in range(200):
@@ -254,6 +281,10 @@ def test_top_k_stable_is_the_stable_sort_with_ties():
         sim = rng.normal(size=(m0, m1))
         if trial % 2:  # coarse values: ties at and around the k-th value
             sim = np.round(sim, 0)
+        if trial % 3 == 2:  # other classes (-inf), NaN (last) and signed zeros
+            sim[rng.random(sim.shape) < 0.3] = -np.inf
+            sim[rng.random(sim.shape) < 0.1] = np.nan
+            sim[rng.random(sim.shape) < 0.1] = -0.0
         want = np.argsort(-sim, axis=1, kind="stable")[:, :k]
         assert np.array_equal(top_k_stable(sim, k), want)
 
