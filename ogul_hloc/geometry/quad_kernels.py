@@ -79,7 +79,7 @@ def intersection_area(a: np.ndarray, b: np.ndarray, work: np.ndarray, order: np.
     return intersection_area_tol(a, b, tol_a, tol_b, work, order)
 
 
-@numba.njit(cache=True, error_model="numpy")
+@numba.njit(cache=True, error_model="numpy", inline="always")
 def intersection_area_tol(
     a: np.ndarray,
     b: np.ndarray,
