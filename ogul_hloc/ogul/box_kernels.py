@@ -3,9 +3,9 @@
 ``score_pairs`` is ``object_matching.score_hypotheses``'s work in one loop over (hypothesis,
 image-0 box); ``greedy_pairs`` the greedy selection of ``greedy_one_to_one``; ``top_k_rows``
 the box-descriptor top-k of ``top_k_stable``; ``alone_boxes`` and ``stack_box`` build the
-layers of ``BoxIndex``'s label map. Compiled once per
-environment (``cache=True``) and loaded on the first call of a process: ``warm_up`` makes that
-call on a tiny input, where a matcher is built, so that no pair pays for it.
+layers of ``BoxIndex``'s label map. Compiled once per environment (``cache=True``) and loaded
+on the first call of a process: ``warm_up`` makes that call on a tiny input, where a matcher is
+built, so that no pair pays for it.
 """
 
 from __future__ import annotations
