@@ -59,11 +59,14 @@ def normalization_transform(pts: np.ndarray) -> np.ndarray:
 
 def dlt_rows(x0: np.ndarray, x1: np.ndarray) -> np.ndarray:
     """(..., 2N, 9) DLT rows of homogeneous correspondences x1 ~ H x0 given as (..., N, 3)."""
-    z = np.zeros_like(x0)
     a, b, c = x1[..., 0:1], x1[..., 1:2], x1[..., 2:3]
-    r1 = np.concatenate([z, -c * x0, b * x0], -1)
-    r2 = np.concatenate([c * x0, z, -a * x0], -1)
-    return np.stack([r1, r2], -2).reshape(x0.shape[:-2] + (-1, 9))
+    # per correspondence the rows [0, -c x0, b x0] and [c x0, 0, -a x0]
+    rows = np.zeros(x0.shape[:-1] + (2, 9), np.result_type(x0, x1))
+    rows[..., 0, 3:6] = -c * x0
+    rows[..., 0, 6:9] = b * x0
+    rows[..., 1, 0:3] = c * x0
+    rows[..., 1, 6:9] = -a * x0
+    return rows.reshape(x0.shape[:-2] + (-1, 9))
 
 
 def _solve(A: np.ndarray) -> np.ndarray:
@@ -102,7 +105,8 @@ def fit_homography(
     """
     p0 = np.asarray(p0, np.float64).reshape(-1, 2)
     p1 = np.asarray(p1, np.float64).reshape(-1, 2)
-    ok = np.isfinite(p0).all(1) & np.isfinite(p1).all(1)
+    finite = np.isfinite(p0) & np.isfinite(p1)
+    ok = finite[:, 0] & finite[:, 1]
     p0, p1 = p0[ok], p1[ok]
     if len(p0) < 4:
         return None
@@ -110,7 +114,9 @@ def fit_homography(
     T0, T1 = normalization_transform(p0), normalization_transform(p1)
     x0 = to_homogeneous(p0) @ T0.T
     x1 = to_homogeneous(p1) @ T1.T
-    A = dlt_rows(x0[None], x1[None])[0] * np.repeat(wts, 2)[:, None]
+    A = dlt_rows(x0[None], x1[None])[0]
+    if weights is not None:  # (unweighted: a product by 1, which changes nothing)
+        A = A * np.repeat(wts, 2)[:, None]
     if vp0 is not None and vp1 is not None and len(vp0):
         v0 = np.asarray(vp0, np.float64).reshape(-1, 3) @ T0.T
         v1 = np.asarray(vp1, np.float64).reshape(-1, 3) @ T1.T
