@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .. import logger
-from ..geometry.quads import is_valid_quad, quads_to_boxes
+from ..geometry.quads import is_valid_quad
 from ..utils.classes import WINDOW
 from .box_index import BoxIndex
-from .box_kernels import greedy_pairs, score_pairs
+from .box_kernels import greedy_pairs, score_pairs, top_k_rows
 from .conf import stage_defaults
 from .homography import (
     fit_homographies,
@@ -44,26 +45,16 @@ class BoxMatches:
 
 
 def _normalize_desc(d: np.ndarray) -> np.ndarray:
-    d = np.nan_to_num(np.asarray(d, np.float64))
+    d = np.asarray(d, np.float64)
+    d = d if np.isfinite(d).all() else np.nan_to_num(d)
     return d / np.maximum(np.linalg.norm(d, axis=0, keepdims=True), 1e-12)
 
 
 def top_k_stable(sim: np.ndarray, k: int) -> np.ndarray:
-    """Each row's k largest columns, largest first and the lower column first on ties.
-
-    The same as ``np.argsort(-sim, axis=1, kind="stable")[:, :k]``, from a partition: only the
-    rows with a tie at their k-th value are sorted in full.
-    """
-    neg = -np.asarray(sim, np.float64)
-    if k >= neg.shape[1] or len(neg) == 0:
-        return np.argsort(neg, axis=1, kind="stable")[:, :k]
-    part = np.argpartition(neg, k - 1, axis=1)[:, :k]
-    vals = np.take_along_axis(neg, part, 1)
-    top = np.take_along_axis(part, np.lexsort((part, vals), axis=1), 1)
-    tie = (neg <= vals.max(1, keepdims=True)).sum(1) > k  # a k-th value shared outside part
-    if tie.any():
-        top[tie] = np.argsort(neg[tie], axis=1, kind="stable")[:, :k]
-    return top
+    """Each row's k largest columns, largest first and the lower column first on ties: the
+    same as ``np.argsort(-sim, axis=1, kind="stable")[:, :k]`` (compiled,
+    ``box_kernels.top_k_rows``)."""
+    return top_k_rows(np.ascontiguousarray(sim, np.float64), int(k))
 
 
 def box_hypotheses(
@@ -125,8 +116,9 @@ def score_hypotheses(
     ``box_kernels.score_pairs``).
 
     Each projected box is compared with the detected boxes under its centre and under its
-    points halfway to the corners (a ``BoxIndex`` of quads1, built when not given): a detected
-    box more than half covered by the projection is among them, in practice.
+    points halfway to the corners (a ``BoxIndex`` of quads1, built when not given, gives them
+    and their bounds): a detected box more than half covered by the projection is among them,
+    in practice.
 
     Returns flat arrays hyp, i0, i1, iou, by hypothesis, then box0, then box1. Projected boxes
     that are flipped, non-convex or cross the line at infinity cannot support; with
@@ -138,15 +130,12 @@ def score_hypotheses(
         return empty
     valid0 = np.ones(m0, bool) if valid0 is None else np.asarray(valid0, bool)
     valid1 = np.ones(len(quads1), bool) if valid1 is None else np.asarray(valid1, bool)
-    idx1, sel0 = np.nonzero(valid1)[0], np.nonzero(valid0)[0]
-    if len(idx1) == 0 or len(sel0) == 0:
+    sel0 = np.nonzero(valid0)[0]
+    if not valid1.any() or len(sel0) == 0:
         return empty
     q0 = np.ascontiguousarray(quads0, np.float64).reshape(-1, 4, 2)
     q1 = np.ascontiguousarray(quads1, np.float64).reshape(-1, 4, 2)
     index1 = BoxIndex(q1, valid1) if index1 is None else index1
-    box1 = quads_to_boxes(q1)
-    # projected boxes that miss the bounds of every detected box cannot overlap one
-    reach = np.concatenate([box1[idx1, :2].min(0), box1[idx1, 2:].max(0)])
     c0, c1 = (np.zeros(0, np.int64),) * 2 if classes is None else classes
     return score_pairs(
         np.ascontiguousarray(H, np.float64).reshape(-1, 3, 3),
@@ -154,8 +143,7 @@ def score_hypotheses(
         sel0,
         q1,
         valid1,
-        box1,
-        reach,
+        index1.bounds,
         index1.labels,
         np.asarray(index1.origin, np.float64),
         float(index1.cell),
@@ -170,7 +158,8 @@ class _LazyScores:
 
     Under ``max_projections`` every hypothesis is scored at once. Beyond, each is first scored
     on an evenly spread subset of the image-0 boxes; ``estimate`` ranks the unscored ones by
-    their free subset support (plus their generating pair when it is not in the subset).
+    their free subset support (plus their generating pair when it is not in the subset); once
+    ranked, a hypothesis is scored on the other boxes only.
     """
 
     def __init__(self, H, pairs, q0, q1, valid0, valid1, conf, index1, classes=None):
@@ -182,7 +171,7 @@ class _LazyScores:
         self.budget = int(conf["max_projections"])
         self.scored = np.zeros(nh, bool)
         self.parts: list[tuple[np.ndarray, ...]] = []
-        self.sub = None
+        self.sub, self.rest0 = None, valid0  # (rest0: the boxes a subset leaves unscored)
         if nh * m0 > self.budget and nh:
             ids = np.nonzero(valid0)[0]
             n_sub = int(np.clip(self.budget // nh, 8, len(ids)))
@@ -193,6 +182,7 @@ class _LazyScores:
                 H, q0, q1, self.args[2], mask, valid1, index1=index1, classes=classes
             )
             self.gen_outside = ~mask[pairs[:, 0]]
+            self.rest0 = valid0 & ~mask
         else:
             self.ensure(np.arange(nh))
 
@@ -204,7 +194,8 @@ class _LazyScores:
         return np.where(alive, est + self.gen_outside, -1.0)
 
     def ensure(self, ids: np.ndarray) -> None:
-        """Score the hypotheses ids on all boxes (once each)."""
+        """Score the hypotheses ids on all boxes (once each): the subset's pairs, when there
+        is one, and those of the other boxes, in the kernel's order (ids, box0, box1)."""
         ids = np.asarray(ids, np.int64)
         ids = ids[~self.scored[ids]]
         if len(ids) == 0:
@@ -215,11 +206,22 @@ class _LazyScores:
             q0,
             q1,
             thr,
-            self.valid0,
+            self.rest0,
             self.valid1,
             index1=self.index1,
             classes=self.classes,
         )
+        if self.sub is not None:
+            pos = np.full(len(self.H), -1)
+            pos[ids] = np.arange(len(ids))
+            at = pos[self.sub[0]]
+            known = at >= 0
+            hyp, i0, i1, iou = (
+                np.concatenate([x, y[known]])
+                for x, y in zip((hyp, i0, i1, iou), (at, *self.sub[1:]))
+            )
+            order = np.lexsort((i1, i0, hyp))
+            hyp, i0, i1, iou = hyp[order], i0[order], i1[order], iou[order]
         self.parts.append((ids[hyp], i0, i1, iou))
         self.scored[ids] = True
 
@@ -316,10 +318,13 @@ def _local_optimization(
     alias: dict[int, int] = {}  # a candidate with the same box pairs as an earlier one
     for _ in range(int(conf["lo_iterations"])):
         seen: dict[bytes, int] = {}
+        sizes = Counter(len(out[c][0]) for c in active)
         for c in list(active):
             b0, b1 = out[c][0], out[c][1]
+            if sizes[len(b0)] == 1:  # no other candidate has as many pairs: none is the same
+                continue
             o = np.lexsort((b1, b0))
-            key = np.stack([b0[o], b1[o]]).tobytes()
+            key = b0[o].tobytes() + b1[o].tobytes()  # (as many pairs: the same split)
             if key in seen:
                 alias[c] = seen[key]
                 active.remove(c)
@@ -327,28 +332,38 @@ def _local_optimization(
                 seen[key] = c
         if not active:
             break
-        # corners of each active candidate's support, padded by repeating its first box
-        n = max(len(out[c][0]) for c in active)
-        sel0 = np.stack([np.resize(out[c][0], n) for c in active])
-        sel1 = np.stack([np.resize(out[c][1], n) for c in active])
-        mask = np.repeat(np.arange(n)[None] < [[len(out[c][0])] for c in active], 4, axis=1)
+        # corners of each active candidate's support, padded by repeating its boxes in order
+        # (np.resize's padding; box 0 for an empty support)
+        lens = np.array([len(out[c][0]) for c in active], np.int64)
+        n = int(lens.max())
+        flat = np.arange(n)[None] % np.maximum(lens, 1)[:, None] + (np.cumsum(lens) - lens)[:, None]
+        flat[lens == 0] = lens.sum()
+        zero = [np.zeros(1, np.int64)]
+        sel0 = np.concatenate([out[c][0] for c in active] + zero)[flat]
+        sel1 = np.concatenate([out[c][1] for c in active] + zero)[flat]
+        mask = np.repeat(np.arange(n)[None] < lens[:, None], 4, axis=1)
         pts0 = q0[sel0].reshape(len(active), -1, 2)
         H_fit, ok = fit_homographies(pts0, q1[sel1].reshape(len(active), -1, 2), mask)
-        ok[ok] &= homography_ok(H_fit[ok], pts0[ok], **lim)
-        ids = [c for c, good in zip(active, ok) if good]
+        if ok.all():  # (no copies)
+            ok &= homography_ok(H_fit, pts0, **lim)
+        else:
+            ok[ok] &= homography_ok(H_fit[ok], pts0[ok], **lim)
+        ids = [c for c, good in zip(active, ok.tolist()) if good]
         if not ids:
             break
-        fits = H_fit[ok]
+        fits = H_fit if len(ids) == len(ok) else H_fit[ok]
         hyp, i0, i1, iou = score_hypotheses(
             fits, q0, q1, conf["iou_threshold"], free0, free1, index1=index1, classes=classes
         )
         keep = greedy_one_to_one(hyp, i0, i1, iou, len(fits), len(q0), len(q1))
-        hyp, i0, i1, iou = hyp[keep], i0[keep], i1[keep], iou[keep]
+        i0, i1, iou = i0[keep], i1[keep], iou[keep]
+        # the kept pairs are by hypothesis: each fit's support is one slice
+        ends = np.cumsum(np.bincount(hyp[keep], minlength=len(fits))).tolist()
         active = []
         for h, c in enumerate(ids):
-            sel = hyp == h
-            if sel.sum() > len(out[c][0]):
-                out[c] = (i0[sel], i1[sel], float(iou[sel].sum()))
+            s, e = ends[h - 1] if h else 0, ends[h]
+            if e - s > len(out[c][0]):
+                out[c] = (i0[s:e], i1[s:e], float(iou[s:e].sum()))
                 active.append(c)
     for c in sorted(alias):  # representatives come first, so chains resolve in order
         out[c] = out[alias[c]]
@@ -421,8 +436,9 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
     """
     hyp, i0, i1, iou = scored
     cands = []
+    hyp_kept = hyp[keep]
     for cand in ranked:
-        sel = keep[hyp[keep] == cand]
+        sel = keep[hyp_kept == cand]
         cands.append((i0[sel], i1[sel], float(iou[sel].sum())))
     los = _local_optimization(cands, q0, q1, free0, free1, conf, index1, classes)
     anchors = [int(anchor_classes(np.zeros(len(lo[0])), lo[0], classes, 1)[0]) for lo in los]
