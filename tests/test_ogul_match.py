@@ -22,9 +22,10 @@ from . import ogul_equivalence
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
-# the code before OGuL became a library function: a checkout of it, or else that commit
-# extracted from the repository's history
-BASE_COMMIT = "9b9190a"
+# the code of the last intended change of OGuL's matches (refinement by refine.ecc_align; before
+# it, 9b9190a, the code before OGuL became a library function): a checkout of it, or else that
+# commit extracted from the repository's history
+BASE_COMMIT = "e633864"
 BASE = os.environ.get("OGUL_BASE_CHECKOUT")
 
 
@@ -161,7 +162,7 @@ def test_box_descriptors_of_two_dimensions_are_refused_naming_the_pair():
 @pytest.mark.slow
 def test_matches_equal_those_of_the_frozen_checkout(tmp_path):
     """Point for point, the adapter's matches and diagnostics on the synthetic cases of
-    ``tests/ogul_equivalence.py`` equal those of the checkout before the library function."""
+    ``tests/ogul_equivalence.py`` equal those of the frozen checkout (BASE_COMMIT)."""
     base_root = _base_checkout(tmp_path)
     env = {**os.environ, "PYTHONPATH": str(base_root), "OMP_NUM_THREADS": "1"}
     script = ROOT / "tests" / "ogul_equivalence.py"
