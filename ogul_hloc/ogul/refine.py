@@ -78,6 +78,8 @@ def ecc_align(
         return None
     Gr = (G @ ir).astype(np.float64)
     ir2 = float(ir @ ir)
+    if not ir2 > 0:  # a flat template: nothing to correlate
+        return None
     HGr = Hinv @ Gr
     lam_n = ir2 - Gr @ HGr
     N = np.array([[1 / L, 0, -c[0] / L], [0, 1 / L, -c[1] / L], [0, 0, 1.0]])
@@ -92,7 +94,7 @@ def ecc_align(
         iw = warped.ravel()[idx]
         iw -= iw.mean()
         iw2, corr = float(iw @ iw), float(ir @ iw)
-        if not (iw2 > 0 and ir2 > 0):
+        if not iw2 > 0:
             return None
         last, rho = rho, corr / np.sqrt(iw2 * ir2)
         if it and abs(rho - last) < eps:
@@ -113,6 +115,15 @@ def ecc_align(
     return W
 
 
+def _ecc(
+    template: np.ndarray, image: np.ndarray, W: np.ndarray, mask: np.ndarray, conf: dict
+) -> np.ndarray | None:
+    """``ecc_align`` with the conf's iterations, eps and blur."""
+    return ecc_align(
+        template, image, mask, W, conf["ecc_iterations"], conf["ecc_eps"], conf["ecc_blur"]
+    )
+
+
 def _opencv_ecc(
     template: np.ndarray, image: np.ndarray, W: np.ndarray, mask: np.ndarray, conf: dict
 ) -> np.ndarray | None:
@@ -125,12 +136,17 @@ def _opencv_ecc(
     try:
         _, W = cv2.findTransformECC(
             np.ascontiguousarray(template), np.ascontiguousarray(image),
-            W.astype(np.float32), cv2.MOTION_HOMOGRAPHY, crit, mask, int(conf["ecc_blur"]),
+            (W / W[2, 2]).astype(np.float32), cv2.MOTION_HOMOGRAPHY, crit, mask,
+            int(conf["ecc_blur"]),
         )  # fmt: skip
     except cv2.error as e:
         logger.debug(f"ECC refinement failed: {e}")
         return None
     return W.astype(np.float64) if np.isfinite(W).all() else None
+
+
+# the aligners of the conf key ``refine``: (template, image, W, mask, conf) -> W or None
+ALIGNERS = {"ecc": _ecc, "opencv-ecc": _opencv_ecc}
 
 
 def ecc_refine(
@@ -163,13 +179,7 @@ def ecc_refine(
         return None
     # ECC's warp maps template pixels to input pixels: the inverse of H between the crops
     W = S @ translation(-lo0) @ np.linalg.inv(H) @ translation(lo1) @ np.linalg.inv(S)
-    W = W / W[2, 2]
-    if conf["refine"] == "opencv-ecc":
-        W = _opencv_ecc(template, image, W, mask, conf)
-    else:
-        W = ecc_align(
-            template, image, mask, W, conf["ecc_iterations"], conf["ecc_eps"], conf["ecc_blur"]
-        )
+    W = ALIGNERS[conf["refine"]](template, image, W, mask, conf)
     if W is None:
         return None
     W = np.linalg.inv(S) @ W @ S
@@ -185,7 +195,7 @@ def refine_homography(
     conf: dict,
 ) -> tuple[np.ndarray, bool]:
     """(H refined, True) when the refinement is accepted, else (H, False)."""
-    if conf.get("refine") not in ("ecc", "opencv-ecc") or ev0 is None or ev1 is None:
+    if conf.get("refine") not in ALIGNERS or ev0 is None or ev1 is None:
         return H, False
     H_new = ecc_refine(ev0, ev1, H, poly0, conf)
     if H_new is None:
