@@ -19,6 +19,9 @@ from ogul_hloc.utils.io import empty_objects
 
 torch.set_num_threads(1)
 
+# the epipolar fallback alone, not added to the ratio fallback (union and else-mutual off)
+PLAIN = {"fallback_epipolar_union": False, "fallback_epipolar_else_mutual": False}
+
 
 @pytest.fixture(scope="module")
 def night_pair_h() -> tuple[dict, dict, dict, dict]:
@@ -145,7 +148,7 @@ def test_too_few_ratio_matches_give_none_and_match_ogul_gives_mutual_nn():
     n_ratio = int((ratio >= 0).sum())
     assert 8 <= n_ratio < 100
     assert epipolar_fallback(s["kp0"], s["kp1"], ratio, mutual, 2.0, n_ratio + 1) is None
-    conf = {"fallback_epipolar_px": 2.0, "fallback_epipolar_min_inliers": n_ratio + 1}
+    conf = {**PLAIN, "fallback_epipolar_px": 2.0, "fallback_epipolar_min_inliers": n_ratio + 1}
     out = _ogul(s, {**conf, "fallback_ratio_threshold": None})
     assert np.array_equal(out, mutual)
     out = _ogul(s, {**conf, "fallback_ratio_threshold": 0.95})
@@ -157,10 +160,26 @@ def test_match_ogul_without_boxes_runs_the_epipolar_fallback():
     through match_ogul: every NN-ratio match, a subset of mutual NN, more than NN-ratio."""
     s = scene_pair(0)
     ratio, mutual = _nn(s, 0.8), _nn(s, None)
-    out = _ogul(s, {"fallback_epipolar_px": 2.0, "fallback_epipolar_min_inliers": 20})
+    out = _ogul(s, {**PLAIN, "fallback_epipolar_px": 2.0, "fallback_epipolar_min_inliers": 20})
     ref = epipolar_fallback(s["kp0"], s["kp1"], ratio, mutual, 2.0, 20)
     assert np.array_equal(out, ref)
-    assert (_ogul(s, {}) == _nn(s, 0.95)).all()  # off by default: the 0.95 fallback
+    assert (_ogul(s, {"fallback_epipolar_px": None}) == _nn(s, 0.95)).all()  # off: 0.95 alone
+
+
+def test_default_fallback_is_the_ratio_fallback_plus_f_consistent_mutual_or_all_mutual():
+    """OGuL's default fallback: on a 3D scene with an F, the 0.95 fallback plus the mutual NN
+    matches within 3 px of F (``epipolar_fallback`` at 12 inliers); with too few NN-ratio
+    matches for an F, every mutual NN match."""
+    s = scene_pair(0)
+    ratio, mutual, nn95 = _nn(s, 0.8), _nn(s, None), _nn(s, 0.95)
+    epi = epipolar_fallback(s["kp0"], s["kp1"], ratio, mutual, 3.0, 12)
+    assert epi is not None
+    assert np.array_equal(_ogul(s, {}), np.where(nn95 >= 0, nn95, epi))
+    s = scene_pair(2, noise=2.2)
+    few = _nn(s, 0.8)
+    n_ratio = int((few >= 0).sum())
+    assert epipolar_fallback(s["kp0"], s["kp1"], few, _nn(s, None), 3.0, n_ratio + 1) is None
+    assert np.array_equal(_ogul(s, {"fallback_epipolar_min_inliers": n_ratio + 1}), _nn(s, None))
 
 
 def test_fit_fundamental_degenerate_input_is_none():
@@ -211,7 +230,7 @@ def test_union_mode_is_the_ratio_fallback_plus_the_epipolar_matches():
     NN match (``epipolar_fallback``'s), nothing else."""
     s = scene_pair(0)
     ratio, mutual, nn95 = _nn(s, 0.8), _nn(s, None), _nn(s, 0.95)
-    conf = {"fallback_epipolar_px": 2.0, "fallback_epipolar_min_inliers": 20}
+    conf = {**PLAIN, "fallback_epipolar_px": 2.0, "fallback_epipolar_min_inliers": 20}
     out = _ogul(s, {**conf, "fallback_epipolar_union": True})
     epi = epipolar_fallback(s["kp0"], s["kp1"], ratio, mutual, 2.0, 20)
     assert np.array_equal(out, np.where(nn95 >= 0, nn95, epi))

@@ -216,8 +216,9 @@ def _add_twins(data: dict) -> dict:
     [(None, None, None), (0.9, None, 0.9), (None, 0.95, 0.95), (0.8, 0.95, 0.95)],
 )
 def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback, expected, twins):
-    """Without a homography OGuL is NN, with the fallback ratio test when one is set (also
-    with exact duplicate keypoints, whose tied similarities both must order alike)."""
+    """Without a homography and without the epipolar fallback OGuL is NN, with the fallback
+    ratio test when one is set (also with exact duplicate keypoints, whose tied similarities
+    both must order alike)."""
     s = night_pair
     data = _data(s)
     if twins:
@@ -228,7 +229,8 @@ def test_fallback_with_few_boxes_equals_nn(night_pair, n_boxes, ratio, fallback,
     }
     objs.update({k: s["objects0"][k] for k in ("vps", "vp_kinds")})
     data["objects0"] = objs
-    out = OGuL({"nn": {"ratio_threshold": ratio}, "fallback_ratio_threshold": fallback})(data)
+    conf = {"nn": {"ratio_threshold": ratio}, "fallback_ratio_threshold": fallback}
+    out = OGuL({**conf, "fallback_epipolar_px": None})(data)
     ref = NearestNeighbor({"ratio_threshold": expected})(data)
     assert torch.equal(out["matches0"], ref["matches0"])
     assert torch.equal(out["matching_scores0"], ref["matching_scores0"])

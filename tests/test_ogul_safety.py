@@ -19,9 +19,11 @@ def night_pair() -> dict:
 
 @pytest.mark.parametrize("ratio", [0.8, None])
 def test_no_verified_homography_gives_exactly_nn(night_pair, ratio):
-    """Right boxes, but an evidence level no homography reaches: NN's matches, bit for bit."""
+    """Right boxes, but an evidence level no homography reaches: NN's matches, bit for bit
+    (without the epipolar fallback, which adds to them)."""
     data = matcher_data(night_pair, True)
     conf = {"verify_min_score": 1e9, "fallback_ratio_threshold": ratio, "unverified": "add"}
+    conf["fallback_epipolar_px"] = None
     ref = NearestNeighbor({"ratio_threshold": ratio})(data)
     before = OGuL(conf)(data)  # the unverified homographies add guided matches
     d = before["diagnostics"]

@@ -84,15 +84,15 @@ default_conf: dict[str, Any] = {
         "additional_matches": True,  # NN matches among the features not guided-matched
         "fallback_nn": True,  # a pair with no homography gets plain NN matches
         "fallback_ratio_threshold": 0.95,  # their ratio test (None: ratio_threshold)
-        # epipolar-checked fallback (ogul.epipolar; None: off): NN-ratio matches plus the
+        # epipolar-checked fallback (ogul.epipolar; None: off, the ratio fallback alone): the
         # mutual NN matches within this many px (Sampson) of an F fitted to the NN-ratio ones
-        "fallback_epipolar_px": None,
-        "fallback_epipolar_min_inliers": 20,  # F's inliers needed (else the fallback above)
+        "fallback_epipolar_px": 3.0,
+        "fallback_epipolar_min_inliers": 12,  # F's inliers needed (else the fallback above)
         "fallback_epipolar_ratio": 0.8,  # the ratio test of those NN-ratio (mutual) matches
         # True: the ratio fallback's matches (fallback_ratio_threshold) plus the F-consistent
         # mutual NN ones; False: the NN-ratio matches plus those
-        "fallback_epipolar_union": False,
-        "fallback_epipolar_else_mutual": False,  # union: too few F inliers gives mutual NN
+        "fallback_epipolar_union": True,
+        "fallback_epipolar_else_mutual": True,  # union: too few F inliers gives mutual NN
         # with a kept homography: additional NN matches kept only within this many px of an F
         # fitted to the kept NN and verified guided matches (None: off; min_inliers as above)
         "additional_epipolar_px": None,

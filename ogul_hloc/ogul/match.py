@@ -6,11 +6,13 @@ own shifted projections (guided similarity, and gradient-orientation correlation
 contradict is vetoed; verified ones are refined on the images (ECC) and search within
 ``r_search_refined``. Guided matches of verified homographies may replace NN matches;
 unverified ones only add matches to features NN left unmatched (``unverified``). NN matching
-fills in the rest (a pair with no kept homography: NN with the ratio test
-``fallback_ratio_threshold``). Guarantee (issue 24): the matches always contain every NN-ratio
-match (mutual, ratio 0.8; with ``keep_mutual_nn``, every mutual NN match), and a pair on which
-no box homography is kept gets exactly NN's matches, so a wrong homography can add matches but
-never take one of those away. The conf: ``ogul.conf.default_conf`` (grouped or flat keys).
+fills in the rest. A pair with no kept homography gets the fallback: NN with the ratio test
+``fallback_ratio_threshold`` plus the mutual NN matches within ``fallback_epipolar_px`` of the
+F fitted to its NN-ratio matches, or every mutual NN match where that F has too few inliers
+(``ogul.epipolar``). Guarantee (issue 24): the matches always contain every NN-ratio match
+(mutual, ratio 0.8; with ``keep_mutual_nn``, every mutual NN match), and a pair on which no
+box homography is kept gets the fallback's NN matches and no others, so a wrong homography can
+add matches but never take one of those away. The conf: ``ogul.conf.default_conf`` (grouped or flat keys).
 """
 
 from __future__ import annotations

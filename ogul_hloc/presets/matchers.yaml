@@ -22,4 +22,6 @@ ogul:
 ogul-aliked:
   base: ogul
   output: matches-ogul-aliked
-  model: {keep_mutual_nn: true, unverified: drop, fallback_ratio_threshold: null}
+  # its fallback is every mutual NN match already: no epipolar fallback to add to it
+  model:
+    {keep_mutual_nn: true, unverified: drop, fallback_ratio_threshold: null, fallback_epipolar_px: null}

@@ -163,42 +163,42 @@ sift+ogul-efb:
     preset: ogul
     output: matches-ogul-efb
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20}
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, fallback_epipolar_union: false, fallback_epipolar_else_mutual: false}
 sift+ogul-efb12:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb12
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12}
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: false, fallback_epipolar_else_mutual: false}
 sift+ogul-efb12-m:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb12-m
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_ratio_threshold: null}
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_ratio_threshold: null, fallback_epipolar_union: false, fallback_epipolar_else_mutual: false}
 sift+ogul-efb12-p15:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb12-p15
     model:
-      {fallback_epipolar_px: 1.5, fallback_epipolar_min_inliers: 12}
+      {fallback_epipolar_px: 1.5, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: false, fallback_epipolar_else_mutual: false}
 sift+ogul-efb12-p3:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb12-p3
     model:
-      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12}
+      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: false, fallback_epipolar_else_mutual: false}
 sift+ogul-efb12-a:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb12-a
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, additional_epipolar_px: 2.0}
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, additional_epipolar_px: 2.0, fallback_epipolar_union: false, fallback_epipolar_else_mutual: false}
 # -u: the 0.95 fallback's matches plus the F-consistent mutual NN ones (fallback_epipolar_union)
 sift+ogul-efb-u:
   base: sift+ogul
@@ -206,22 +206,23 @@ sift+ogul-efb-u:
     preset: ogul
     output: matches-ogul-efb-u
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, fallback_epipolar_union: true}
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 20, fallback_epipolar_union: true, fallback_epipolar_else_mutual: false}
 sift+ogul-efb12-u:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb12-u
     model:
-      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true}
+      {fallback_epipolar_px: 2.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true, fallback_epipolar_else_mutual: false}
 sift+ogul-efb12-p3-u:
   base: sift+ogul
   matcher:
     preset: ogul
     output: matches-ogul-efb12-p3-u
     model:
-      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true}
-# -um: -u, and a pair whose F has too few inliers gets mutual NN (fallback_epipolar_else_mutual)
+      {fallback_epipolar_px: 3.0, fallback_epipolar_min_inliers: 12, fallback_epipolar_union: true, fallback_epipolar_else_mutual: false}
+# -um: -u, and a pair whose F has too few inliers gets mutual NN (fallback_epipolar_else_mutual);
+# OGuL's default since 2026-12-24 (the preset stays, for the tables that name it)
 sift+ogul-efb12-p3-um:
   base: sift+ogul
   matcher:
@@ -232,6 +233,11 @@ sift+ogul-efb12-p3-um:
       fallback_epipolar_min_inliers: 12
       fallback_epipolar_union: true
       fallback_epipolar_else_mutual: true
+# the default before 2026-12-24: a pair without a kept homography gets the NN matches of the
+# 0.95 ratio test alone (no epipolar fallback)
+sift+ogul-fb95:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-fb95, model: {fallback_epipolar_px: null}}
 # issue 24, session 2026-12-24 (SIFT day/0011, measured): guided matches of an ECC-refined
 # homography searched within 2 px (rr2) or 1.5 px (rr15) of its projections instead of 5: on
 # the city its near misses (an undetected partner replaced by a keypoint 1-4 px away) go
