@@ -22,10 +22,10 @@ from . import ogul_equivalence
 
 torch.set_num_threads(1)
 ROOT = Path(__file__).resolve().parents[1]
-# the code of the last intended change of OGuL's matches (refinement by refine.ecc_align; before
-# it, 9b9190a, the code before OGuL became a library function): a checkout of it, or else that
-# commit extracted from the repository's history
-BASE_COMMIT = "e633864"
+# the code of the last intended change of OGuL's matches (the epipolar fallback by default;
+# before it e633864, refinement by refine.ecc_align): a checkout of it, or else that commit
+# extracted from the repository's history
+BASE_COMMIT = "a8405f7"
 BASE = os.environ.get("OGUL_BASE_CHECKOUT")
 
 
