@@ -12,7 +12,8 @@ F fitted to its NN-ratio matches, or every mutual NN match where that F has too 
 (``ogul.epipolar``). Guarantee (issue 24): the matches always contain every NN-ratio match
 (mutual, ratio 0.8; with ``keep_mutual_nn``, every mutual NN match), and a pair on which no
 box homography is kept gets the fallback's NN matches and no others, so a wrong homography can
-add matches but never take one of those away. The conf: ``ogul.conf.default_conf`` (grouped or flat keys).
+add matches but never take one of those away. The conf: ``ogul.conf.default_conf`` (grouped or
+flat keys).
 """
 
 from __future__ import annotations
