@@ -11,6 +11,7 @@ from ..ogul.conf import default_conf as ogul_conf
 from ..ogul.conf import flat_conf, resolve_conf
 from ..ogul.match import SOURCE_NONE, evidence_ranker, match_ogul
 from ..ogul.verify import EvidenceCache, EvidenceRanker
+from ..ogul.verify_kernels import warm_up as warm_up_verification
 from ..utils.base_model import BaseModel
 
 # the adapter's own keys, beside ``ogul.conf.default_conf``'s
@@ -48,6 +49,7 @@ class OGuL(BaseModel):
         self.match_conf = resolve_conf({k: v for k, v in conf.items() if k not in ADAPTER_CONF})
         self.evidence_cache = EvidenceCache()
         warm_up()  # the box stage's compiled kernels: loaded here, not on the first pair
+        warm_up_verification()  # and verification's
         nn = self.match_conf["nn"]
         if not nn["additional_matches"] and (nn["keep_confident_nn"] or nn["keep_mutual_nn"]):
             # kept NN matches are additional matches: without them only guided matches remain

@@ -24,6 +24,7 @@ from ..utils.lru import ByteLRU
 from .conf import stage_defaults
 from .guided import in_support
 from .homography import project, translation
+from .verify_kernels import doubled_angle, shifted_sums
 
 # verification's defaults (keys documented in ``ogul.conf.default_conf``)
 VERIFY_DEFAULTS = stage_defaults("verification")
@@ -97,9 +98,7 @@ def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15)
     z = exp(2iθ)·m / (m + local mean of m): a contrast reversal (a window lit at night, dark by
     day) keeps z, and the weight saturates so that bright lights do not dominate.
     """
-    gx, gy, m2, w = _gradients(gray, sigma, norm_size)
-    z = ((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)
-    return (z * w).astype(np.complex64)
+    return doubled_angle(*_gradients(gray, sigma, norm_size))
 
 
 def contrast_weight(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
@@ -110,17 +109,23 @@ def contrast_weight(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -
 
 @dataclass
 class ImageEvidence:
-    """One image at the evidence scale: blurred grey and its orientation field."""
+    """One image at the evidence scale: blurred grey, its orientation field and |field|²."""
 
     gray: np.ndarray  # (h, w) float32 at ``scale``
     field: np.ndarray  # (h, w) complex64
     scale: float
     full: np.ndarray  # (H, W) uint8, the original grey image (refinement crops it)
+    power: np.ndarray | None = None  # (h, w) float32 |field|², made from field when None
+
+    def __post_init__(self) -> None:
+        """|field|² once per image (every candidate's shifts read it)."""
+        if self.power is None:
+            self.power = np.abs(self.field) ** 2
 
     @property
     def nbytes(self) -> int:
         """Bytes of its maps (the evidence cache's bound counts them)."""
-        return self.gray.nbytes + self.field.nbytes + self.full.nbytes
+        return self.gray.nbytes + self.field.nbytes + self.full.nbytes + self.power.nbytes
 
 
 # where image_evidence charges its seconds ("image reading", "image maps"): a call's clock
@@ -166,7 +171,8 @@ def image_evidence(image: str | Path | np.ndarray, scale: float) -> ImageEvidenc
 
 
 # per-process (thus per Ray worker) bound of the evidence cache: a 1024x768 image at the
-# default scale 0.5 holds 0.8 MB (full grey, uint8) + 0.8 MB (grey) + 1.6 MB (field) = 3.1 MB
+# default scale 0.5 holds 0.8 MB (full grey, uint8) + 0.8 MB (grey) + 1.6 MB (field) + 0.4 MB
+# (|field|²) = 3.5 MB
 DEFAULT_EVIDENCE_BYTES = 256 << 20
 
 
@@ -252,21 +258,12 @@ def orientation_scores(
     t = orientation_field(cv2.warpPerspective(ev0.gray, Tt, size, flags=cv2.INTER_LINEAR))
     t = t * mask
     nt = float(np.sqrt((np.abs(t) ** 2).sum()))
-    d = np.round(np.asarray(shifts, np.float64) * s).astype(int)
-    for k, (dx, dy) in enumerate(d):
-        x0, y0 = lo[0] + dx, lo[1] + dy
-        x1, y1 = x0 + size[0], y0 + size[1]
-        # the part of the shifted window inside image 1 (outside: no evidence, counts as 0)
-        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w1), min(y1, h1)
-        if cx1 - cx0 < 2 or cy1 - cy0 < 2:
-            out[k] = 0.0
-            continue
-        z = ev1.field[cy0:cy1, cx0:cx1]
-        tt = t[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
-        mm = mask[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
-        nz = float(np.sqrt((np.abs(z) ** 2 * mm).sum()))
-        out[k] = float((z * np.conj(tt)).real.sum()) / max(nt * nz, 1e-9)
-    return out
+    d = np.round(np.asarray(shifts, np.float64) * s).astype(np.int64)
+    # per shift, the part of the shifted window inside image 1 (outside: no evidence, counts
+    # as 0); its sums Re(z·conj t) and |z|²·mask as numpy's float32 sums gave them
+    cross, power, inside = shifted_sums(ev1.field, ev1.power, t, mask, int(lo[0]), int(lo[1]), d)
+    nz = np.sqrt(power).astype(np.float64)
+    return np.where(inside, cross.astype(np.float64) / np.maximum(nt * nz, 1e-9), 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
