@@ -1,0 +1,93 @@
+"""The compiled loops of verification against numpy on generated data, bit for bit: numpy's
+float32 pairwise sum, the shifted window sums of the orientation correlation (windows inside,
+across the border and outside image 1), and the doubled-angle orientation field."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from ogul_hloc.ogul import verify_kernels
+from ogul_hloc.ogul.verify import _gradients, image_evidence, orientation_field
+from ogul_hloc.ogul.verify_kernels import doubled_angle, pairwise_sum, shifted_sums
+
+
+@pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 15, 127, 128, 129, 136, 255, 1000, 8193, 50001])
+def test_pairwise_sum_is_numpys_float32_sum(n):
+    rng = np.random.default_rng(n)
+    a = (rng.standard_normal(n) * 10.0 ** rng.uniform(-3, 3, n)).astype(np.float32)
+    assert pairwise_sum(a, 0, n) == a.sum()
+    b = np.concatenate([rng.standard_normal(5).astype(np.float32), a])
+    assert pairwise_sum(b, 5, n) == a.sum()  # an offset start
+
+
+def test_the_summation_order_matters_so_the_test_above_can_fail():
+    a = (np.random.default_rng(1).standard_normal(50001) * 1000).astype(np.float32)
+    assert np.cumsum(a)[-1] != a.sum()  # numpy's cumsum adds in sequence, sum pairwise
+
+
+def _numpy_sums(field, t, mask, lo, d):
+    """The reference: numpy's window slices and float32 sums (verify's loop before the kernel)."""
+    h1, w1 = field.shape
+    h, w = t.shape
+    out = []
+    for dx, dy in d:
+        x0, y0 = lo[0] + dx, lo[1] + dy
+        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x0 + w, w1), min(y0 + h, h1)
+        if cx1 - cx0 < 2 or cy1 - cy0 < 2:
+            out.append((0.0, 0.0, False))
+            continue
+        z = field[cy0:cy1, cx0:cx1]
+        tt = t[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
+        mm = mask[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
+        out.append(((z * np.conj(tt)).real.sum(), (np.abs(z) ** 2 * mm).sum(), True))
+    return [np.array(v) for v in zip(*out)]
+
+
+def test_shifted_sums_equal_numpys_window_sums_inside_across_and_outside_the_border():
+    rng = np.random.default_rng(0)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (120, 160)).astype(np.float32), (0, 0), 1.5)
+    img[40:70, 50:90] = 0  # a flat patch: zeros in the field
+    field = orientation_field(img)
+    win = cv2.GaussianBlur(rng.uniform(0, 255, (37, 53)).astype(np.float32), (0, 0), 1.0)
+    mask = np.zeros(win.shape, np.uint8)
+    cv2.fillPoly(mask, [np.array([[3, 2], [50, 6], [45, 35], [1, 30]], np.int32)], 1)
+    mask = mask.astype(np.float32)
+    t = orientation_field(win) * mask
+    lo = (60, 40)
+    # inside; across the left / bottom border; 1 column inside; outside (too thin or beyond)
+    d = np.array([[0, 0], [5, -3], [-75, 0], [0, 70], [-111, 0], [-112, 0], [200, 0], [0, -90]])
+    cross, power, inside = shifted_sums(field, np.abs(field) ** 2, t, mask, *lo, d)
+    ref_cross, ref_power, ref_inside = _numpy_sums(field, t, mask, lo, d)
+    assert inside.tolist() == ref_inside.tolist() == [True] * 5 + [False] * 3
+    assert np.array_equal(cross, ref_cross) and np.array_equal(power, ref_power)
+    assert cross.dtype == power.dtype == np.float32
+    assert power[0] > 0 and abs(cross[0]) > 0
+
+
+def test_doubled_angle_is_numpys_complex64_field_and_points_along_the_gradient():
+    rng = np.random.default_rng(2)
+    img = cv2.GaussianBlur(rng.uniform(0, 255, (90, 110)).astype(np.float32), (0, 0), 2.0)
+    gx, gy, m2, w = _gradients(img, 0.5, 15)
+    ref = ((((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)) * w).astype(np.complex64)
+    z = doubled_angle(gx, gy, m2, w)
+    assert z.dtype == np.complex64 and np.array_equal(z, ref)
+    # a ramp along (cos 30°, sin 30°): the doubled angle is 60° wherever the gradient is defined
+    yy, xx = np.mgrid[0:40, 0:40].astype(np.float32)
+    ramp = 3 * (np.cos(np.pi / 6) * xx + np.sin(np.pi / 6) * yy)
+    z = orientation_field(ramp)[5:-5, 5:-5]
+    assert np.allclose(np.angle(z), np.pi / 3, atol=1e-4)
+
+
+def test_image_evidence_holds_the_power_map_and_counts_its_bytes():
+    img = np.random.default_rng(3).uniform(0, 255, (60, 80)).astype(np.uint8)
+    ev = image_evidence(img, 0.5)
+    assert ev.power.dtype == np.float32 and np.array_equal(ev.power, np.abs(ev.field) ** 2)
+    sizes = ev.gray.nbytes + ev.field.nbytes + ev.full.nbytes + ev.power.nbytes
+    assert ev.nbytes == sizes == 30 * 40 * (4 + 8 + 4) + 60 * 80
+
+
+def test_warm_up_reports_the_first_call_once():
+    first = verify_kernels.warm_up()
+    assert first >= 0 and verify_kernels.warm_up() == first
