@@ -10,7 +10,7 @@ import pytest
 
 from ogul_hloc.ogul import verify_kernels
 from ogul_hloc.ogul.verify import _gradients, image_evidence, orientation_field
-from ogul_hloc.ogul.verify_kernels import doubled_angle, pairwise_sum, shifted_sums
+from ogul_hloc.ogul.verify_kernels import best_similarity, doubled_angle, pairwise_sum, shifted_sums
 
 
 @pytest.mark.parametrize("n", [0, 1, 7, 8, 9, 15, 127, 128, 129, 136, 255, 1000, 8193, 50001])
@@ -91,3 +91,21 @@ def test_image_evidence_holds_the_power_map_and_counts_its_bytes():
 def test_warm_up_reports_the_first_call_once():
     first = verify_kernels.warm_up()
     assert first >= 0 and verify_kernels.warm_up() == first
+
+
+def test_best_similarity_is_the_max_over_a_kd_trees_candidates():
+    from scipy.spatial import cKDTree
+
+    rng = np.random.default_rng(4)
+    kp1 = rng.uniform(0, 50, (300, 2))
+    sim = rng.standard_normal((40, 300)).astype(np.float32)
+    pts, rows = rng.uniform(-20, 70, (500, 2)), rng.integers(0, 40, 500)
+    _, j = cKDTree(kp1).query(pts, k=8, distance_upper_bound=3.0)
+    valid = j < len(kp1)
+    ref = np.where(valid, sim[rows[:, None], np.where(valid, j, 0)], -np.inf).max(1)
+    best = best_similarity(sim, rows, j, len(kp1))
+    assert best.dtype == np.float32 and np.array_equal(best, ref)
+    assert 0 < valid.any(1).sum() < len(pts) and np.isneginf(best[~valid.any(1)]).all()
+    p = np.nonzero(valid.sum(1) >= 2)[0][0]
+    sim[rows[p], j[p, 1]] = np.nan  # NaN propagates as in np.max
+    assert np.isnan(best_similarity(sim, rows, j, len(kp1))[p])

@@ -24,7 +24,7 @@ from ..utils.lru import ByteLRU
 from .conf import stage_defaults
 from .guided import in_support
 from .homography import project, translation
-from .verify_kernels import doubled_angle, shifted_sums
+from .verify_kernels import best_similarity, doubled_angle, shifted_sums
 
 # verification's defaults (keys documented in ``ogul.conf.default_conf``)
 VERIFY_DEFAULTS = stage_defaults("verification")
@@ -309,9 +309,8 @@ def similarity_scores(
     k = int(min(max_candidates, n1))
     _, j = tree1.query(pts, k=k, distance_upper_bound=r)
     j = j.reshape(len(pts), k)
-    valid = j < n1
-    best = np.where(valid, sim[rows[:, None], np.where(valid, j, 0)], -np.inf).max(1)
-    has = valid.any(1)
+    best = best_similarity(sim, rows, j, n1)
+    has = (j < n1).any(1)
     cnt = np.bincount(grp[has], minlength=n_h * n_s)
     tot = np.bincount(grp[has], weights=best[has], minlength=n_h * n_s)
     return np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan).reshape(n_h, n_s)

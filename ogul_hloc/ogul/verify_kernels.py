@@ -1,4 +1,5 @@
-"""Compiled (numba) loop of verification: the orientation correlation at every shift.
+"""Compiled (numba) loops of verification: the orientation correlation at every shift, the
+doubled-angle field, the best similarity among a KD-tree's candidates.
 
 ``shifted_sums`` is ``verify.orientation_scores``'s work per shift in one pass without
 temporaries. It gives the float32 sums that numpy gave before, bit for bit: numpy's complex64
@@ -160,6 +161,25 @@ def doubled_angle(gx: np.ndarray, gy: np.ndarray, m2: np.ndarray, w: np.ndarray)
     return out
 
 
+@numba.njit(cache=True)
+def best_similarity(sim: np.ndarray, rows: np.ndarray, j: np.ndarray, n1: int) -> np.ndarray:
+    """(P,) the largest sim[rows[p], j[p, c]] over the candidates j[p, c] < n1 (a KD-tree's
+    misses are n1), -inf where there is none (NaN propagates, as in ``np.max``)."""
+    n_p, k = j.shape
+    best = np.empty(n_p, sim.dtype)
+    for p in range(n_p):
+        b = -np.inf
+        for c in range(k):
+            if j[p, c] < n1:
+                v = sim[rows[p], j[p, c]]
+                if v > b or v != v:
+                    b = v
+                if b != b:
+                    break
+        best[p] = b
+    return best
+
+
 def warm_up() -> float:
     """Run the kernels once on a tiny input (compiles them or loads them from the cache); the
     seconds this process's first call took (later calls run nothing)."""
@@ -169,5 +189,8 @@ def warm_up() -> float:
         shifted_sums(f, np.ones((4, 4), np.float32), f, np.ones((4, 4), np.float32), 0, 0,
                      np.zeros((1, 2), np.int64))  # fmt: skip
         doubled_angle(*np.ones((4, 4, 4), np.float32))
+        best_similarity(
+            np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
+        )
         _FIRST_CALL_S.append(time.perf_counter() - t)
     return _FIRST_CALL_S[0]
