@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from ogul_hloc.ogul import verify_kernels
-from ogul_hloc.ogul.verify import _gradients, image_evidence, orientation_field
+from ogul_hloc.ogul.verify import _gradients, contrast_weight, image_evidence, orientation_field
 from ogul_hloc.ogul.verify_kernels import best_similarity, doubled_angle, pairwise_sum, shifted_sums
 
 
@@ -66,13 +66,21 @@ def test_shifted_sums_equal_numpys_window_sums_inside_across_and_outside_the_bor
     assert power[0] > 0 and abs(cross[0]) > 0
 
 
-def test_doubled_angle_is_numpys_complex64_field_and_points_along_the_gradient():
+def test_orientation_field_and_contrast_weight_are_numpys_float32_maps():
     rng = np.random.default_rng(2)
     img = cv2.GaussianBlur(rng.uniform(0, 255, (90, 110)).astype(np.float32), (0, 0), 2.0)
-    gx, gy, m2, w = _gradients(img, 0.5, 15)
+    img[20:50, 30:60] = 128  # flat: zero gradient
+    g = cv2.GaussianBlur(img, (0, 0), 0.5)
+    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
+    m2 = gx * gx + gy * gy
+    m = np.sqrt(m2)
+    w = m / (m + cv2.blur(m, (15, 15)) + 1e-3)
     ref = ((((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)) * w).astype(np.complex64)
-    z = doubled_angle(gx, gy, m2, w)
+    assert all(np.array_equal(a, b) for a, b in zip(_gradients(img, 0.5, 15), (gx, gy, m2, w)))
+    z = orientation_field(img)
     assert z.dtype == np.complex64 and np.array_equal(z, ref)
+    assert np.array_equal(doubled_angle(gx, gy, m2, w), ref)
+    assert np.array_equal(contrast_weight(img), w * (m2 / (m2 + 1e-6)))
     # a ramp along (cos 30°, sin 30°): the doubled angle is 60° wherever the gradient is defined
     yy, xx = np.mgrid[0:40, 0:40].astype(np.float32)
     ramp = 3 * (np.cos(np.pi / 6) * xx + np.sin(np.pi / 6) * yy)

@@ -24,7 +24,7 @@ from ..utils.lru import ByteLRU
 from .conf import stage_defaults
 from .guided import in_support
 from .homography import project, translation
-from .verify_kernels import best_similarity, doubled_angle, shifted_sums
+from .verify_kernels import best_similarity, doubled_angle, magnitude, saturated, shifted_sums
 
 # verification's defaults (keys documented in ``ogul.conf.default_conf``)
 VERIFY_DEFAULTS = stage_defaults("verification")
@@ -87,9 +87,8 @@ def _gradients(gray: np.ndarray, sigma: float, norm_size: int) -> tuple[np.ndarr
         g = cv2.GaussianBlur(g, (0, 0), sigma)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    m2 = gx * gx + gy * gy
-    m = np.sqrt(m2)
-    return gx, gy, m2, m / (m + cv2.blur(m, (norm_size, norm_size)) + 1e-3)
+    m2, m = magnitude(gx, gy)
+    return gx, gy, m2, saturated(m, cv2.blur(m, (norm_size, norm_size)))
 
 
 def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:

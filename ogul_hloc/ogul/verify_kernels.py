@@ -145,6 +145,32 @@ def shifted_sums(
 
 
 @numba.njit(cache=True)
+def magnitude(gx: np.ndarray, gy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(m², m): the squared magnitude gx² + gy² and the magnitude of a gradient, float32."""
+    h, w = gx.shape
+    m2 = np.empty((h, w), np.float32)
+    m = np.empty((h, w), np.float32)
+    for y in range(h):
+        for x in range(w):
+            a, b = gx[y, x], gy[y, x]
+            m2[y, x] = a * a + b * b
+            m[y, x] = np.sqrt(m2[y, x])
+    return m2, m
+
+
+@numba.njit(cache=True)
+def saturated(m: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """m / (m + mean + 1e-3), float32 (the locally normalised weight of a magnitude m)."""
+    h, w = m.shape
+    out = np.empty((h, w), np.float32)
+    eps = np.float32(1e-3)
+    for y in range(h):
+        for x in range(w):
+            out[y, x] = m[y, x] / ((m[y, x] + mean[y, x]) + eps)
+    return out
+
+
+@numba.njit(cache=True)
 def doubled_angle(gx: np.ndarray, gy: np.ndarray, m2: np.ndarray, w: np.ndarray) -> np.ndarray:
     """(H, W) complex64 ((gx² - gy²) + 2i·gx·gy) / (m2 + 1e-6) · w, rounded as numpy's
     complex64 arithmetic rounds it: each part times 1 / (m2 + 1e-6), then times w."""
@@ -189,6 +215,7 @@ def warm_up() -> float:
         shifted_sums(f, np.ones((4, 4), np.float32), f, np.ones((4, 4), np.float32), 0, 0,
                      np.zeros((1, 2), np.int64))  # fmt: skip
         doubled_angle(*np.ones((4, 4, 4), np.float32))
+        saturated(*magnitude(*np.ones((2, 4, 4), np.float32)))
         best_similarity(
             np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
         )
