@@ -117,3 +117,14 @@ def test_best_similarity_is_the_max_over_a_kd_trees_candidates():
     p = np.nonzero(valid.sum(1) >= 2)[0][0]
     sim[rows[p], j[p, 1]] = np.nan  # NaN propagates as in np.max
     assert np.isnan(best_similarity(sim, rows, j, len(kp1))[p])
+
+
+def test_median_is_numpys_median_of_finite_values():
+    from ogul_hloc.ogul.verify import _median
+
+    rng = np.random.default_rng(5)
+    for n in range(1, 30):
+        x = rng.standard_normal((n, 2)) * 10.0 ** rng.uniform(-3, 3)
+        assert np.array_equal(_median(x), np.median(x, axis=0))
+        assert _median(x[:, 0]) == np.median(x[:, 0])
+    assert np.isnan(_median(np.zeros((0, 2)))).all()

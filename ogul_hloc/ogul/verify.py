@@ -322,32 +322,54 @@ def null_shifts(n: int, r: float, rng: np.random.Generator) -> np.ndarray:
     return np.stack([mag * np.cos(ang), mag * np.sin(ang)], 1)
 
 
-def facade_periods(boxes1: np.ndarray, b1: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
+def _median(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=0) of finite values (the middle of the sorted values, or the mean of
+    the two middle ones), without np.median's overhead."""
+    s = np.sort(x, axis=0)
+    n = len(s)
+    if n == 0:
+        return np.full(s.shape[1:], np.nan)
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2
+
+
+def box_neighbours(boxes1: np.ndarray) -> np.ndarray | None:
+    """(B, k) ids of each box centre's k = min(3, B) nearest box centres (itself first) in
+    image 1, for ``facade_periods``; None with fewer than 2 boxes."""
+    c = np.asarray(boxes1, np.float64).reshape(-1, 4, 2).mean(1)
+    if len(c) < 2:
+        return None
+    return cKDTree(c).query(c, k=min(3, len(c)))[1]
+
+
+def facade_periods(
+    boxes1: np.ndarray, b1: np.ndarray, neighbours: np.ndarray | None = None
+) -> np.ndarray:
     """(4, 2) shifts by one window period along the facade's rows and columns in image 1.
 
     From each supporting box of image 1 to its nearest detected boxes: the median horizontal-
     and vertical-ish displacements (at least 1.2 box sizes; 1.6 box sizes when none is found).
-    ``tree``: a KD-tree of the box centres, when the caller has one.
+    ``neighbours``: ``box_neighbours(boxes1)``, when the caller has it.
     """
     q = np.asarray(boxes1, np.float64).reshape(-1, 4, 2)
     c = q.mean(1)
     sb = q[b1]
-    bw = float(np.median(np.linalg.norm(sb[:, 1] - sb[:, 0], axis=1)))
-    bh = float(np.median(np.linalg.norm(sb[:, 3] - sb[:, 0], axis=1)))
+    e1, e3 = sb[:, 1] - sb[:, 0], sb[:, 3] - sb[:, 0]
+    bw = float(_median(np.linalg.norm(e1, axis=1)))
+    bh = float(_median(np.linalg.norm(e3, axis=1)))
     px, py = np.array([1.6 * bw, 0.0]), np.array([0.0, 1.6 * bh])
     if len(c) >= 2:
-        k = min(3, len(c))
-        _, nb = (tree if tree is not None else cKDTree(c)).query(c[b1], k=k)
+        nb = (box_neighbours(q) if neighbours is None else neighbours)[b1]
+        k = nb.shape[1]
         disp = (c[nb[:, 1:].reshape(-1)] - np.repeat(c[b1], k - 1, 0)).reshape(-1, 2)
-        hor = disp[np.abs(disp[:, 0]) >= np.abs(disp[:, 1])]
-        ver = disp[np.abs(disp[:, 0]) < np.abs(disp[:, 1])]
+        horizontal = np.abs(disp[:, 0]) >= np.abs(disp[:, 1])
+        hor, ver = disp[horizontal], disp[~horizontal]
         if len(hor):
             hor = hor * np.sign(hor[:, :1])
-            px = np.median(hor, 0)
+            px = _median(hor)
             px *= max(1.0, 1.2 * bw / max(np.linalg.norm(px), 1e-9))
         if len(ver):
             ver = ver * np.sign(ver[:, 1:])
-            py = np.median(ver, 0)
+            py = _median(ver)
             py *= max(1.0, 1.2 * bh / max(np.linalg.norm(py), 1e-9))
     return np.stack([px, -px, py, -py])
 
@@ -394,12 +416,11 @@ def score_candidates(
     rng = np.random.default_rng(0)
     kp1f = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
     margin = (conf["support_margin"], conf["support_margin_px"])
-    centres1 = np.asarray(boxes1, np.float64).reshape(-1, 4, 2).mean(1)
-    tree_c = cKDTree(centres1) if len(centres1) >= 2 else None
+    neighbours = box_neighbours(boxes1)
     n_null = int(conf["verify_null_shifts"])
     shifts, sels = [], []
     for h in range(n):
-        per = facade_periods(boxes1, support1[h], tree_c)
+        per = facade_periods(boxes1, support1[h], neighbours)
         shifts.append(np.concatenate([np.zeros((1, 2)), per, null_shifts(n_null, r, rng)]))
         poly = dilated_polygon(hulls[h], *margin)
         if ev0 is not None and ev1 is not None:
