@@ -128,3 +128,17 @@ def test_median_is_numpys_median_of_finite_values():
         assert np.array_equal(_median(x), np.median(x, axis=0))
         assert _median(x[:, 0]) == np.median(x[:, 0])
     assert np.isnan(_median(np.zeros((0, 2)))).all()
+
+
+def test_keypoint_tree_is_reused_for_equal_points_only():
+    from ogul_hloc.ogul.guided import keypoint_tree
+
+    kp = np.random.default_rng(6).uniform(0, 100, (50, 2))
+    kp[3] = np.nan
+    p, tree = keypoint_tree(kp)
+    assert np.array_equal(p[3], [1e12, 1e12]) and np.array_equal(tree.data, p)
+    assert keypoint_tree(kp.copy())[1] is tree  # equal points, another array
+    moved = kp.copy()
+    moved[0, 0] += 1
+    p2, tree2 = keypoint_tree(moved)
+    assert tree2 is not tree and np.array_equal(tree2.data[0], moved[0])

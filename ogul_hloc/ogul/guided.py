@@ -34,6 +34,22 @@ def similarity_matrix(
     return normalize_descriptors(desc0).t() @ normalize_descriptors(desc1)
 
 
+_LAST_TREE: list[tuple[np.ndarray, cKDTree]] = []  # the last keypoint_tree of this process
+
+
+def keypoint_tree(kp: np.ndarray) -> tuple[np.ndarray, cKDTree]:
+    """(points, KD-tree of them): keypoints as float64, non-finite ones moved far away (1e12).
+    The last tree is reused while the points are equal: a pair's verification and guided
+    passes search the same keypoints of image 1. The points are not to be changed."""
+    p = np.nan_to_num(np.asarray(kp, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
+    last = _LAST_TREE[0] if _LAST_TREE else None
+    if last is not None and last[0].shape == p.shape and np.array_equal(last[0], p):
+        return last[0], last[1]
+    tree = cKDTree(p)
+    _LAST_TREE[:] = [(p, tree)]
+    return p, tree
+
+
 def convex_hull(points: np.ndarray) -> np.ndarray:
     """(V, 2) counter-clockwise (in y-down: positively oriented) hull; degenerate input kept."""
     pts = np.asarray(points, np.float64).reshape(-1, 2)
@@ -232,8 +248,7 @@ def guided_matching(
         return out
     kp0 = np.asarray(kp0, np.float64)
     # non-finite keypoints: image 1 far away from any projection, image 0 outside any support
-    kp1 = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
-    tree1 = cKDTree(kp1)
+    kp1, tree1 = keypoint_tree(kp1)
     used0 = np.zeros(n0, bool) if used0 is None else np.asarray(used0, bool)
     used1 = np.zeros(n1, bool) if used1 is None else np.asarray(used1, bool).copy()
     args = (conf["guided_ratio_threshold"], conf["max_candidates"], conf["guided_mutual"], kp1)

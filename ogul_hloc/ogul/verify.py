@@ -22,7 +22,7 @@ from .. import logger
 from ..geometry.quads import cross2d, polygon_area
 from ..utils.lru import ByteLRU
 from .conf import stage_defaults
-from .guided import in_support
+from .guided import in_support, keypoint_tree
 from .homography import project, translation
 from .verify_kernels import best_similarity, doubled_angle, magnitude, saturated, shifted_sums
 
@@ -414,7 +414,6 @@ def score_candidates(
         return out
     r = float(conf["r_search"])
     rng = np.random.default_rng(0)
-    kp1f = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
     margin = (conf["support_margin"], conf["support_margin_px"])
     neighbours = box_neighbours(boxes1)
     n_null = int(conf["verify_null_shifts"])
@@ -431,8 +430,9 @@ def score_candidates(
         sel0 = sel0[in_support(kp0[sel0], hulls[h], *margin)]
         step = int(np.ceil(len(sel0) / max(int(conf["verify_max_keypoints"]), 1)))
         sels.append(sel0[:: max(step, 1)])
-    if len(kp1f):
-        v = similarity_scores(kp0, cKDTree(kp1f), len(kp1f), sim, Hs, sels, np.stack(shifts), r)
+    if len(kp1):
+        kp1f, tree1 = keypoint_tree(kp1)
+        v = similarity_scores(kp0, tree1, len(kp1f), sim, Hs, sels, np.stack(shifts), r)
         for h in range(n):
             out["z_feat"][h], out["per_feat"][h] = _z(v[h], 4)
     z = np.stack([out["z_feat"], out["z_img"]], 1)
