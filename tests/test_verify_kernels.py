@@ -142,3 +142,29 @@ def test_keypoint_tree_is_reused_for_equal_points_only():
     moved[0, 0] += 1
     p2, tree2 = keypoint_tree(moved)
     assert tree2 is not tree and np.array_equal(tree2.data[0], moved[0])
+
+
+def test_in_support_equals_the_numpy_edge_distances_on_and_near_the_border():
+    from ogul_hloc.geometry.quads import polygon_area
+    from ogul_hloc.ogul.guided import convex_hull, in_support
+
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        hull = convex_hull(rng.uniform(0, 100, (8, 2)))
+        e = np.roll(hull, -1, axis=0) - hull
+        area_margin = 0.1 * np.sqrt(polygon_area(hull)) + 2.0
+        # points on the dilated edges (rounding decides), near them and anywhere
+        t = rng.uniform(0, 1, (200, 1))
+        nrm = np.stack([e[:, 1], -e[:, 0]], 1) / np.linalg.norm(e, axis=1)[:, None]
+        k = rng.integers(0, len(hull), 200)
+        on = hull[k] + t * e[k] + area_margin * nrm[k]
+        pts = np.concatenate(
+            [on, on + rng.normal(0, 1e-9, on.shape), rng.uniform(-20, 120, (300, 2))]
+        )
+        cross = e[None, :, 0] * (pts[:, None, 1] - hull[None, :, 1]) - e[None, :, 1] * (
+            pts[:, None, 0] - hull[None, :, 0]
+        )
+        ref = (cross / np.maximum(np.linalg.norm(e, axis=1), 1e-12)[None] >= -area_margin).all(1)
+        got = in_support(pts, hull, 0.1, 2.0)
+        assert np.array_equal(got, ref) and 0 < got.sum() < len(pts)
+    assert not in_support(np.array([[np.nan, 0.0]]), hull, 0.1, 2.0)[0]

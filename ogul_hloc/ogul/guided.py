@@ -14,6 +14,7 @@ from ..geometry.quads import polygon_area
 from ..utils.device import resolve_device
 from ..utils.nn import normalize_descriptors, select_matches, topk_rows_cols
 from .conf import stage_defaults
+from .guided_kernels import inside_dilated
 from .homography import homography_ok, project
 
 # guided matching's defaults (keys documented in ``ogul.conf.default_conf``)
@@ -71,15 +72,9 @@ def in_support(points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_p
     if len(hull) < 3:
         d = np.linalg.norm(pts[:, None] - hull[None], axis=-1).min(1)
         return d <= margin_px + margin_rel * np.ptp(hull, axis=0).max(initial=0)
-    nxt = np.roll(hull, -1, axis=0)
-    e = nxt - hull
     margin = margin_rel * np.sqrt(max(float(polygon_area(hull)), 0.0)) + margin_px
     # signed distance to each edge line, positive inside for positively oriented polygons
-    cross = e[None, :, 0] * (pts[:, None, 1] - hull[None, :, 1]) - e[None, :, 1] * (
-        pts[:, None, 0] - hull[None, :, 0]
-    )
-    dist = cross / np.maximum(np.linalg.norm(e, axis=1), 1e-12)[None]
-    return (dist >= -margin).all(1)
+    return inside_dilated(pts, np.asarray(hull, np.float64).reshape(-1, 2), float(margin))
 
 
 def _best_in_radius(

@@ -18,6 +18,8 @@ import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
+from .guided_kernels import inside_dilated
+
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
 
 
@@ -216,6 +218,7 @@ def warm_up() -> float:
                      np.zeros((1, 2), np.int64))  # fmt: skip
         doubled_angle(*np.ones((4, 4, 4), np.float32))
         saturated(*magnitude(*np.ones((2, 4, 4), np.float32)))
+        inside_dilated(np.zeros((1, 2)), np.array([[0.0, 0], [1, 0], [0, 1]]), 1.0)
         best_similarity(
             np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
         )

@@ -1,0 +1,34 @@
+"""Compiled (numba) loop of guided matching: which points lie in a dilated convex support.
+
+``inside_dilated`` is ``guided.in_support``'s test in one pass over (point, edge) without the
+(N, V) temporaries, with numpy's float64 operations in numpy's order (the same booleans).
+Compiled once per environment (``cache=True``); ``verify_kernels.warm_up`` loads it.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True)
+def inside_dilated(points: np.ndarray, hull: np.ndarray, margin: float) -> np.ndarray:
+    """(N,) True where the signed distance of points (N, 2) to every edge line of the
+    positively oriented polygon hull (V, 2) is at least -margin (NaN: outside)."""
+    n, v = len(points), len(hull)
+    ex, ey, length = np.empty(v), np.empty(v), np.empty(v)
+    for k in range(v):
+        k1 = (k + 1) % v
+        ex[k] = hull[k1, 0] - hull[k, 0]
+        ey[k] = hull[k1, 1] - hull[k, 1]
+        norm = np.sqrt(ex[k] * ex[k] + ey[k] * ey[k])
+        length[k] = norm if (norm >= 1e-12 or norm != norm) else 1e-12  # np.maximum
+    out = np.ones(n, np.bool_)
+    for i in range(n):
+        px, py = points[i, 0], points[i, 1]
+        for k in range(v):
+            cross = ex[k] * (py - hull[k, 1]) - ey[k] * (px - hull[k, 0])
+            if not (cross / length[k] >= -margin):
+                out[i] = False
+                break
+    return out
