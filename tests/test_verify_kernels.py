@@ -97,8 +97,11 @@ def test_image_evidence_holds_the_power_map_and_counts_its_bytes():
 
 
 def test_warm_up_reports_the_first_call_once():
+    from ogul_hloc.benchmarks import speed
+
     first = verify_kernels.warm_up()
     assert first >= 0 and verify_kernels.warm_up() == first
+    assert f"verification kernels {first:.2f} s" in speed._first_call_line()
 
 
 def test_best_similarity_is_the_max_over_a_kd_trees_candidates():

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..match_features import build_matcher, confs, make_data
 from ..ogul.box_kernels import warm_up
+from ..ogul.verify_kernels import warm_up as warm_up_verification
 from ..synth.facade_pair import make_facade_pair, matcher_data
 from ..utils.io import empty_objects
 from ..utils.threads import set_threads
@@ -199,10 +200,12 @@ def format_wxbs(rows: list[dict], warm: bool = False) -> str:
 
 
 def _first_call_line() -> str:
-    """The compiled box stage's first call in this process, which no per-pair time includes."""
+    """The compiled box stage's and verification's first calls in this process, which no
+    per-pair time includes."""
     return (
-        f"box stage kernels: first call {warm_up():.2f} s (numba compile, or load from its "
-        "cache), made when the matcher is built; not in the times above"
+        f"box stage kernels: first call {warm_up():.2f} s, verification kernels "
+        f"{warm_up_verification():.2f} s (numba compile, or load from its cache), made when "
+        "the matcher is built; not in the times above"
     )
 
 
