@@ -64,7 +64,8 @@ def test_evidence_cache_is_bounded_in_bytes(tmp_path):
     for k in range(3):
         _draw(tmp_path, f"{k}.png", (120, 160), k)
     one = image_evidence(tmp_path / "0.png", 0.5).nbytes
-    assert one == 120 * 160 * 1 + 60 * 80 * (4 + 8)  # uint8 full, float32 grey, complex64 field
+    # uint8 full; float32 grey, complex64 field and float32 |field|²
+    assert one == 120 * 160 * 1 + 60 * 80 * (4 + 8 + 4)
     cache = EvidenceCache(max_bytes=2 * one)
     a = cache.get(tmp_path, "0.png", 0.5)
     assert cache.get(tmp_path, "0.png", 0.5) is a and cache.reads == 1
