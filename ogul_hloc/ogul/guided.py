@@ -14,6 +14,7 @@ from ..geometry.quads import polygon_area
 from ..utils.device import resolve_device
 from ..utils.nn import normalize_descriptors, select_matches, topk_rows_cols
 from .conf import stage_defaults
+from .guided_kernels import inside_dilated
 from .homography import homography_ok, project
 
 # guided matching's defaults (keys documented in ``ogul.conf.default_conf``)
@@ -32,6 +33,22 @@ def similarity_matrix(
         dev = resolve_device(device)
         desc0, desc1 = desc0.to(dev), desc1.to(dev)
     return normalize_descriptors(desc0).t() @ normalize_descriptors(desc1)
+
+
+_LAST_TREE: list[tuple[np.ndarray, cKDTree]] = []  # the last keypoint_tree of this process
+
+
+def keypoint_tree(kp: np.ndarray) -> tuple[np.ndarray, cKDTree]:
+    """(points, KD-tree of them): keypoints as float64, non-finite ones moved far away (1e12).
+    The last tree is reused while the points are equal: a pair's verification and guided
+    passes search the same keypoints of image 1. The points are not to be changed."""
+    p = np.nan_to_num(np.asarray(kp, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
+    last = _LAST_TREE[0] if _LAST_TREE else None
+    if last is not None and last[0].shape == p.shape and np.array_equal(last[0], p):
+        return last[0], last[1]
+    tree = cKDTree(p)
+    _LAST_TREE[:] = [(p, tree)]
+    return p, tree
 
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
@@ -55,15 +72,9 @@ def in_support(points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_p
     if len(hull) < 3:
         d = np.linalg.norm(pts[:, None] - hull[None], axis=-1).min(1)
         return d <= margin_px + margin_rel * np.ptp(hull, axis=0).max(initial=0)
-    nxt = np.roll(hull, -1, axis=0)
-    e = nxt - hull
     margin = margin_rel * np.sqrt(max(float(polygon_area(hull)), 0.0)) + margin_px
     # signed distance to each edge line, positive inside for positively oriented polygons
-    cross = e[None, :, 0] * (pts[:, None, 1] - hull[None, :, 1]) - e[None, :, 1] * (
-        pts[:, None, 0] - hull[None, :, 0]
-    )
-    dist = cross / np.maximum(np.linalg.norm(e, axis=1), 1e-12)[None]
-    return (dist >= -margin).all(1)
+    return inside_dilated(pts, np.asarray(hull, np.float64).reshape(-1, 2), float(margin))
 
 
 def _best_in_radius(
@@ -232,8 +243,7 @@ def guided_matching(
         return out
     kp0 = np.asarray(kp0, np.float64)
     # non-finite keypoints: image 1 far away from any projection, image 0 outside any support
-    kp1 = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
-    tree1 = cKDTree(kp1)
+    kp1, tree1 = keypoint_tree(kp1)
     used0 = np.zeros(n0, bool) if used0 is None else np.asarray(used0, bool)
     used1 = np.zeros(n1, bool) if used1 is None else np.asarray(used1, bool).copy()
     args = (conf["guided_ratio_threshold"], conf["max_candidates"], conf["guided_mutual"], kp1)

@@ -22,8 +22,9 @@ from .. import logger
 from ..geometry.quads import cross2d, polygon_area
 from ..utils.lru import ByteLRU
 from .conf import stage_defaults
-from .guided import in_support
+from .guided import in_support, keypoint_tree
 from .homography import project, translation
+from .verify_kernels import best_similarity, doubled_angle, magnitude, saturated, shifted_sums
 
 # verification's defaults (keys documented in ``ogul.conf.default_conf``)
 VERIFY_DEFAULTS = stage_defaults("verification")
@@ -86,9 +87,8 @@ def _gradients(gray: np.ndarray, sigma: float, norm_size: int) -> tuple[np.ndarr
         g = cv2.GaussianBlur(g, (0, 0), sigma)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    m2 = gx * gx + gy * gy
-    m = np.sqrt(m2)
-    return gx, gy, m2, m / (m + cv2.blur(m, (norm_size, norm_size)) + 1e-3)
+    m2, m = magnitude(gx, gy)
+    return gx, gy, m2, saturated(m, cv2.blur(m, (norm_size, norm_size)))
 
 
 def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
@@ -97,9 +97,7 @@ def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15)
     z = exp(2iθ)·m / (m + local mean of m): a contrast reversal (a window lit at night, dark by
     day) keeps z, and the weight saturates so that bright lights do not dominate.
     """
-    gx, gy, m2, w = _gradients(gray, sigma, norm_size)
-    z = ((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)
-    return (z * w).astype(np.complex64)
+    return doubled_angle(*_gradients(gray, sigma, norm_size))
 
 
 def contrast_weight(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
@@ -110,17 +108,23 @@ def contrast_weight(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -
 
 @dataclass
 class ImageEvidence:
-    """One image at the evidence scale: blurred grey and its orientation field."""
+    """One image at the evidence scale: blurred grey, its orientation field and |field|²."""
 
     gray: np.ndarray  # (h, w) float32 at ``scale``
     field: np.ndarray  # (h, w) complex64
     scale: float
     full: np.ndarray  # (H, W) uint8, the original grey image (refinement crops it)
+    power: np.ndarray | None = None  # (h, w) float32 |field|², made from field when None
+
+    def __post_init__(self) -> None:
+        """|field|² once per image (every candidate's shifts read it)."""
+        if self.power is None:
+            self.power = np.abs(self.field) ** 2
 
     @property
     def nbytes(self) -> int:
         """Bytes of its maps (the evidence cache's bound counts them)."""
-        return self.gray.nbytes + self.field.nbytes + self.full.nbytes
+        return self.gray.nbytes + self.field.nbytes + self.full.nbytes + self.power.nbytes
 
 
 # where image_evidence charges its seconds ("image reading", "image maps"): a call's clock
@@ -166,7 +170,8 @@ def image_evidence(image: str | Path | np.ndarray, scale: float) -> ImageEvidenc
 
 
 # per-process (thus per Ray worker) bound of the evidence cache: a 1024x768 image at the
-# default scale 0.5 holds 0.8 MB (full grey, uint8) + 0.8 MB (grey) + 1.6 MB (field) = 3.1 MB
+# default scale 0.5 holds 0.8 MB (full grey, uint8) + 0.8 MB (grey) + 1.6 MB (field) + 0.4 MB
+# (|field|²) = 3.5 MB
 DEFAULT_EVIDENCE_BYTES = 256 << 20
 
 
@@ -252,21 +257,12 @@ def orientation_scores(
     t = orientation_field(cv2.warpPerspective(ev0.gray, Tt, size, flags=cv2.INTER_LINEAR))
     t = t * mask
     nt = float(np.sqrt((np.abs(t) ** 2).sum()))
-    d = np.round(np.asarray(shifts, np.float64) * s).astype(int)
-    for k, (dx, dy) in enumerate(d):
-        x0, y0 = lo[0] + dx, lo[1] + dy
-        x1, y1 = x0 + size[0], y0 + size[1]
-        # the part of the shifted window inside image 1 (outside: no evidence, counts as 0)
-        cx0, cy0, cx1, cy1 = max(x0, 0), max(y0, 0), min(x1, w1), min(y1, h1)
-        if cx1 - cx0 < 2 or cy1 - cy0 < 2:
-            out[k] = 0.0
-            continue
-        z = ev1.field[cy0:cy1, cx0:cx1]
-        tt = t[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
-        mm = mask[cy0 - y0 : cy1 - y0, cx0 - x0 : cx1 - x0]
-        nz = float(np.sqrt((np.abs(z) ** 2 * mm).sum()))
-        out[k] = float((z * np.conj(tt)).real.sum()) / max(nt * nz, 1e-9)
-    return out
+    d = np.round(np.asarray(shifts, np.float64) * s).astype(np.int64)
+    # per shift, the part of the shifted window inside image 1 (outside: no evidence, counts
+    # as 0); its sums Re(z·conj t) and |z|²·mask as numpy's float32 sums gave them
+    cross, power, inside = shifted_sums(ev1.field, ev1.power, t, mask, int(lo[0]), int(lo[1]), d)
+    nz = np.sqrt(power).astype(np.float64)
+    return np.where(inside, cross.astype(np.float64) / np.maximum(nt * nz, 1e-9), 0.0)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -312,9 +308,8 @@ def similarity_scores(
     k = int(min(max_candidates, n1))
     _, j = tree1.query(pts, k=k, distance_upper_bound=r)
     j = j.reshape(len(pts), k)
-    valid = j < n1
-    best = np.where(valid, sim[rows[:, None], np.where(valid, j, 0)], -np.inf).max(1)
-    has = valid.any(1)
+    best = best_similarity(sim, rows, j, n1)
+    has = (j < n1).any(1)
     cnt = np.bincount(grp[has], minlength=n_h * n_s)
     tot = np.bincount(grp[has], weights=best[has], minlength=n_h * n_s)
     return np.where(cnt > 0, tot / np.maximum(cnt, 1), np.nan).reshape(n_h, n_s)
@@ -327,32 +322,54 @@ def null_shifts(n: int, r: float, rng: np.random.Generator) -> np.ndarray:
     return np.stack([mag * np.cos(ang), mag * np.sin(ang)], 1)
 
 
-def facade_periods(boxes1: np.ndarray, b1: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
+def _median(x: np.ndarray) -> np.ndarray:
+    """np.median(x, axis=0) of finite values (the middle of the sorted values, or the mean of
+    the two middle ones), without np.median's overhead."""
+    s = np.sort(x, axis=0)
+    n = len(s)
+    if n == 0:
+        return np.full(s.shape[1:], np.nan)
+    return s[n // 2] if n % 2 else (s[n // 2 - 1] + s[n // 2]) / 2
+
+
+def box_neighbours(boxes1: np.ndarray) -> np.ndarray | None:
+    """(B, k) ids of each box centre's k = min(3, B) nearest box centres (itself first) in
+    image 1, for ``facade_periods``; None with fewer than 2 boxes."""
+    c = np.asarray(boxes1, np.float64).reshape(-1, 4, 2).mean(1)
+    if len(c) < 2:
+        return None
+    return cKDTree(c).query(c, k=min(3, len(c)))[1]
+
+
+def facade_periods(
+    boxes1: np.ndarray, b1: np.ndarray, neighbours: np.ndarray | None = None
+) -> np.ndarray:
     """(4, 2) shifts by one window period along the facade's rows and columns in image 1.
 
     From each supporting box of image 1 to its nearest detected boxes: the median horizontal-
     and vertical-ish displacements (at least 1.2 box sizes; 1.6 box sizes when none is found).
-    ``tree``: a KD-tree of the box centres, when the caller has one.
+    ``neighbours``: ``box_neighbours(boxes1)``, when the caller has it.
     """
     q = np.asarray(boxes1, np.float64).reshape(-1, 4, 2)
     c = q.mean(1)
     sb = q[b1]
-    bw = float(np.median(np.linalg.norm(sb[:, 1] - sb[:, 0], axis=1)))
-    bh = float(np.median(np.linalg.norm(sb[:, 3] - sb[:, 0], axis=1)))
+    e1, e3 = sb[:, 1] - sb[:, 0], sb[:, 3] - sb[:, 0]
+    bw = float(_median(np.linalg.norm(e1, axis=1)))
+    bh = float(_median(np.linalg.norm(e3, axis=1)))
     px, py = np.array([1.6 * bw, 0.0]), np.array([0.0, 1.6 * bh])
     if len(c) >= 2:
-        k = min(3, len(c))
-        _, nb = (tree if tree is not None else cKDTree(c)).query(c[b1], k=k)
+        nb = (box_neighbours(q) if neighbours is None else neighbours)[b1]
+        k = nb.shape[1]
         disp = (c[nb[:, 1:].reshape(-1)] - np.repeat(c[b1], k - 1, 0)).reshape(-1, 2)
-        hor = disp[np.abs(disp[:, 0]) >= np.abs(disp[:, 1])]
-        ver = disp[np.abs(disp[:, 0]) < np.abs(disp[:, 1])]
+        horizontal = np.abs(disp[:, 0]) >= np.abs(disp[:, 1])
+        hor, ver = disp[horizontal], disp[~horizontal]
         if len(hor):
             hor = hor * np.sign(hor[:, :1])
-            px = np.median(hor, 0)
+            px = _median(hor)
             px *= max(1.0, 1.2 * bw / max(np.linalg.norm(px), 1e-9))
         if len(ver):
             ver = ver * np.sign(ver[:, 1:])
-            py = np.median(ver, 0)
+            py = _median(ver)
             py *= max(1.0, 1.2 * bh / max(np.linalg.norm(py), 1e-9))
     return np.stack([px, -px, py, -py])
 
@@ -397,14 +414,12 @@ def score_candidates(
         return out
     r = float(conf["r_search"])
     rng = np.random.default_rng(0)
-    kp1f = np.nan_to_num(np.asarray(kp1, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
     margin = (conf["support_margin"], conf["support_margin_px"])
-    centres1 = np.asarray(boxes1, np.float64).reshape(-1, 4, 2).mean(1)
-    tree_c = cKDTree(centres1) if len(centres1) >= 2 else None
+    neighbours = box_neighbours(boxes1)
     n_null = int(conf["verify_null_shifts"])
     shifts, sels = [], []
     for h in range(n):
-        per = facade_periods(boxes1, support1[h], tree_c)
+        per = facade_periods(boxes1, support1[h], neighbours)
         shifts.append(np.concatenate([np.zeros((1, 2)), per, null_shifts(n_null, r, rng)]))
         poly = dilated_polygon(hulls[h], *margin)
         if ev0 is not None and ev1 is not None:
@@ -415,8 +430,9 @@ def score_candidates(
         sel0 = sel0[in_support(kp0[sel0], hulls[h], *margin)]
         step = int(np.ceil(len(sel0) / max(int(conf["verify_max_keypoints"]), 1)))
         sels.append(sel0[:: max(step, 1)])
-    if len(kp1f):
-        v = similarity_scores(kp0, cKDTree(kp1f), len(kp1f), sim, Hs, sels, np.stack(shifts), r)
+    if len(kp1):
+        kp1f, tree1 = keypoint_tree(kp1)
+        v = similarity_scores(kp0, tree1, len(kp1f), sim, Hs, sels, np.stack(shifts), r)
         for h in range(n):
             out["z_feat"][h], out["per_feat"][h] = _z(v[h], 4)
     z = np.stack([out["z_feat"], out["z_img"]], 1)
