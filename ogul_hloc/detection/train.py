@@ -18,6 +18,7 @@ import copy
 import json
 import math
 import os
+import sys
 import time
 from pathlib import Path
 
@@ -817,6 +818,9 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--resume", type=Path, default=None, help="continue a NAME.resume.pt state")
     ap.add_argument("--ckpt-steps", type=int, default=None, help="also checkpoint every N steps")
     ap.add_argument("--until", default=None, help="stop (with a checkpoint) at HH:MM UTC")
+    ap.add_argument(
+        "--stop-step", type=int, default=None, help="stop (with a checkpoint) at step N"
+    )
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:0 ... (None: auto)")
     ap.add_argument(
         "--extended-night",
@@ -863,18 +867,35 @@ def main(argv: list[str] | None = None) -> None:
         help="scales at which the mirrored image is averaged in at inference (comma list; "
         "default none, the shipped plain mode)",
     )
+    ap.add_argument("--debug", action="store_true", help="a bad input raises (its traceback)")
     args = ap.parse_args(argv)
+    try:
+        _run(args)
+    except (ValueError, OSError) as e:  # bad input: one line naming it, exit status 2
+        if args.debug:
+            raise
+        message = " ".join(str(e).split()) or type(e).__name__
+        print(f"python -m ogul_hloc.detection.train: error: {message}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
+def _run(args: argparse.Namespace) -> None:
+    """Train and / or calibrate as ``args`` say (``main``'s parsed command line)."""
     flips = tuple(float(f) for f in args.flip_scales.split(",") if f.strip())
     torch.set_num_threads(args.threads)
     cv2.setNumThreads(1)
     classes = [c.strip() for c in args.classes.split(",") if c.strip()]
     if classes != list(BOX_CLASSES[: len(classes)]):
-        raise SystemExit(f"--classes must be a prefix of {','.join(BOX_CLASSES)}")
+        raise ValueError(f"--classes must be a prefix of {','.join(BOX_CLASSES)}")
+    for flag, path in (("--data", args.data), ("--spb", args.spb), ("--init", args.init),
+                       ("--resume", args.resume), ("--split", args.split)):  # fmt: skip
+        if path is not None and not Path(path).exists():
+            raise FileNotFoundError(f"{flag} {path}: no such file or folder")
     if args.spb is not None or classes != ["window"] or args.resume is not None:
         _main_multi(args, classes)
         return
     if args.data is None:
-        raise SystemExit("--data (LabelMeFacade root) is required")
+        raise ValueError("--data (LabelMeFacade root) is required")
     split = load_split(args.split) if args.split else load_split()
     if not args.calibrate_only:
         names = split["train"][: args.max_images] if args.max_images else split["train"]
@@ -912,7 +933,7 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
     sets = [(args.data, "labelmefacade", "labelme"), (args.spb, "spb", "yolo")]
     sets = [(root, key, fmt) for root, key, fmt in sets if root is not None]
     if not sets:
-        raise SystemExit("give --data (LabelMeFacade) and/or --spb")
+        raise ValueError("give --data (LabelMeFacade) and/or --spb")
     if not args.calibrate_only:
         samples, sizes = [], []
         for root, key, fmt in sets:
@@ -927,6 +948,7 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
             meta_extra={"n_train_images": len(samples), "threads": args.threads,
                         "train_sets": [key for _, key, _ in sets], "lmf_share": share},
             init=args.init, classes=classes, resume=args.resume, ckpt_steps=args.ckpt_steps,
+            stop_step=args.stop_step,
             deadline=deadline_epoch(args.until), device=args.device,
             extended_night=args.extended_night, p_night=args.p_night, sample_p=sample_p,
             shop_fronts=args.shop_fronts,

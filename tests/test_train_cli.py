@@ -1,0 +1,51 @@
+"""``python -m ogul_hloc.detection.train`` in a fresh process: train, resume, bad input."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _train(*args: object, cwd: Path) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OMP_NUM_THREADS": "1"}
+    argv = [sys.executable, "-m", "ogul_hloc.detection.train", *map(str, args)]
+    return subprocess.run(argv, env=env, cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+def test_trains_three_classes_on_spb_and_resumes(tmp_path, shared):
+    """A 4-step schedule stopped at step 2 (four SPB photos) writes a checkpoint of three
+    classes, not final, and a resume state; resuming that state finishes the schedule."""
+    spb = shared("data", "spb-facades")
+    common = ["--spb", spb, "--classes", "window,door,sign", "--batch", 2, "--crop", 128,
+              "--max-images", 4, "--no-calibrate"]  # fmt: skip
+    r = _train(*common, "--steps", 4, "--stop-step", 2, "--out", tmp_path / "x.pt", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    ckpt = torch.load(tmp_path / "x.pt", map_location="cpu", weights_only=False)
+    assert ckpt["classes"] == ["window", "door", "sign"]
+    assert ckpt["meta"]["steps"] == 2 and ckpt["meta"]["train_sets"] == ["spb"]
+    assert not ckpt["meta"]["final"]
+    assert (tmp_path / "x.resume.pt").exists()
+    r = _train(*common, "--resume", tmp_path / "x.resume.pt", "--out", tmp_path / "x.pt",
+               cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    ckpt = torch.load(tmp_path / "x.pt", map_location="cpu", weights_only=False)
+    assert ckpt["meta"]["steps"] == 4 and ckpt["meta"]["final"]
+
+
+def test_bad_input_is_one_line_naming_it_with_status_2(tmp_path):
+    """A missing data folder and a class list that is not a prefix of the classes: one line
+    on stderr naming the flag, exit status 2, nothing written."""
+    missing = tmp_path / "no-such-folder"
+    r = _train("--spb", missing, "--steps", 1, "--out", tmp_path / "y.pt", cwd=tmp_path)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and str(missing) in r.stderr
+    r = _train("--classes", "door", "--out", tmp_path / "y.pt", cwd=tmp_path)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "--classes" in r.stderr
+    assert not list(tmp_path.glob("y*"))
