@@ -9,6 +9,8 @@ from pathlib import Path
 
 import torch
 
+from ogul_hloc.detection.train import weights_licence
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -30,6 +32,7 @@ def test_trains_three_classes_on_spb_and_resumes(tmp_path, shared):
     assert ckpt["classes"] == ["window", "door", "sign"]
     assert ckpt["meta"]["steps"] == 2 and ckpt["meta"]["train_sets"] == ["spb"]
     assert not ckpt["meta"]["final"]
+    assert ckpt["meta"]["licence"] == "Trained on SPB facades (CC0)."
     assert (tmp_path / "x.resume.pt").exists()
     r = _train(*common, "--resume", tmp_path / "x.resume.pt", "--out", tmp_path / "x.pt",
                cwd=tmp_path)  # fmt: skip
@@ -49,3 +52,15 @@ def test_bad_input_is_one_line_naming_it_with_status_2(tmp_path):
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--classes" in r.stderr
     assert not list(tmp_path.glob("y*"))
+
+
+def test_labelmefacades_terms_pass_to_weights_trained_on_it_or_from_it():
+    """LabelMeFacade in the training sets, or in the weights a run starts from, makes the
+    weights non-commercial; SPB alone (CC0) does not."""
+    lmf = weights_licence(["labelmefacade", "spb"])
+    assert "non-commercial" in lmf and "LabelMeFacade" in lmf
+    assert "non-commercial" not in weights_licence(["spb"])
+    from_lmf = weights_licence(["spb"], lmf)
+    assert "non-commercial" in from_lmf and "from weights trained on LabelMeFacade" in from_lmf
+    spb = weights_licence(["spb"])
+    assert "non-commercial" not in weights_licence(["spb"], spb)

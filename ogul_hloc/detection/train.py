@@ -470,6 +470,21 @@ class EMA:
 
 
 # ----------------------------------------------------------------------------- training
+SET_NAMES = {"labelmefacade": "LabelMeFacade", "spb": "SPB facades (CC0)"}
+
+
+def weights_licence(train_sets: list[str], init_licence: str | None = None) -> str:
+    """The licence line of weights trained on ``train_sets`` (keys of ``SET_NAMES``), from
+    weights whose licence line is ``init_licence`` (None: from scratch): LabelMeFacade's
+    non-commercial terms pass to every weight trained on it, or from weights that were."""
+    names = ", ".join(SET_NAMES.get(k, k) for k in train_sets)
+    inherited = init_licence is not None and "non-commercial" in init_licence.lower()
+    if "labelmefacade" in train_sets or inherited:
+        via = "" if "labelmefacade" in train_sets else ", from weights trained on LabelMeFacade"
+        return f"Trained on {names}{via}: non-commercial research use only."
+    return f"Trained on {names}" + (f", from weights: {init_licence}" if init_licence else ".")
+
+
 def initial_model(
     init: Path | None, config: dict | None, meta_extra: dict | None, n_classes: int = 1
 ) -> tuple[torch.nn.Module, dict]:
@@ -502,7 +517,11 @@ def initial_model(
     model.load_state_dict(sd)
     prev = ckpt.get("meta", {})
     logger.info("Continuing from %s (%s steps)", init, prev.get("steps"))
-    extra = {"init": str(init), "init_steps": prev.get("steps")}
+    extra = {
+        "init": str(init),
+        "init_steps": prev.get("steps"),
+        "init_licence": prev.get("licence"),
+    }
     return model, {**(meta_extra or {}), **extra, "init_elapsed_s": prev.get("elapsed_s")}
 
 
@@ -608,7 +627,9 @@ def train(
             "params": nparam,
             "final": done,
             "loss_history": history[-200:],
-            "licence": "Trained on LabelMeFacade: non-commercial research use only.",
+            "licence": weights_licence(
+                meta_extra.get("train_sets", ["labelmefacade"]), meta_extra.get("init_licence")
+            ),
             "classes": classes,
             "extended_night": extended_night,
             "shop_fronts": shop_fronts,
