@@ -8,6 +8,7 @@ import importlib
 import sys
 from pathlib import Path
 
+from .utils.errors import USER_ERROR_STATUS, USER_ERRORS, error_line
 from .utils.weights import add_weights_option
 
 # command: (module, one-line description); `ogul --help` lists them in this order
@@ -41,9 +42,6 @@ BENCHMARKS = {
     "scale": "the stages on 1, 2, ... Ray workers, Aachen projection",
     "homography": "hundreds of real facade pairs under known homographies: H recall, safety",
 }
-# errors of the user's input: bad or missing files, refused resumes, locked stores
-USER_ERRORS = (ValueError, OSError)
-USER_ERROR_STATUS = 2
 TINY_NOTE = (
     "ogul demo: --city tiny is a smoke test (6 database images of 320x240, 2 + 2 queries): "
     "it checks that every stage runs, and its recalls mean nothing (mostly 0); the table to "
@@ -160,10 +158,9 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as e:
         if debug:
             raise
-        message = " ".join(str(e).split()) or type(e).__name__
         print(
             f"ogul {' '.join(argv[:2] if argv[:1] == ['benchmark'] else argv[:1])}: error: "
-            f"{message} (--debug shows the traceback)",
+            f"{error_line(e)} (--debug shows the traceback)",
             file=sys.stderr,
         )
         return USER_ERROR_STATUS

@@ -30,6 +30,7 @@ import torch.nn.functional as F
 from .. import logger
 from ..utils.classes import BOX_CLASSES
 from ..utils.device import resolve_device
+from ..utils.errors import USER_ERROR_STATUS, USER_ERRORS, error_line
 from .labelme import Sample, load_samples, load_split
 from .model import STRIDE, build_model
 
@@ -892,12 +893,11 @@ def main(argv: list[str] | None = None) -> None:
     args = ap.parse_args(argv)
     try:
         _run(args)
-    except (ValueError, OSError) as e:  # bad input: one line naming it, exit status 2
+    except USER_ERRORS as e:  # bad input: one line naming it, exit status 2
         if args.debug:
             raise
-        message = " ".join(str(e).split()) or type(e).__name__
-        print(f"python -m ogul_hloc.detection.train: error: {message}", file=sys.stderr)
-        raise SystemExit(2) from None
+        print(f"python -m ogul_hloc.detection.train: error: {error_line(e)}", file=sys.stderr)
+        raise SystemExit(USER_ERROR_STATUS) from None
 
 
 def _run(args: argparse.Namespace) -> None:
