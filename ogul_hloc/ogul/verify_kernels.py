@@ -18,6 +18,7 @@ import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
+from ..utils.png import warm_up as warm_up_png
 from .guided_kernels import inside_dilated
 
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
@@ -222,5 +223,6 @@ def warm_up() -> float:
         best_similarity(
             np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
         )
+        warm_up_png()  # the grey PNG reader of the images
         _FIRST_CALL_S.append(time.perf_counter() - t)
     return _FIRST_CALL_S[0]
