@@ -74,9 +74,11 @@ def test_orientation_field_and_contrast_weight_are_numpys_float32_maps():
     gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     m2 = gx * gx + gy * gy
     m = np.sqrt(m2)
-    w = m / (m + cv2.blur(m, (15, 15)) + 1e-3)
+    mean = cv2.blur(m, (15, 15))
+    w = m / (m + mean + 1e-3)
     ref = ((((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)) * w).astype(np.complex64)
-    assert all(np.array_equal(a, b) for a, b in zip(_gradients(img, 0.5, 15), (gx, gy, m2, w)))
+    parts = _gradients(img, 0.5, 15)
+    assert all(np.array_equal(a, b) for a, b in zip(parts, (gx, gy, m2, m, mean)))
     z = orientation_field(img)
     assert z.dtype == np.complex64 and np.array_equal(z, ref)
     assert np.array_equal(doubled_angle(gx, gy, m2, w), ref)

@@ -17,6 +17,7 @@ import numpy as np
 from .. import logger
 from .conf import stage_defaults
 from .homography import homography_ok, project, translation
+from .refine_kernels import centred_gather, ecc_jacobian
 from .verify import ImageEvidence, contrast_weight, orientation_scores
 
 # refinement's defaults (keys documented in ``ogul.conf.default_conf``)
@@ -61,17 +62,11 @@ def ecc_align(
     idx = np.flatnonzero(dom)
     if len(idx) < 256:
         return None
-    gx = cv2.filter2D(T, -1, _DX).ravel()[idx]
-    gy = cv2.filter2D(T, -1, _DX.T).ravel()[idx]
+    gx, gy = cv2.filter2D(T, -1, _DX).ravel(), cv2.filter2D(T, -1, _DX.T).ravel()
     # the warp's parameters act on coordinates centred on the template, of unit half-size
     L, c = 0.5 * max(th, tw), np.array([(tw - 1) / 2, (th - 1) / 2])
-    u = ((idx % tw).astype(np.float32) - np.float32(c[0])) / np.float32(L)
-    v = ((idx // tw).astype(np.float32) - np.float32(c[1])) / np.float32(L)
-    r = gx * u + gy * v
-    G = np.stack([gx * u, gx * v, gx, gy * u, gy * v, gy, -r * u, -r * v]) * np.float32(L)
-    G -= G.mean(1, keepdims=True)  # the Jacobian of the zero-mean template
-    ir = T.ravel()[idx]
-    ir = ir - ir.mean()
+    G = ecc_jacobian(gx, gy, idx, tw, c[0], c[1], L)  # the zero-mean template's Jacobian
+    ir = centred_gather(T.ravel(), idx, np.empty(len(idx), np.float32))
     try:
         Hinv = np.linalg.inv((G @ G.T).astype(np.float64))
     except np.linalg.LinAlgError:
@@ -84,15 +79,14 @@ def ecc_align(
     lam_n = ir2 - Gr @ HGr
     N = np.array([[1 / L, 0, -c[0] / L], [0, 1 / L, -c[1] / L], [0, 0, 1.0]])
     N_inv = np.linalg.inv(N)
-    warped = np.empty((th, tw), np.float32)
+    warped, iw = np.empty((th, tw), np.float32), np.empty(len(idx), np.float32)
     rho = -1.0
     for it in range(iterations):
         cv2.warpPerspective(
             I, W, (tw, th), dst=warped, flags=cv2.INTER_LINEAR | inverse,
             borderMode=cv2.BORDER_REPLICATE,
         )  # fmt: skip
-        iw = warped.ravel()[idx]
-        iw -= iw.mean()
+        centred_gather(warped.ravel(), idx, iw)
         iw2, corr = float(iw @ iw), float(ir @ iw)
         if not iw2 > 0:
             return None

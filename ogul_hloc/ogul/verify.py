@@ -24,7 +24,14 @@ from ..utils.lru import ByteLRU
 from .conf import stage_defaults
 from .guided import in_support, keypoint_tree
 from .homography import project, translation
-from .verify_kernels import best_similarity, doubled_angle, magnitude, saturated, shifted_sums
+from .verify_kernels import (
+    best_similarity,
+    contrast,
+    doubled_angle,
+    magnitude,
+    saturated,
+    shifted_sums,
+)
 
 # verification's defaults (keys documented in ``ogul.conf.default_conf``)
 VERIFY_DEFAULTS = stage_defaults("verification")
@@ -80,15 +87,15 @@ def candidate_diagnostics(
 
 
 def _gradients(gray: np.ndarray, sigma: float, norm_size: int) -> tuple[np.ndarray, ...]:
-    """Sobel gradients gx, gy, their squared magnitude and its locally normalised weight
-    m / (m + local mean of m) of the grey image blurred by sigma."""
+    """Sobel gradients gx, gy, their squared magnitude m², magnitude m and its local mean of
+    the grey image blurred by sigma."""
     g = np.asarray(gray, np.float32)
     if sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), sigma)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     m2, m = magnitude(gx, gy)
-    return gx, gy, m2, saturated(m, cv2.blur(m, (norm_size, norm_size)))
+    return gx, gy, m2, m, cv2.blur(m, (norm_size, norm_size))
 
 
 def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
@@ -97,13 +104,13 @@ def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15)
     z = exp(2iθ)·m / (m + local mean of m): a contrast reversal (a window lit at night, dark by
     day) keeps z, and the weight saturates so that bright lights do not dominate.
     """
-    return doubled_angle(*_gradients(gray, sigma, norm_size))
+    gx, gy, m2, m, mean = _gradients(gray, sigma, norm_size)
+    return doubled_angle(gx, gy, m2, saturated(m, mean))
 
 
 def contrast_weight(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
     """|orientation_field(gray)| (H, W) float32, without forming the complex field."""
-    _, _, m2, w = _gradients(gray, sigma, norm_size)
-    return w * (m2 / (m2 + 1e-6))
+    return contrast(*_gradients(gray, sigma, norm_size)[2:])
 
 
 @dataclass

@@ -174,6 +174,19 @@ def saturated(m: np.ndarray, mean: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def contrast(m2: np.ndarray, m: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """saturated(m, mean) · (m2 / (m2 + 1e-6)), float32: |doubled_angle| without the field."""
+    h, w = m.shape
+    out = np.empty((h, w), np.float32)
+    eps, eps2 = np.float32(1e-3), np.float32(1e-6)
+    for y in range(h):
+        for x in range(w):
+            s = m[y, x] / ((m[y, x] + mean[y, x]) + eps)
+            out[y, x] = s * (m2[y, x] / (m2[y, x] + eps2))
+    return out
+
+
+@numba.njit(cache=True)
 def doubled_angle(gx: np.ndarray, gy: np.ndarray, m2: np.ndarray, w: np.ndarray) -> np.ndarray:
     """(H, W) complex64 ((gx² - gy²) + 2i·gx·gy) / (m2 + 1e-6) · w, rounded as numpy's
     complex64 arithmetic rounds it: each part times 1 / (m2 + 1e-6), then times w."""
@@ -218,7 +231,14 @@ def warm_up() -> float:
         shifted_sums(f, np.ones((4, 4), np.float32), f, np.ones((4, 4), np.float32), 0, 0,
                      np.zeros((1, 2), np.int64))  # fmt: skip
         doubled_angle(*np.ones((4, 4, 4), np.float32))
-        saturated(*magnitude(*np.ones((2, 4, 4), np.float32)))
+        m2, m = magnitude(*np.ones((2, 4, 4), np.float32))
+        saturated(m, m)
+        contrast(m2, m, m)
+        from .refine_kernels import centred_gather, ecc_jacobian  # (they import this module)
+
+        i = np.arange(4)
+        centred_gather(np.ones(4, np.float32), i, np.empty(4, np.float32))
+        ecc_jacobian(np.ones(4, np.float32), np.ones(4, np.float32), i, 2, 0.5, 0.5, 1.0)
         inside_dilated(np.zeros((1, 2)), np.array([[0.0, 0], [1, 0], [0, 1]]), 1.0)
         best_similarity(
             np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
