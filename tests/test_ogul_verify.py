@@ -29,6 +29,7 @@ from ogul_hloc.ogul.verify import (
     guided_with_trust,
     image_evidence,
     orientation_field,
+    orientation_scores,
     score_candidates,
 )
 from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
@@ -114,6 +115,31 @@ def test_image_evidence_prefers_the_true_homography_over_one_window_shift(facade
     assert out["z_img"][0] > out["z_img"][1] + 1.0
     assert out["per_img"][0] > 0 > out["per_img"][1]  # H beats its period shifts, the shift not
     assert out["verified"].tolist() == [True, False]
+
+
+def test_zero_shift_score_is_the_unshifted_score_kept_from_verification(facade_pair, monkeypatch):
+    from ogul_hloc.ogul import verify
+
+    p = facade_pair
+    ev0, ev1 = image_evidence(p["img0"], 0.5), image_evidence(p["img1"], 0.5)
+    hull = convex_hull(p["q0"][[7, 8, 13, 14]].reshape(-1, 2))
+    poly = dilated_polygon(hull, *(_conf()[k] for k in ("support_margin", "support_margin_px")))
+    Hs = np.stack([p["H"], _period_shift(p)])
+    alone = [orientation_scores(ev0, ev1, H, poly, np.zeros((1, 2)))[0] for H in Hs]
+    assert np.isfinite(alone).all() and alone[0] != alone[1]
+    empty = np.zeros((0, 2))
+    score_candidates(
+        Hs, [hull, hull], [np.array([7, 8, 13, 14])] * 2, p["q1"], empty, empty,
+        np.zeros((0, 0)), _conf(), ev0, ev1,
+    )  # fmt: skip
+    calls = []
+    monkeypatch.setattr(verify, "orientation_scores", lambda *a: calls.append(a) or [np.nan])
+    # the same numbers as alone, bit for bit, from the verification's multi-shift calls
+    assert [verify.zero_shift_score(ev0, ev1, H, poly) for H in Hs] == alone and not calls
+    # other evidence objects (even of the same images), or another H, are computed again
+    ev0b = image_evidence(p["img0"], 0.5)
+    assert np.isnan(verify.zero_shift_score(ev0b, ev1, Hs[0], poly)) and len(calls) == 1
+    assert np.isnan(verify.zero_shift_score(ev0, ev1, Hs[0] * 1.0001, poly)) and len(calls) == 2
 
 
 def test_feature_evidence_rejects_a_one_window_shift():

@@ -18,7 +18,7 @@ from .. import logger
 from .conf import stage_defaults
 from .homography import homography_ok, project, translation
 from .refine_kernels import centred_gather, ecc_jacobian
-from .verify import ImageEvidence, contrast_weight, orientation_scores
+from .verify import ImageEvidence, contrast_weight, orientation_scores, zero_shift_score
 
 # refinement's defaults (keys documented in ``ogul.conf.default_conf``)
 REFINE_DEFAULTS = stage_defaults("refinement")
@@ -201,9 +201,8 @@ def refine_homography(
     b, _ = project(H_new, poly0)
     if np.linalg.norm(a - b, axis=1).max() > conf["refine_max_shift"] * conf["r_search"]:
         return H, False
-    zero = np.zeros((1, 2))
-    before = orientation_scores(ev0, ev1, H, poly0, zero)[0]
-    after = orientation_scores(ev0, ev1, H_new, poly0, zero)[0]
+    before = zero_shift_score(ev0, ev1, H, poly0)  # (verification's, when it scored H)
+    after = orientation_scores(ev0, ev1, H_new, poly0, np.zeros((1, 2)))[0]
     if not (np.isfinite(after) and after > before):
         return H, False
     return H_new, True

@@ -272,6 +272,25 @@ def orientation_scores(
     return np.where(inside, cross.astype(np.float64) / np.maximum(nt * nz, 1e-9), 0.0)
 
 
+# the unshifted scores of the last ``score_candidates`` call of this process: (ev0, ev1, H
+# bytes, support bytes, score); refinement's "before" is one of them
+_LAST_ZERO: list[tuple[ImageEvidence, ImageEvidence, bytes, bytes, float]] = []
+
+
+def zero_shift_score(
+    ev0: ImageEvidence, ev1: ImageEvidence, H: np.ndarray, poly0: np.ndarray
+) -> float:
+    """``orientation_scores(ev0, ev1, H, poly0, zeros((1, 2)))[0]``, taken from the last
+    verification when it scored these images, H and support (each shift's score is computed
+    on its own, so it is the same number)."""
+    H, poly0 = np.asarray(H, np.float64), np.asarray(poly0, np.float64)
+    key = (H.tobytes(), poly0.tobytes())
+    for e0, e1, kh, kp, v in _LAST_ZERO:
+        if e0 is ev0 and e1 is ev1 and (kh, kp) == key:
+            return v
+    return float(orientation_scores(ev0, ev1, H, poly0, np.zeros((1, 2)))[0])
+
+
 # ---------------------------------------------------------------------------------------------
 # Feature evidence and the shifted-projection null
 # ---------------------------------------------------------------------------------------------
@@ -425,13 +444,17 @@ def score_candidates(
     neighbours = box_neighbours(boxes1)
     n_null = int(conf["verify_null_shifts"])
     shifts, sels = [], []
+    _LAST_ZERO.clear()
     for h in range(n):
         per = facade_periods(boxes1, support1[h], neighbours)
         shifts.append(np.concatenate([np.zeros((1, 2)), per, null_shifts(n_null, r, rng)]))
         poly = dilated_polygon(hulls[h], *margin)
         if ev0 is not None and ev1 is not None:
-            v = orientation_scores(ev0, ev1, Hs[h], poly, shifts[h])
+            H = np.asarray(Hs[h], np.float64)
+            v = orientation_scores(ev0, ev1, H, poly, shifts[h])
             out["z_img"][h], out["per_img"][h] = _z(v, len(per))
+            key = (H.tobytes(), np.asarray(poly, np.float64).tobytes())
+            _LAST_ZERO.append((ev0, ev1, *key, float(v[0])))
         inbox = (kp0 >= poly.min(0)).all(1) & (kp0 <= poly.max(0)).all(1)
         sel0 = np.nonzero(inbox)[0]
         sel0 = sel0[in_support(kp0[sel0], hulls[h], *margin)]
