@@ -7,6 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from ogul_hloc.ogul import verify_kernels
 from ogul_hloc.ogul.verify import _gradients, contrast_weight, image_evidence, orientation_field
@@ -173,3 +174,17 @@ def test_in_support_equals_the_numpy_edge_distances_on_and_near_the_border():
         got = in_support(pts, hull, 0.1, 2.0)
         assert np.array_equal(got, ref) and 0 < got.sum() < len(pts)
     assert not in_support(np.array([[np.nan, 0.0]]), hull, 0.1, 2.0)[0]
+
+
+def test_gather_entries_is_the_indexed_sub_matrix():
+    from ogul_hloc.ogul.guided import _gather
+    from ogul_hloc.ogul.guided_kernels import gather_entries
+
+    rng = np.random.default_rng(4)
+    sim = rng.standard_normal((50, 70)).astype(np.float32)
+    rows, cols = rng.choice(50, 13, replace=False), np.sort(rng.choice(70, 40, replace=False))
+    assert np.array_equal(gather_entries(sim, rows, cols), sim[rows][:, cols])
+    assert np.array_equal(gather_entries(sim.T, cols, rows), sim.T[cols][:, rows])  # strided
+    assert gather_entries(sim, rows[:0], cols).shape == (0, 40)
+    t = _gather(torch.from_numpy(sim), torch.from_numpy(rows), torch.from_numpy(cols))
+    assert t.dtype == torch.float32 and np.array_equal(t.numpy(), sim[rows][:, cols])

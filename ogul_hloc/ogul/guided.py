@@ -14,7 +14,7 @@ from ..geometry.quads import polygon_area
 from ..utils.device import resolve_device
 from ..utils.nn import normalize_descriptors, select_matches, topk_rows_cols
 from .conf import stage_defaults
-from .guided_kernels import inside_dilated
+from .guided_kernels import gather_entries, inside_dilated
 from .homography import homography_ok, project
 
 # guided matching's defaults (keys documented in ``ogul.conf.default_conf``)
@@ -270,10 +270,9 @@ def guided_matching(
 
 
 def _gather(sim: torch.Tensor, rows: torch.Tensor, cols: torch.Tensor) -> torch.Tensor:
-    """sim[rows][:, cols] in one gather of its entries (an index_select of whole rows or
-    columns first copies, or strides over, far more than the sub-matrix)."""
-    flat = (rows[:, None] * sim.shape[1] + cols[None]).reshape(-1)
-    return sim.reshape(-1).index_select(0, flat).view(len(rows), len(cols))
+    """sim[rows][:, cols] of a host similarity, copied entry by entry (an index_select of whole
+    rows or columns first copies, or strides over, far more than the sub-matrix)."""
+    return torch.from_numpy(gather_entries(sim.numpy(), rows.numpy(), cols.numpy()))
 
 
 def _top_on_remaining(

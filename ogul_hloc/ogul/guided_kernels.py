@@ -1,8 +1,10 @@
-"""Compiled (numba) loop of guided matching: which points lie in a dilated convex support.
+"""Compiled (numba) loops of guided matching: which points lie in a dilated convex support,
+and the sub-matrix of the similarity that the NN pass searches again.
 
 ``inside_dilated`` is ``guided.in_support``'s test in one pass over (point, edge) without the
 (N, V) temporaries, with numpy's float64 operations in numpy's order (the same booleans).
-Compiled once per environment (``cache=True``); ``verify_kernels.warm_up`` loads it.
+``gather_entries`` copies sim[rows][:, cols] without the (R·C) index array of a torch gather.
+Compiled once per environment (``cache=True``); ``verify_kernels.warm_up`` loads them.
 """
 
 from __future__ import annotations
@@ -31,4 +33,15 @@ def inside_dilated(points: np.ndarray, hull: np.ndarray, margin: float) -> np.nd
             if not (cross / length[k] >= -margin):
                 out[i] = False
                 break
+    return out
+
+
+@numba.njit(cache=True)
+def gather_entries(sim: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """sim[rows][:, cols] (R, C), a copy."""
+    out = np.empty((len(rows), len(cols)), sim.dtype)
+    for a in range(len(rows)):
+        src, dst = sim[rows[a]], out[a]
+        for b in range(len(cols)):
+            dst[b] = src[cols[b]]
     return out
