@@ -17,8 +17,8 @@ import numpy as np
 from .. import logger
 from .conf import stage_defaults
 from .homography import homography_ok, project, translation
-from .refine_kernels import centred_gather, ecc_jacobian
 from .verify import ImageEvidence, contrast_weight, orientation_scores, zero_shift_score
+from .verify_kernels import centred_gather, ecc_jacobian
 
 # refinement's defaults (keys documented in ``ogul.conf.default_conf``)
 REFINE_DEFAULTS = stage_defaults("refinement")

@@ -1,5 +1,6 @@
-"""Compiled (numba) loops of verification: the orientation correlation at every shift, the
-doubled-angle field, the best similarity among a KD-tree's candidates.
+"""Compiled (numba) loops of verification and refinement: the orientation correlation at every
+shift, the doubled-angle field, the best similarity among a KD-tree's candidates, and the ECC
+refinement's Jacobian and zero-mean samples (``refine.ecc_align``).
 
 ``shifted_sums`` is ``verify.orientation_scores``'s work per shift in one pass without
 temporaries. It gives the float32 sums that numpy gave before, bit for bit: numpy's complex64
@@ -222,6 +223,60 @@ def best_similarity(sim: np.ndarray, rows: np.ndarray, j: np.ndarray, n1: int) -
     return best
 
 
+# the ECC refinement (``refine.ecc_align``): the same float32 arrays as its numpy expressions
+# gave, the same products in the same order and numpy's float32 means (a pairwise sum divided
+# by the count in float64, rounded to float32); its dot products stay numpy's (BLAS)
+
+
+@numba.njit(cache=True)
+def _mean(a: np.ndarray) -> np.float32:
+    """np.mean of a float32 vector, as numpy rounds it."""
+    return np.float32(np.float64(pairwise_sum(a, 0, len(a))) / np.float64(len(a)))
+
+
+@numba.njit(cache=True)
+def centred_gather(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """out = src[idx] - mean(src[idx]) (float32; src flat, out as long as idx)."""
+    for p in range(len(idx)):
+        out[p] = src[idx[p]]
+    m = _mean(out)
+    for p in range(len(idx)):
+        out[p] = out[p] - m
+    return out
+
+
+@numba.njit(cache=True)
+def ecc_jacobian(
+    gx: np.ndarray, gy: np.ndarray, idx: np.ndarray, width: int, c0: float, c1: float, half: float
+) -> np.ndarray:
+    """(8, P) float32 zero-mean Jacobian of the template's homography parameters at the pixels
+    idx (flat, of rows ``width`` long) of the gradients gx, gy (flat): with u, v the pixel's
+    coordinates centred on (c0, c1) and divided by ``half``, and r = gx·u + gy·v, the rows
+    gx·u, gx·v, gx, gy·u, gy·v, gy, -r·u, -r·v, each times ``half``, less their means."""
+    n = len(idx)
+    G = np.empty((8, n), np.float32)
+    fc0, fc1, L = np.float32(c0), np.float32(c1), np.float32(half)
+    for p in range(n):
+        k = idx[p]
+        u = (np.float32(k % width) - fc0) / L
+        v = (np.float32(k // width) - fc1) / L
+        a, b = gx[k], gy[k]
+        r = -(a * u + b * v)
+        G[0, p] = (a * u) * L
+        G[1, p] = (a * v) * L
+        G[2, p] = a * L
+        G[3, p] = (b * u) * L
+        G[4, p] = (b * v) * L
+        G[5, p] = b * L
+        G[6, p] = (r * u) * L
+        G[7, p] = (r * v) * L
+    for j in range(8):
+        m = _mean(G[j])
+        for p in range(n):
+            G[j, p] = G[j, p] - m
+    return G
+
+
 def warm_up() -> float:
     """Run the kernels once on a tiny input (compiles them or loads them from the cache); the
     seconds this process's first call took (later calls run nothing)."""
@@ -234,8 +289,6 @@ def warm_up() -> float:
         m2, m = magnitude(*np.ones((2, 4, 4), np.float32))
         saturated(m, m)
         contrast(m2, m, m)
-        from .refine_kernels import centred_gather, ecc_jacobian  # (they import this module)
-
         i = np.arange(4)
         centred_gather(np.ones(4, np.float32), i, np.empty(4, np.float32))
         ecc_jacobian(np.ones(4, np.float32), np.ones(4, np.float32), i, 2, 0.5, 0.5, 1.0)

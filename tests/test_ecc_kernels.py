@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from ogul_hloc.ogul.refine_kernels import centred_gather, ecc_jacobian
+from ogul_hloc.ogul.verify_kernels import centred_gather, ecc_jacobian
 
 
 def _numpy_jacobian(gx, gy, idx, tw, th):
