@@ -157,3 +157,38 @@ def test_one_thread_count_for_torch_opencv_and_blas():
             assert (torch.get_num_threads(), cv2.getNumThreads(), blas()) == (1, 1, {1})
         assert (torch.get_num_threads(), cv2.getNumThreads(), blas()) == (2, 2, {2})
     assert (torch.get_num_threads(), cv2.getNumThreads(), blas()) == before
+
+
+def test_ogul_reads_each_images_objects_once_and_cold_runs_read_them_again(tmp_path, monkeypatch):
+    """Objects from the store are read on an image's first pair only (cold timing runs clear
+    them); every call gets its own arrays, and the matches equal a fresh matcher's."""
+    from ogul_hloc.matchers import ogul as adapter
+    from ogul_hloc.synth.facade_pair import make_facade_pair, matcher_data
+    from ogul_hloc.utils import io
+
+    pair = make_facade_pair(2, grid=(3, 4), n_points=400, n_clutter=200)
+    data = matcher_data(pair)
+    store = tmp_path / "objects.h5"
+    for i, name in enumerate(("a.png", "b.png")):
+        obj = pair[f"objects{i}"]
+        m = len(np.asarray(obj["boxes"]).reshape(-1, 4, 2))
+        desc = np.asarray(obj["box_descriptors"], np.float32).reshape(-1, m)
+        io.write_objects(store, name, obj["boxes"], np.ones(m), np.zeros(m, np.uint8), desc)
+    data = {k: v for k, v in data.items() if not k.startswith("objects")}
+    data["name0"], data["name1"] = ["a.png"], ["b.png"]
+    reads = []
+    real = io.read_objects
+    monkeypatch.setattr(io, "read_objects", lambda p, n: reads.append(n) or real(p, n))
+    m = adapter.OGuL({"objects": str(store)})
+    outs = [m(data) for _ in range(3)]
+    assert sorted(reads) == ["a.png", "b.png"]
+    assert outs[0]["diagnostics"]["homographies"].shape[0] > 0  # the boxes were used
+    got = m._objects(data, 0)
+    got["boxes"][:] = 0  # the caller's copy: the cache keeps the store's values
+    assert np.array_equal(m._objects(data, 0)["boxes"], real(store, "a.png")["boxes"])
+    ref = adapter.OGuL({"objects": str(store)})(data)
+    for out in outs:
+        assert np.array_equal(out["matches0"].numpy(), ref["matches0"].numpy())
+    reads.clear()
+    speed._time_pair([m], data, repeats=2, cold=True)
+    assert len(reads) == 2 * 2  # each cold run reads both (the warm-up run found them cached)

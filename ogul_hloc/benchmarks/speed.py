@@ -2,8 +2,8 @@
 or on the real WxBS pairs with their stores and images (``--pairs wxbs``).
 
 ``--boxes 0`` times a pair without boxes, where OGuL falls back to NN with a ratio test. On
-WxBS, each OGuL call starts with no image cached (each WxBS image is in one pair), so that its
-time includes reading the two images and making their maps.
+WxBS, each OGuL call starts with no image or objects cached (each WxBS image is in one pair),
+so that its time includes reading the two images and their objects and making their maps.
 """
 
 from __future__ import annotations
@@ -68,10 +68,11 @@ def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
 
 
 def _cold(model) -> None:
-    """Forget the images a matcher has cached (its next call reads them again)."""
-    cache = getattr(model, "evidence_cache", None)
-    if cache is not None:
-        cache.clear()
+    """Forget the images and objects a matcher has cached (its next call reads them again)."""
+    for name in ("evidence_cache", "object_cache"):
+        cache = getattr(model, name, None)
+        if cache is not None:
+            cache.clear()
 
 
 def _time_pair(
@@ -80,7 +81,7 @@ def _time_pair(
     """Fastest of ``repeats`` runs per model, the models alternating (after one warm-up run
     each), so that load from other processes hits all of them alike; and the ``timings`` the
     fastest run of each model returned (OGuL's stages, empty for NN). ``cold``: each run
-    starts with no image cached in the matcher."""
+    starts with no image or objects cached in the matcher."""
     best = [float("inf")] * len(models)
     stages: list[dict] = [{} for _ in models]
     for m in models:
@@ -191,7 +192,11 @@ def format_wxbs(rows: list[dict], warm: bool = False) -> str:
             f"{r['ratio']:8.2f}"
         )
         lines.append(line + "".join(f" {1e3 * r['stages'].get(n, 0.0):13.1f}" for n in names))
-    images = "its images cached (--warm)" if warm else "reading its images each run"
+    images = (
+        "its images and objects cached (--warm)"
+        if warm
+        else "reading its images and objects each run"
+    )
     lines.append(
         f"(seconds per pair, each pair's fastest run, OGuL {images}; "
         "stage columns: OGuL's ms per pair)"
@@ -237,7 +242,8 @@ def cli(argv: list[str] | None = None) -> list[dict]:
     p.add_argument(
         "--warm",
         action="store_true",
-        help="WxBS: OGuL's images stay cached between runs (a pipeline, each image in many pairs)",
+        help="WxBS: OGuL's images and objects stay cached between runs (a pipeline, each image "
+        "in many pairs)",
     )
     add_weights_option(p)
     a = p.parse_args(argv)

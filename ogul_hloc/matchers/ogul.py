@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import torch
 
@@ -13,6 +15,10 @@ from ..ogul.match import SOURCE_NONE, evidence_ranker, match_ogul
 from ..ogul.verify import EvidenceCache, EvidenceRanker
 from ..ogul.verify_kernels import warm_up as warm_up_verification
 from ..utils.base_model import BaseModel
+from ..utils.lru import ByteLRU
+
+# per-process (per-worker) bound of the object cache: an image's objects are a few to ~100 KB
+DEFAULT_OBJECT_BYTES = 64 << 20
 
 # the adapter's own keys, beside ``ogul.conf.default_conf``'s
 ADAPTER_CONF = {
@@ -48,6 +54,7 @@ class OGuL(BaseModel):
     def _init(self, conf: dict) -> None:
         self.match_conf = resolve_conf({k: v for k, v in conf.items() if k not in ADAPTER_CONF})
         self.evidence_cache = EvidenceCache()
+        self.object_cache = ByteLRU(1 << 16, DEFAULT_OBJECT_BYTES)  # (store, name) -> objects
         warm_up()  # the box stage's compiled kernels: loaded here, not on the first pair
         warm_up_verification()  # and verification's
         nn = self.match_conf["nn"]
@@ -61,7 +68,8 @@ class OGuL(BaseModel):
         return tuple(n[0] if isinstance(n, (list, tuple)) else n for n in names)
 
     def _objects(self, data: dict, i: int) -> dict[str, np.ndarray]:
-        """Image i's objects: the data dict's, or read from the object store."""
+        """Image i's objects: the data dict's, or read from the object store (once per image
+        and process: each call gets its own copy of the cached arrays)."""
         key = f"objects{i}"
         if key in data and data[key] is not None:
             return data[key]
@@ -73,7 +81,12 @@ class OGuL(BaseModel):
             )
         from ..utils.io import read_objects
 
-        return read_objects(path, name)
+        key = (str(path), name)
+        if key not in self.object_cache:
+            self.object_cache.put(key, read_objects(path, name))
+            if key not in self.object_cache:  # larger than the whole cache: not kept
+                return read_objects(path, name)
+        return {k: _copy(v) for k, v in self.object_cache.get(key).items()}
 
     def _inputs(self, data: dict) -> dict:
         """``match_ogul``'s inputs from a data dict (batch size 1)."""
@@ -109,3 +122,8 @@ class OGuL(BaseModel):
     def evidence_ranker(self, data: dict) -> EvidenceRanker:
         """The evidence score (verification z) of box sets of one pair, from its data dict."""
         return evidence_ranker(**self._inputs(data))
+
+
+def _copy(value: Any) -> Any:
+    """A copy of a cached object-store value (array or attrs dict), for a caller to own."""
+    return value.copy() if isinstance(value, (np.ndarray, dict)) else value

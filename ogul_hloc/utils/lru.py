@@ -37,6 +37,12 @@ class ByteLRU:
     def __len__(self) -> int:
         return len(self.data)
 
+    def clear(self) -> None:
+        """Forget every entry."""
+        self.data.clear()
+        self.sizes.clear()
+        self.nbytes = 0
+
     def get(self, key: Any) -> Any:
         """The value of key (now the most recently used)."""
         self.data.move_to_end(key)
