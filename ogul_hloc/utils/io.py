@@ -502,15 +502,16 @@ def read_objects(path: str | Path, name: str) -> dict[str, np.ndarray]:
     """
     with StoreReader(path) as f:
         grp = _get_group(f, name, "objects")
-        if "boxes" not in grp:
+        present = set(grp)  # its names listed once (each ``in`` asks HDF5 again)
+        if "boxes" not in present:
             raise StoreError(
                 f"Image '{name}' in {path} has no 'boxes' dataset (not an object store?)"
             )
         out = empty_objects()
         for k in OBJECT_KEYS:
-            if k in grp:
+            if k in present:
                 out[k] = np.asarray(grp[k][()])
-        has_class = "box_class" in grp
+        has_class = "box_class" in present
         out["attrs"] = dict(grp.attrs)
     boxes = out["boxes"]
     if boxes.size % 8:
