@@ -148,6 +148,10 @@ def test_keypoint_tree_is_reused_for_equal_points_only():
     moved[0, 0] += 1
     p2, tree2 = keypoint_tree(moved)
     assert tree2 is not tree and np.array_equal(tree2.data[0], moved[0])
+    assert keypoint_tree(kp)[1] is tree  # an earlier image's tree is still kept
+    for k in range(10):  # up to _MAX_TREES of them
+        keypoint_tree(kp + k + 1)
+    assert keypoint_tree(kp)[1] is not tree
 
 
 def test_in_support_equals_the_numpy_edge_distances_on_and_near_the_border():
@@ -188,3 +192,19 @@ def test_gather_entries_is_the_indexed_sub_matrix():
     assert gather_entries(sim, rows[:0], cols).shape == (0, 40)
     t = _gather(torch.from_numpy(sim), torch.from_numpy(rows), torch.from_numpy(cols))
     assert t.dtype == torch.float32 and np.array_equal(t.numpy(), sim[rows][:, cols])
+
+
+def test_candidate_similarity_is_the_masked_gather():
+    from ogul_hloc.ogul.guided_kernels import candidate_similarity
+
+    rng = np.random.default_rng(7)
+    sim = rng.standard_normal((30, 40)).astype(np.float32)
+    rows, cand = rng.integers(0, 30, 12), rng.integers(0, 40, (12, 8))
+    valid = rng.uniform(size=(12, 8)) < 0.6
+    ref = np.where(valid, sim[rows[:, None], cand], -np.inf)
+    out = candidate_similarity(sim, rows, cand, valid)
+    assert out.dtype == np.float32 and np.array_equal(out, ref)
+    # on the transpose it reads sim[cand, rows] (guided matching's mutual check)
+    r, c = rows % 30, cand % 30
+    ref_t = np.where(valid, sim[c, r[:, None]], -np.inf)
+    assert np.array_equal(candidate_similarity(sim.T, r, c, valid), ref_t)

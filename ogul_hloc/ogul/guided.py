@@ -14,7 +14,7 @@ from ..geometry.quads import polygon_area
 from ..utils.device import resolve_device
 from ..utils.nn import normalize_descriptors, select_matches, topk_rows_cols
 from .conf import stage_defaults
-from .guided_kernels import gather_entries, inside_dilated
+from .guided_kernels import candidate_similarity, gather_entries, inside_dilated
 from .homography import homography_ok, project
 
 # guided matching's defaults (keys documented in ``ogul.conf.default_conf``)
@@ -35,19 +35,24 @@ def similarity_matrix(
     return normalize_descriptors(desc0).t() @ normalize_descriptors(desc1)
 
 
-_LAST_TREE: list[tuple[np.ndarray, cKDTree]] = []  # the last keypoint_tree of this process
+# the last keypoint_tree results of this process, most recent first: a pair's verification and
+# guided passes search the same keypoints of image 1, and an image is image 1 of many pairs
+_TREES: list[tuple[np.ndarray, cKDTree]] = []
+_MAX_TREES = 8
 
 
 def keypoint_tree(kp: np.ndarray) -> tuple[np.ndarray, cKDTree]:
     """(points, KD-tree of them): keypoints as float64, non-finite ones moved far away (1e12).
-    The last tree is reused while the points are equal: a pair's verification and guided
-    passes search the same keypoints of image 1. The points are not to be changed."""
+    The last ``_MAX_TREES`` trees are reused while the points are equal. The points are not to
+    be changed."""
     p = np.nan_to_num(np.asarray(kp, np.float64), nan=1e12, posinf=1e12, neginf=-1e12)
-    last = _LAST_TREE[0] if _LAST_TREE else None
-    if last is not None and last[0].shape == p.shape and np.array_equal(last[0], p):
-        return last[0], last[1]
+    for i, (q, tree) in enumerate(_TREES):
+        if q.shape == p.shape and np.array_equal(q, p):
+            _TREES.insert(0, _TREES.pop(i))
+            return q, tree
     tree = cKDTree(p)
-    _LAST_TREE[:] = [(p, tree)]
+    _TREES.insert(0, (p, tree))
+    del _TREES[_MAX_TREES:]
     return p, tree
 
 
@@ -81,13 +86,14 @@ def _best_in_radius(
     proj: np.ndarray,
     tree: cKDTree,
     n: int,
-    sim_of: Callable[[np.ndarray], np.ndarray],
+    sim_of: Callable[[np.ndarray, np.ndarray], np.ndarray],
     allowed: np.ndarray,
     r_search: float,
     max_candidates: int,
     distance_weight: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each projected point, the most similar allowed tree point within r (dense, padded).
+    """For each projected point, the most similar allowed tree point within r (dense, padded;
+    ``sim_of(cand, valid)``: the (P, k) similarities of the candidates, -inf where not valid).
 
     With ``distance_weight`` w the candidates are ranked by similarity - w·(d / r)², d the
     distance to the projection. Returns (index (P,), similarity of the best (P,) or -inf,
@@ -99,7 +105,7 @@ def _best_in_radius(
     valid = cand < n
     cand = np.where(valid, cand, 0)
     valid &= allowed[cand]
-    s = np.where(valid, sim_of(cand), -np.inf)
+    s = sim_of(cand, valid)
     rank = s
     if distance_weight:
         rank = s - distance_weight * (np.where(valid, dist, 0.0) / r_search) ** 2
@@ -147,9 +153,15 @@ def guided_pass(
     idx0, proj = idx0[good], proj[good]
     if len(idx0) == 0:
         return empty
-    rows = idx0[:, None]
     j, best, second = _best_in_radius(
-        proj, tree1, n1, lambda c: sim[rows, c], ~used1, r_search, max_candidates, distance_weight
+        proj,
+        tree1,
+        n1,
+        lambda c, v: candidate_similarity(sim, idx0, c, v),
+        ~used1,
+        r_search,
+        max_candidates,
+        distance_weight,
     )
     ok = np.isfinite(best)
     if ratio is not None:
@@ -159,12 +171,11 @@ def guided_pass(
     i0, j, best = idx0[ok], j[ok], best[ok]
     if mutual and len(i0) and kp1 is not None:
         back, wb = project(np.linalg.inv(H), kp1[j])
-        cols = j[:, None]
         k0, b0, _ = _best_in_radius(
             np.nan_to_num(back),
             cKDTree(kp0[idx0]),
             len(idx0),
-            lambda c: sim[idx0[c], cols],
+            lambda c, v: candidate_similarity(sim.T, j, idx0[c], v),
             np.ones(len(idx0), bool),
             r_search,
             max_candidates,

@@ -3,7 +3,8 @@ and the sub-matrix of the similarity that the NN pass searches again.
 
 ``inside_dilated`` is ``guided.in_support``'s test in one pass over (point, edge) without the
 (N, V) temporaries, with numpy's float64 operations in numpy's order (the same booleans).
-``gather_entries`` copies sim[rows][:, cols] without the (R·C) index array of a torch gather.
+``gather_entries`` copies sim[rows][:, cols] without the (R·C) index array of a torch gather;
+``candidate_similarity`` reads the similarity of each point's KD-tree candidates.
 Compiled once per environment (``cache=True``); ``verify_kernels.warm_up`` loads them.
 """
 
@@ -44,4 +45,17 @@ def gather_entries(sim: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
         src, dst = sim[rows[a]], out[a]
         for b in range(len(cols)):
             dst[b] = src[cols[b]]
+    return out
+
+
+@numba.njit(cache=True)
+def candidate_similarity(
+    sim: np.ndarray, rows: np.ndarray, cand: np.ndarray, valid: np.ndarray
+) -> np.ndarray:
+    """(P, k) sim[rows[p], cand[p, c]] where valid[p, c], else -inf (sim's dtype)."""
+    n_p, k = cand.shape
+    out = np.empty((n_p, k), sim.dtype)
+    for p in range(n_p):
+        for c in range(k):
+            out[p, c] = sim[rows[p], cand[p, c]] if valid[p, c] else -np.inf
     return out

@@ -20,7 +20,7 @@ from numba.core import types
 from numba.extending import intrinsic
 
 from ..utils.png import warm_up as warm_up_png
-from .guided_kernels import gather_entries, inside_dilated
+from .guided_kernels import candidate_similarity, gather_entries, inside_dilated
 
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
 
@@ -293,7 +293,9 @@ def warm_up() -> float:
         centred_gather(np.ones(4, np.float32), i, np.empty(4, np.float32))
         ecc_jacobian(np.ones(4, np.float32), np.ones(4, np.float32), i, 2, 0.5, 0.5, 1.0)
         inside_dilated(np.zeros((1, 2)), np.array([[0.0, 0], [1, 0], [0, 1]]), 1.0)
-        gather_entries(np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.ones(1, np.int64))
+        one, i1 = np.ones((2, 2), np.float32), np.ones(1, np.int64)
+        gather_entries(one, i1 - 1, i1)
+        candidate_similarity(one, i1, i1[:, None], np.ones((1, 1), np.bool_))
         best_similarity(
             np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
         )
