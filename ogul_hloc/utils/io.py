@@ -13,7 +13,6 @@ import numpy as np
 
 from .. import logger
 from .classes import BOX_CLASSES, WINDOW
-from .png import png_gray
 from .store import LEGACY_TMP, StoreError, StoreLocked, StoreReader, StoreWriter, store_id
 
 __all__ = ["StoreError", "StoreLocked", "StoreReader", "StoreWriter", "store_id", "InputError"]
@@ -149,8 +148,11 @@ def read_image(path: str | Path, grayscale: bool = False) -> np.ndarray:
     problem = image_problem(data, path.suffix)
     if problem is not None:
         raise InputError(f"Cannot read image {path}: {problem}")
-    if grayscale and (image := png_gray(data)) is not None:  # OpenCV's array, sooner
-        return image
+    if grayscale:
+        from .png import png_gray  # (numba: imported only where a grey image is read)
+
+        if (image := png_gray(data)) is not None:  # OpenCV's array, sooner
+            return image
     mode = cv2.IMREAD_GRAYSCALE if grayscale else cv2.IMREAD_COLOR
     try:
         image = cv2.imdecode(np.frombuffer(data, np.uint8), mode)
