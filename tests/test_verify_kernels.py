@@ -7,6 +7,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 import pytest
+import torch
 
 from ogul_hloc.ogul import verify_kernels
 from ogul_hloc.ogul.verify import _gradients, contrast_weight, image_evidence, orientation_field
@@ -74,9 +75,11 @@ def test_orientation_field_and_contrast_weight_are_numpys_float32_maps():
     gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3), cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     m2 = gx * gx + gy * gy
     m = np.sqrt(m2)
-    w = m / (m + cv2.blur(m, (15, 15)) + 1e-3)
+    mean = cv2.blur(m, (15, 15))
+    w = m / (m + mean + 1e-3)
     ref = ((((gx * gx - gy * gy) + 2j * (gx * gy)) / (m2 + 1e-6)) * w).astype(np.complex64)
-    assert all(np.array_equal(a, b) for a, b in zip(_gradients(img, 0.5, 15), (gx, gy, m2, w)))
+    parts = _gradients(img, 0.5, 15)
+    assert all(np.array_equal(a, b) for a, b in zip(parts, (gx, gy, m2, m, mean)))
     z = orientation_field(img)
     assert z.dtype == np.complex64 and np.array_equal(z, ref)
     assert np.array_equal(doubled_angle(gx, gy, m2, w), ref)
@@ -145,6 +148,10 @@ def test_keypoint_tree_is_reused_for_equal_points_only():
     moved[0, 0] += 1
     p2, tree2 = keypoint_tree(moved)
     assert tree2 is not tree and np.array_equal(tree2.data[0], moved[0])
+    assert keypoint_tree(kp)[1] is tree  # an earlier image's tree is still kept
+    for k in range(10):  # up to _MAX_TREES of them
+        keypoint_tree(kp + k + 1)
+    assert keypoint_tree(kp)[1] is not tree
 
 
 def test_in_support_equals_the_numpy_edge_distances_on_and_near_the_border():
@@ -171,3 +178,33 @@ def test_in_support_equals_the_numpy_edge_distances_on_and_near_the_border():
         got = in_support(pts, hull, 0.1, 2.0)
         assert np.array_equal(got, ref) and 0 < got.sum() < len(pts)
     assert not in_support(np.array([[np.nan, 0.0]]), hull, 0.1, 2.0)[0]
+
+
+def test_gather_entries_is_the_indexed_sub_matrix():
+    from ogul_hloc.ogul.guided import _gather
+    from ogul_hloc.ogul.guided_kernels import gather_entries
+
+    rng = np.random.default_rng(4)
+    sim = rng.standard_normal((50, 70)).astype(np.float32)
+    rows, cols = rng.choice(50, 13, replace=False), np.sort(rng.choice(70, 40, replace=False))
+    assert np.array_equal(gather_entries(sim, rows, cols), sim[rows][:, cols])
+    assert np.array_equal(gather_entries(sim.T, cols, rows), sim.T[cols][:, rows])  # strided
+    assert gather_entries(sim, rows[:0], cols).shape == (0, 40)
+    t = _gather(torch.from_numpy(sim), torch.from_numpy(rows), torch.from_numpy(cols))
+    assert t.dtype == torch.float32 and np.array_equal(t.numpy(), sim[rows][:, cols])
+
+
+def test_candidate_similarity_is_the_masked_gather():
+    from ogul_hloc.ogul.guided_kernels import candidate_similarity
+
+    rng = np.random.default_rng(7)
+    sim = rng.standard_normal((30, 40)).astype(np.float32)
+    rows, cand = rng.integers(0, 30, 12), rng.integers(0, 40, (12, 8))
+    valid = rng.uniform(size=(12, 8)) < 0.6
+    ref = np.where(valid, sim[rows[:, None], cand], -np.inf)
+    out = candidate_similarity(sim, rows, cand, valid)
+    assert out.dtype == np.float32 and np.array_equal(out, ref)
+    # on the transpose it reads sim[cand, rows] (guided matching's mutual check)
+    r, c = rows % 30, cand % 30
+    ref_t = np.where(valid, sim[c, r[:, None]], -np.inf)
+    assert np.array_equal(candidate_similarity(sim.T, r, c, valid), ref_t)

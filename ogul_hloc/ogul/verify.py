@@ -24,7 +24,14 @@ from ..utils.lru import ByteLRU
 from .conf import stage_defaults
 from .guided import in_support, keypoint_tree
 from .homography import project, translation
-from .verify_kernels import best_similarity, doubled_angle, magnitude, saturated, shifted_sums
+from .verify_kernels import (
+    best_similarity,
+    contrast,
+    doubled_angle,
+    magnitude,
+    saturated,
+    shifted_sums,
+)
 
 # verification's defaults (keys documented in ``ogul.conf.default_conf``)
 VERIFY_DEFAULTS = stage_defaults("verification")
@@ -80,15 +87,15 @@ def candidate_diagnostics(
 
 
 def _gradients(gray: np.ndarray, sigma: float, norm_size: int) -> tuple[np.ndarray, ...]:
-    """Sobel gradients gx, gy, their squared magnitude and its locally normalised weight
-    m / (m + local mean of m) of the grey image blurred by sigma."""
+    """Sobel gradients gx, gy, their squared magnitude m², magnitude m and its local mean of
+    the grey image blurred by sigma."""
     g = np.asarray(gray, np.float32)
     if sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), sigma)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
     m2, m = magnitude(gx, gy)
-    return gx, gy, m2, saturated(m, cv2.blur(m, (norm_size, norm_size)))
+    return gx, gy, m2, m, cv2.blur(m, (norm_size, norm_size))
 
 
 def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
@@ -97,13 +104,13 @@ def orientation_field(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15)
     z = exp(2iθ)·m / (m + local mean of m): a contrast reversal (a window lit at night, dark by
     day) keeps z, and the weight saturates so that bright lights do not dominate.
     """
-    return doubled_angle(*_gradients(gray, sigma, norm_size))
+    gx, gy, m2, m, mean = _gradients(gray, sigma, norm_size)
+    return doubled_angle(gx, gy, m2, saturated(m, mean))
 
 
 def contrast_weight(gray: np.ndarray, sigma: float = 0.5, norm_size: int = 15) -> np.ndarray:
     """|orientation_field(gray)| (H, W) float32, without forming the complex field."""
-    _, _, m2, w = _gradients(gray, sigma, norm_size)
-    return w * (m2 / (m2 + 1e-6))
+    return contrast(*_gradients(gray, sigma, norm_size)[2:])
 
 
 @dataclass
@@ -265,6 +272,25 @@ def orientation_scores(
     return np.where(inside, cross.astype(np.float64) / np.maximum(nt * nz, 1e-9), 0.0)
 
 
+# the unshifted scores of the last ``score_candidates`` call of this process: (ev0, ev1, H
+# bytes, support bytes, score); refinement's "before" is one of them
+_LAST_ZERO: list[tuple[ImageEvidence, ImageEvidence, bytes, bytes, float]] = []
+
+
+def zero_shift_score(
+    ev0: ImageEvidence, ev1: ImageEvidence, H: np.ndarray, poly0: np.ndarray
+) -> float:
+    """``orientation_scores(ev0, ev1, H, poly0, zeros((1, 2)))[0]``, taken from the last
+    verification when it scored these images, H and support (each shift's score is computed
+    on its own, so it is the same number)."""
+    H, poly0 = np.asarray(H, np.float64), np.asarray(poly0, np.float64)
+    key = (H.tobytes(), poly0.tobytes())
+    for e0, e1, kh, kp, v in _LAST_ZERO:
+        if e0 is ev0 and e1 is ev1 and (kh, kp) == key:
+            return v
+    return float(orientation_scores(ev0, ev1, H, poly0, np.zeros((1, 2)))[0])
+
+
 # ---------------------------------------------------------------------------------------------
 # Feature evidence and the shifted-projection null
 # ---------------------------------------------------------------------------------------------
@@ -418,13 +444,17 @@ def score_candidates(
     neighbours = box_neighbours(boxes1)
     n_null = int(conf["verify_null_shifts"])
     shifts, sels = [], []
+    _LAST_ZERO.clear()
     for h in range(n):
         per = facade_periods(boxes1, support1[h], neighbours)
         shifts.append(np.concatenate([np.zeros((1, 2)), per, null_shifts(n_null, r, rng)]))
         poly = dilated_polygon(hulls[h], *margin)
         if ev0 is not None and ev1 is not None:
-            v = orientation_scores(ev0, ev1, Hs[h], poly, shifts[h])
+            H = np.asarray(Hs[h], np.float64)
+            v = orientation_scores(ev0, ev1, H, poly, shifts[h])
             out["z_img"][h], out["per_img"][h] = _z(v, len(per))
+            key = (H.tobytes(), np.asarray(poly, np.float64).tobytes())
+            _LAST_ZERO.append((ev0, ev1, *key, float(v[0])))
         inbox = (kp0 >= poly.min(0)).all(1) & (kp0 <= poly.max(0)).all(1)
         sel0 = np.nonzero(inbox)[0]
         sel0 = sel0[in_support(kp0[sel0], hulls[h], *margin)]

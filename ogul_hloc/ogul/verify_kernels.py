@@ -1,5 +1,6 @@
-"""Compiled (numba) loops of verification: the orientation correlation at every shift, the
-doubled-angle field, the best similarity among a KD-tree's candidates.
+"""Compiled (numba) loops of verification and refinement: the orientation correlation at every
+shift, the doubled-angle field, the best similarity among a KD-tree's candidates, and the ECC
+refinement's Jacobian and zero-mean samples (``refine.ecc_align``).
 
 ``shifted_sums`` is ``verify.orientation_scores``'s work per shift in one pass without
 temporaries. It gives the float32 sums that numpy gave before, bit for bit: numpy's complex64
@@ -18,7 +19,7 @@ import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
-from .guided_kernels import inside_dilated
+from .guided_kernels import candidate_similarity, gather_entries, inside_dilated
 
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
 
@@ -173,6 +174,19 @@ def saturated(m: np.ndarray, mean: np.ndarray) -> np.ndarray:
 
 
 @numba.njit(cache=True)
+def contrast(m2: np.ndarray, m: np.ndarray, mean: np.ndarray) -> np.ndarray:
+    """saturated(m, mean) · (m2 / (m2 + 1e-6)), float32: |doubled_angle| without the field."""
+    h, w = m.shape
+    out = np.empty((h, w), np.float32)
+    eps, eps2 = np.float32(1e-3), np.float32(1e-6)
+    for y in range(h):
+        for x in range(w):
+            s = m[y, x] / ((m[y, x] + mean[y, x]) + eps)
+            out[y, x] = s * (m2[y, x] / (m2[y, x] + eps2))
+    return out
+
+
+@numba.njit(cache=True)
 def doubled_angle(gx: np.ndarray, gy: np.ndarray, m2: np.ndarray, w: np.ndarray) -> np.ndarray:
     """(H, W) complex64 ((gx² - gy²) + 2i·gx·gy) / (m2 + 1e-6) · w, rounded as numpy's
     complex64 arithmetic rounds it: each part times 1 / (m2 + 1e-6), then times w."""
@@ -208,6 +222,60 @@ def best_similarity(sim: np.ndarray, rows: np.ndarray, j: np.ndarray, n1: int) -
     return best
 
 
+# the ECC refinement (``refine.ecc_align``): the same float32 arrays as its numpy expressions
+# gave, the same products in the same order and numpy's float32 means (a pairwise sum divided
+# by the count in float64, rounded to float32); its dot products stay numpy's (BLAS)
+
+
+@numba.njit(cache=True)
+def _mean(a: np.ndarray) -> np.float32:
+    """np.mean of a float32 vector, as numpy rounds it."""
+    return np.float32(np.float64(pairwise_sum(a, 0, len(a))) / np.float64(len(a)))
+
+
+@numba.njit(cache=True)
+def centred_gather(src: np.ndarray, idx: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """out = src[idx] - mean(src[idx]) (float32; src flat, out as long as idx)."""
+    for p in range(len(idx)):
+        out[p] = src[idx[p]]
+    m = _mean(out)
+    for p in range(len(idx)):
+        out[p] = out[p] - m
+    return out
+
+
+@numba.njit(cache=True)
+def ecc_jacobian(
+    gx: np.ndarray, gy: np.ndarray, idx: np.ndarray, width: int, c0: float, c1: float, half: float
+) -> np.ndarray:
+    """(8, P) float32 zero-mean Jacobian of the template's homography parameters at the pixels
+    idx (flat, of rows ``width`` long) of the gradients gx, gy (flat): with u, v the pixel's
+    coordinates centred on (c0, c1) and divided by ``half``, and r = gx·u + gy·v, the rows
+    gx·u, gx·v, gx, gy·u, gy·v, gy, -r·u, -r·v, each times ``half``, less their means."""
+    n = len(idx)
+    G = np.empty((8, n), np.float32)
+    fc0, fc1, L = np.float32(c0), np.float32(c1), np.float32(half)
+    for p in range(n):
+        k = idx[p]
+        u = (np.float32(k % width) - fc0) / L
+        v = (np.float32(k // width) - fc1) / L
+        a, b = gx[k], gy[k]
+        r = -(a * u + b * v)
+        G[0, p] = (a * u) * L
+        G[1, p] = (a * v) * L
+        G[2, p] = a * L
+        G[3, p] = (b * u) * L
+        G[4, p] = (b * v) * L
+        G[5, p] = b * L
+        G[6, p] = (r * u) * L
+        G[7, p] = (r * v) * L
+    for j in range(8):
+        m = _mean(G[j])
+        for p in range(n):
+            G[j, p] = G[j, p] - m
+    return G
+
+
 def warm_up() -> float:
     """Run the kernels once on a tiny input (compiles them or loads them from the cache); the
     seconds this process's first call took (later calls run nothing)."""
@@ -217,8 +285,16 @@ def warm_up() -> float:
         shifted_sums(f, np.ones((4, 4), np.float32), f, np.ones((4, 4), np.float32), 0, 0,
                      np.zeros((1, 2), np.int64))  # fmt: skip
         doubled_angle(*np.ones((4, 4, 4), np.float32))
-        saturated(*magnitude(*np.ones((2, 4, 4), np.float32)))
+        m2, m = magnitude(*np.ones((2, 4, 4), np.float32))
+        saturated(m, m)
+        contrast(m2, m, m)
+        i = np.arange(4)
+        centred_gather(np.ones(4, np.float32), i, np.empty(4, np.float32))
+        ecc_jacobian(np.ones(4, np.float32), np.ones(4, np.float32), i, 2, 0.5, 0.5, 1.0)
         inside_dilated(np.zeros((1, 2)), np.array([[0.0, 0], [1, 0], [0, 1]]), 1.0)
+        one, i1 = np.ones((2, 2), np.float32), np.ones(1, np.int64)
+        gather_entries(one, i1 - 1, i1)
+        candidate_similarity(one, i1, i1[:, None], np.ones((1, 1), np.bool_))
         best_similarity(
             np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
         )
