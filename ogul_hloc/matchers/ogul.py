@@ -82,11 +82,12 @@ class OGuL(BaseModel):
         from ..utils.io import read_objects
 
         key = (str(path), name)
-        if key not in self.object_cache:
-            self.object_cache.put(key, read_objects(path, name))
-            if key not in self.object_cache:  # larger than the whole cache: not kept
-                return read_objects(path, name)
-        return {k: _copy(v) for k, v in self.object_cache.get(key).items()}
+        if key in self.object_cache:
+            objects = self.object_cache.get(key)
+        else:
+            objects = read_objects(path, name)
+            self.object_cache.put(key, objects)  # (not kept if larger than the whole cache)
+        return {k: _copy(v) for k, v in objects.items()}
 
     def _inputs(self, data: dict) -> dict:
         """``match_ogul``'s inputs from a data dict (batch size 1)."""
