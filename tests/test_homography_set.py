@@ -64,6 +64,26 @@ def test_corner_error_of_a_shifted_homography():
     assert r["num_matches"] == 0 and r["frac_correct"] == 0.0
 
 
+def test_box_repeatability_counts_boxes_that_come_back_at_their_true_place():
+    """Of four boxes, one projects outside image 1; of the three inside, two have a box of
+    image 1 at their true place, the third only a box shifted by its own width."""
+    H = np.array([[1.5, 0.1, 20.0], [0.05, 1.4, 10.0], [1e-4, 0.0, 1.0]])
+    xywh = [(10, 10, 20, 30), (60, 20, 20, 30), (100, 60, 30, 30), (300, 10, 30, 30)]
+    q0 = np.array([[[x, y], [x + a, y], [x + a, y + b], [x, y + b]] for x, y, a, b in xywh], float)
+    proj = _project(H, q0.reshape(-1, 2)).reshape(-1, 4, 2)
+    width = proj[2, 1, 0] - proj[2, 0, 0]
+    q1 = np.stack([proj[0], proj[1][::-1], proj[2] + [width, 0]])  # either corner order
+    assert hs.box_repeatability(q0, q1, H, 320, 240) == (3, 2)
+    assert hs.box_repeatability(q0, q1[:0], H, 320, 240) == (3, 0)
+    assert hs.box_repeatability(q0[:0], q1, H, 320, 240) == (0, 0)
+    rows = {"p0": {"census": {"repeat": [3, 2]}}, "p1": {"census": {"repeat": [4, 1]}}}
+    res = {"pairs": [{"id": "p0", "night_side": None}, {"id": "p1", "night_side": 1}],
+           "methods": {"sift+ogul": {"pairs": rows}}}  # fmt: skip
+    table = hs.format_repeatability(res).splitlines()
+    assert table[1].split() == ["sift+ogul", "day", "1", "0.667", "0.667"]
+    assert table[2].split() == ["sift+ogul", "night", "1", "0.250", "0.250"]
+
+
 def test_homography_parameters_and_ranges():
     w, h = 400, 300
     # without viewpoint and roll, H scales about the image centre, then shifts
@@ -162,7 +182,10 @@ def test_cli_tiny_set(tmp_path):
     day = [res["methods"]["sift+nn-mutual"]["pairs"][i] for i in ("p0000", "p0002")]
     assert all(d["recall"]["10"] == 1.0 for d in day)
     assert all("census" in row for row in res["methods"]["sift+ogul"]["pairs"].values())
-    assert "sift+ogul" in r.stdout and "no right" in r.stdout
+    assert "sift+ogul" in r.stdout and "no right" in r.stdout and "boxes repeated" in r.stdout
+    assert all(
+        len(row["census"]["repeat"]) == 2 for row in res["methods"]["sift+ogul"]["pairs"].values()
+    )
     # a rerun reuses the images and stores
     r2 = _cli(*args)
     assert r2.returncode == 0 and "Skipping extraction" in r2.stderr

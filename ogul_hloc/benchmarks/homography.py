@@ -22,7 +22,8 @@ Per method (``methods.METHODS``, run through the WxBS benchmark's stage confs): 
 transfer errors under the true H (correct: < ``CORRECT_PX``), and the mean corner error of an H
 that OpenCV's USAC (``cv2.UsacParams``, MAGSAC, a fixed ``randomGeneratorState``) fits to the
 matches, whose recall at 3 / 5 / 10 px is reported; for OGuL methods also the census of right
-box homographies (``wxbs_diagnose.hypothesis_census`` on a grid of exact correspondences).
+box homographies (``wxbs_diagnose.hypothesis_census`` on a grid of exact correspondences) and
+the repeatability of the boxes (``box_repeatability``), by day and by night.
 The set's images, the feature and object stores and each method's per-pair rows (keyed by the
 method's stage confs and the package's code) are cached under ``--out``: a rerun, or a run on
 more pairs, only computes what is new.
@@ -42,6 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from .. import logger
+from ..geometry.quads import quad_iou
 from ..methods import METHODS
 from ..ogul.homography import project, transfer_errors
 from ..utils.geometry import usac_params
@@ -453,6 +455,26 @@ CENSUS_KEYS = (
 )
 
 
+def box_repeatability(
+    quads0: np.ndarray, quads1: np.ndarray, H: np.ndarray, w: int, h: int, iou: float = 0.5
+) -> tuple[int, int]:
+    """(inside, repeated): image 0's boxes whose true projection by H lies inside image 1
+    (w x h), and how many of those overlap a box of image 1 with quad IoU > ``iou``."""
+    q0 = np.asarray(quads0, np.float64).reshape(-1, 4, 2)
+    if not len(q0):
+        return 0, 0
+    x = np.c_[q0.reshape(-1, 2), np.ones(4 * len(q0))] @ np.asarray(H, np.float64).T
+    z = x[:, 2].reshape(-1, 4)
+    p = (x[:, :2] / np.where(x[:, 2:] > 0, x[:, 2:], 1.0)).reshape(-1, 4, 2)
+    inside = (z > 0).all(1) & (p >= -0.5).all((1, 2)) & (p[..., 0] < w - 0.5).all(1)
+    inside &= (p[..., 1] < h - 0.5).all(1)
+    q1 = np.asarray(quads1, np.float64).reshape(-1, 4, 2)
+    if not inside.any() or not len(q1):
+        return int(inside.sum()), 0
+    best = quad_iou(p[inside], q1, min_iou=iou, any_order=True).max(1)
+    return int(inside.sum()), int((best > iou).sum())
+
+
 def run_method(
     method: str,
     image_dir: Path,
@@ -487,9 +509,11 @@ def run_method(
             ckey = (str(objects), r["id"], json.dumps([model.conf.get(k) for k in CENSUS_KEYS]))
             if ckey not in census_cache:
                 obj0, obj1 = read_objects(objects, a), read_objects(objects, b)
-                census_cache[ckey] = wxbs_diagnose.hypothesis_census(
+                census = wxbs_diagnose.hypothesis_census(
                     obj0, obj1, exact_correspondences(H, w, h), model.conf
                 )
+                census["repeat"] = box_repeatability(obj0["boxes"], obj1["boxes"], H, w, h)
+                census_cache[ckey] = census
             row["census"] = census_cache[ckey]
         out[r["id"]] = row
         if j % 50 == 49 or j == len(records) - 1:
@@ -536,6 +560,7 @@ def run(
         path = out / "results.json"  # written after each method: a late failure keeps the rest
         path.write_text(json.dumps(result, indent=1))
     print(format_summary(result))
+    print(format_repeatability(result))
     print(format_targets(result))
     logger.info("Wrote %s", path)
     return result
@@ -587,6 +612,26 @@ def format_summary(result: dict) -> str:
                 f"{_fmt(s['correct'], '.0f'):>7} {_fmt(s['frac_correct']):>6} "
                 f"{_fmt(s['time'], '.3f'):>8}s"
             )
+    return "\n".join(lines)
+
+
+def format_repeatability(result: dict) -> str:
+    """Per OGuL method and split (day, night): the share of image 0's boxes inside image 1 that
+    come back at their true place (IoU > 0.5), pooled over pairs, and its median per pair."""
+    lines = [f"{'boxes repeated':<18} {'split':<6} {'pairs':>5} {'pooled':>7} {'median':>7}"]
+    for m, r in result["methods"].items():
+        for split in ("day", "night"):
+            rep = [
+                r["pairs"][p["id"]]["census"]["repeat"]
+                for p in result["pairs"]
+                if (p["night_side"] is None) == (split == "day")
+                and "repeat" in r["pairs"].get(p["id"], {}).get("census", {})
+            ]
+            rep = np.array([x for x in rep if x[0] > 0], np.float64).reshape(-1, 2)
+            if not len(rep):
+                continue
+            pooled, median = rep[:, 1].sum() / rep[:, 0].sum(), np.median(rep[:, 1] / rep[:, 0])
+            lines.append(f"{m:<18} {split:<6} {len(rep):5d} {pooled:7.3f} {median:7.3f}")
     return "\n".join(lines)
 
 
