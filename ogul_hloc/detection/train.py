@@ -194,17 +194,38 @@ def lit_shop_fronts(
     return out
 
 
+def low_light_capture(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """An auto-exposed night capture of a dark float RGB image: shot and read noise at the
+    sensor, a digital gain that lifts the mean luma, blotchy low-resolution chroma noise, JPEG."""
+    h, w = img.shape[:2]
+    gain = float(np.clip(rng.uniform(0.12, 0.4) / max(float(img.mean()), 1e-3), 1.0, 12.0))
+    electrons = rng.uniform(200.0, 2000.0)  # at full scale, before the gain
+    var = np.clip(img, 0, None) / electrons + rng.uniform(1e-6, 2e-5)
+    out = img + rng.standard_normal(img.shape).astype(np.float32) * np.sqrt(var)
+    cell = int(rng.integers(2, 5))
+    chroma = rng.normal(0, rng.uniform(0.002, 0.01), (h // cell + 1, w // cell + 1, 3))
+    chroma = cv2.resize(chroma.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    out = out + chroma - chroma.mean(2, keepdims=True)
+    out = np.clip(out * gain, 0, 1) ** rng.uniform(0.8, 1.0)
+    u8 = (out * 255 + 0.5).astype(np.uint8)
+    _, buf = cv2.imencode(".jpg", u8, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(40, 90))])
+    return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32) / 255.0
+
+
 def night_augment_extended(
     img: np.ndarray,
     boxes: np.ndarray,
     classes: np.ndarray,
     rng: np.random.Generator,
     shop_fronts: bool = False,
+    low_light: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The night rendering plus what night failures show: reflections of lit facades in water,
     lamp rows, glare and light projected on walls, lit signs and doors, dark unlit windows, and
     with ``shop_fronts`` lit shop windows on the ground floor (off by default: the runs so far
-    trained without it). Returns the image and which boxes stay visible (not under water)."""
+    trained without it); with ``low_light`` half the renderings become an auto-exposed noisy
+    capture (``low_light_capture``). Returns the image and which boxes stay visible (not under
+    water)."""
     h, w = img.shape[:2]
     classes = np.zeros(len(boxes), np.int64) if classes is None else classes
     lit = np.zeros(len(boxes), bool)
@@ -236,6 +257,8 @@ def night_augment_extended(
     if rng.random() < 0.25:
         out, yh = water_reflection(np.clip(out, 0, 1), rng)
         keep = (boxes[:, 1] + boxes[:, 3]) / 2 < yh if len(boxes) else keep
+    if low_light and rng.random() < 0.5:
+        out = low_light_capture(np.clip(out, 0, 1), rng)
     return np.clip(out, 0, 1).astype(np.float32), keep
 
 
@@ -357,13 +380,14 @@ def make_batch(
     extended_night: bool = False,
     sample_p: np.ndarray | None = None,
     shop_fronts: bool = False,
+    low_light: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Sample a training batch of augmented crops with their targets.
 
     ``cmask`` (B,C) marks the classes each crop's dataset labels (a LabelMeFacade crop says
     nothing about signs, so its sign channel gets no loss). ``sample_p`` (N,) draws the images
     with these probabilities instead of uniformly; ``shop_fronts`` adds lit ground-floor shop
-    windows to the extended night rendering."""
+    windows to the extended night rendering, ``low_light`` noisy auto-exposed captures."""
     imgs, heats, regs, wgts, cmask = [], [], [], [], []
     for _ in range(batch):
         i = rng.integers(len(samples)) if sample_p is None else rng.choice(len(samples), p=sample_p)
@@ -371,7 +395,7 @@ def make_batch(
         img, boxes, classes = random_crop(s, crop, rng)
         if rng.random() < p_night:
             if extended_night:
-                img, keep = night_augment_extended(img, boxes, classes, rng, shop_fronts)
+                img, keep = night_augment_extended(img, boxes, classes, rng, shop_fronts, low_light)
                 boxes, classes = boxes[keep], classes[keep]
             else:
                 img = night_augment(img, boxes, rng)
@@ -568,6 +592,7 @@ def train(
     stop_step: int | None = None,
     sample_p: np.ndarray | None = None,
     shop_fronts: bool = False,
+    low_light: bool = False,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -634,6 +659,7 @@ def train(
             "classes": classes,
             "extended_night": extended_night,
             "shop_fronts": shop_fronts,
+            "low_light": low_light,
             **meta_extra,
         }
 
@@ -665,8 +691,9 @@ def train(
         for gparam in opt.param_groups:
             gparam["lr"] = cur_lr
         b = make_batch(
-            samples, batch, crop, rng, p_night, n_classes, extended_night, sample_p, shop_fronts
-        )
+            samples, batch, crop, rng, p_night, n_classes, extended_night, sample_p, shop_fronts,
+            low_light,
+        )  # fmt: skip
         b = {k: v.to(dev) for k, v in b.items()}
         losses = train_step(model, opt, ema, b)
         step += 1
@@ -854,6 +881,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="with --extended-night: also light ground-floor windows as shop windows",
     )
+    ap.add_argument(
+        "--low-light",
+        action="store_true",
+        help="with --extended-night: half the night crops as noisy auto-exposed captures",
+    )
     ap.add_argument("--p-night", type=float, default=0.5)
     ap.add_argument(
         "--lmf-share",
@@ -972,7 +1004,7 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
             stop_step=args.stop_step,
             deadline=deadline_epoch(args.until), device=args.device,
             extended_night=args.extended_night, p_night=args.p_night, sample_p=sample_p,
-            shop_fronts=args.shop_fronts,
+            shop_fronts=args.shop_fronts, low_light=args.low_light,
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
