@@ -23,6 +23,7 @@ from ogul_hloc.detection.train import (
     lamp_row,
     lit_shop_fronts,
     loss_fn,
+    low_light_capture,
     make_batch,
     make_targets,
     night_augment_extended,
@@ -331,6 +332,30 @@ def test_lit_shop_fronts_light_the_ground_floor_and_spill_below():
     s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
     a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
     b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, shop_fronts=True)
+    assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
+
+
+def test_low_light_capture_lifts_a_dark_image_and_adds_noise_that_grows_with_the_gain():
+    """A dark flat image comes back brighter and grainier; a darker one gets more gain, hence
+    more noise relative to its level; the structure of the scene survives."""
+    yy, xx = np.mgrid[0:128, 0:128]
+    scene = np.where(((xx // 16) + (yy // 16)) % 2 == 0, 0.04, 0.02)[..., None].repeat(3, 2)
+    scene = scene.astype(np.float32)
+    for seed in range(4):
+        out = low_light_capture(scene, np.random.default_rng(seed))
+        assert out.shape == scene.shape and out.dtype == np.float32
+        assert 0 <= out.min() and out.max() <= 1 and out.mean() > 2 * scene.mean()
+        dark, bright = out[scene[..., 0] < 0.03], out[scene[..., 0] > 0.03]
+        assert bright.mean() > dark.mean() + 0.02  # the checkerboard is still there
+    rel = []
+    for level in (0.01, 0.08):
+        out = low_light_capture(np.full((128, 128, 3), level, np.float32), np.random.default_rng(0))
+        rel.append(out.std() / out.mean())
+    assert rel[0] > rel[1]
+    s = Sample("x", (scene * 255 * 10).astype(np.uint8), np.zeros((0, 4), np.float32), 1.0,
+               np.zeros(0, np.int64), (0, 1, 2, 3))  # fmt: skip
+    a = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True)
+    b = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True, low_light=True)
     assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 
