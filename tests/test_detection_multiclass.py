@@ -18,6 +18,7 @@ from ogul_hloc.detection.labelme import Sample
 from ogul_hloc.detection.model import STRIDE, build_model, decode
 from ogul_hloc.detection.train import (
     dataset_shares,
+    floodlit_facade,
     ground_floor,
     initial_model,
     lamp_row,
@@ -356,6 +357,29 @@ def test_low_light_capture_lifts_a_dark_image_and_adds_noise_that_grows_with_the
                np.zeros(0, np.int64), (0, 1, 2, 3))  # fmt: skip
     a = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True)
     b = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True, low_light=True)
+    assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
+
+
+def test_floodlit_facade_lights_the_wall_around_the_boxes_and_not_the_glass():
+    """The wall between the windows takes the floodlight, the glass stays dark, the sky above
+    and beside the facade stays as it was; with fewer than 3 boxes nothing changes."""
+    day = np.full((200, 200, 3), 0.6, np.float32)
+    night = day * 0.05
+    boxes = np.array(
+        [[x, y, x + 20, y + 30] for y in (80, 130) for x in (60, 100, 140)], np.float32
+    )
+    classes = np.zeros(6, np.int64)
+    for seed in range(5):
+        out = floodlit_facade(night, day, boxes, classes, np.random.default_rng(seed))
+        wall, glass = out[115:125, 60:160].mean(), out[85:105, 105:115].mean()
+        assert wall > 0.15 and glass < 0.5 * wall and np.all(out >= night)
+        assert np.allclose(out[:20], night[:20]) and np.allclose(out[:, :15], night[:, :15])
+    assert np.array_equal(
+        floodlit_facade(night, day, boxes[:2], classes[:2], rng := np.random.default_rng(0)), night
+    )
+    s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
+    a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
+    b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, floodlit=True)
     assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 

@@ -212,6 +212,40 @@ def low_light_capture(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32) / 255.0
 
 
+def floodlit_facade(
+    out: np.ndarray,
+    day: np.ndarray,
+    boxes: np.ndarray,
+    classes: np.ndarray,
+    rng: np.random.Generator,
+) -> np.ndarray:
+    """A facade washed by floodlights from below: the day texture lit in a warm or white light
+    over the hull of the labelled boxes, fading upwards, while the glass of its windows stays
+    dark. Fewer than 3 boxes: unchanged."""
+    h, w = out.shape[:2]
+    if len(boxes) < 3:
+        return out
+    size = float(np.median(np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])))
+    pts = np.concatenate([boxes[:, [0, 1]], boxes[:, [2, 1]], boxes[:, [2, 3]], boxes[:, [0, 3]]])
+    mask = np.zeros((h, w), np.uint8)
+    cv2.fillConvexPoly(mask, cv2.convexHull(np.round(pts).astype(np.int32)), 1)
+    k = 2 * max(int(0.4 * size), 1) + 1
+    mask = cv2.dilate(mask, np.ones((k, k), np.uint8)).astype(np.float32)
+    mask = cv2.GaussianBlur(mask, (0, 0), max(0.15 * size, 1.0))
+    rows = np.nonzero(mask.max(1) > 0.5)[0]
+    top, bottom = (rows.min(), rows.max()) if len(rows) else (0, h - 1)
+    t = np.clip((np.arange(h, dtype=np.float32) - top) / max(bottom - top, 1), 0, 1)
+    grad = rng.uniform(0.3, 1.0) + (1 - rng.uniform(0.3, 1.0)) * t  # brighter towards the base
+    col = [np.array([1.0, 0.72, 0.38]), np.array([1.0, 0.9, 0.75]), np.array([0.8, 0.9, 1.0])]
+    light = col[int(rng.integers(3))].astype(np.float32) * rng.uniform(0.5, 1.1)
+    lit = np.clip(day, 0, 1) * light * (grad[:, None] * mask)[..., None]
+    for b in boxes[classes == 0]:
+        sl = _box_slices(b, h, w)
+        if sl is not None:
+            lit[sl] *= rng.uniform(0.05, 0.35)  # the glass does not take the floodlight
+    return np.maximum(out, lit)
+
+
 def night_augment_extended(
     img: np.ndarray,
     boxes: np.ndarray,
@@ -219,12 +253,14 @@ def night_augment_extended(
     rng: np.random.Generator,
     shop_fronts: bool = False,
     low_light: bool = False,
+    floodlit: bool = False,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The night rendering plus what night failures show: reflections of lit facades in water,
     lamp rows, glare and light projected on walls, lit signs and doors, dark unlit windows, and
     with ``shop_fronts`` lit shop windows on the ground floor (off by default: the runs so far
     trained without it); with ``low_light`` half the renderings become an auto-exposed noisy
-    capture (``low_light_capture``). Returns the image and which boxes stay visible (not under
+    capture (``low_light_capture``); with ``floodlit`` a third of them light the facade from
+    below (``floodlit_facade``). Returns the image and which boxes stay visible (not under
     water)."""
     h, w = img.shape[:2]
     classes = np.zeros(len(boxes), np.int64) if classes is None else classes
@@ -251,6 +287,8 @@ def night_augment_extended(
     if shop_fronts and len(boxes) and rng.random() < 0.5:  # lit shop windows at street level
         shop = ground_floor(boxes, classes) & ~lit & ~dark & (rng.random(len(boxes)) < 0.7)
         out = lit_shop_fronts(out, img, boxes, shop, rng)
+    if floodlit and rng.random() < 0.33:
+        out = floodlit_facade(out, img, boxes, classes, rng)
     if rng.random() < 0.5:
         out = lamps_and_projections(out, rng)
     keep = np.ones(len(boxes), bool)
@@ -381,13 +419,15 @@ def make_batch(
     sample_p: np.ndarray | None = None,
     shop_fronts: bool = False,
     low_light: bool = False,
+    floodlit: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Sample a training batch of augmented crops with their targets.
 
     ``cmask`` (B,C) marks the classes each crop's dataset labels (a LabelMeFacade crop says
     nothing about signs, so its sign channel gets no loss). ``sample_p`` (N,) draws the images
     with these probabilities instead of uniformly; ``shop_fronts`` adds lit ground-floor shop
-    windows to the extended night rendering, ``low_light`` noisy auto-exposed captures."""
+    windows to the extended night rendering, ``low_light`` noisy auto-exposed captures,
+    ``floodlit`` facades lit from below."""
     imgs, heats, regs, wgts, cmask = [], [], [], [], []
     for _ in range(batch):
         i = rng.integers(len(samples)) if sample_p is None else rng.choice(len(samples), p=sample_p)
@@ -395,7 +435,9 @@ def make_batch(
         img, boxes, classes = random_crop(s, crop, rng)
         if rng.random() < p_night:
             if extended_night:
-                img, keep = night_augment_extended(img, boxes, classes, rng, shop_fronts, low_light)
+                img, keep = night_augment_extended(
+                    img, boxes, classes, rng, shop_fronts, low_light, floodlit
+                )
                 boxes, classes = boxes[keep], classes[keep]
             else:
                 img = night_augment(img, boxes, rng)
@@ -593,6 +635,7 @@ def train(
     sample_p: np.ndarray | None = None,
     shop_fronts: bool = False,
     low_light: bool = False,
+    floodlit: bool = False,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -660,6 +703,7 @@ def train(
             "extended_night": extended_night,
             "shop_fronts": shop_fronts,
             "low_light": low_light,
+            "floodlit": floodlit,
             **meta_extra,
         }
 
@@ -692,7 +736,7 @@ def train(
             gparam["lr"] = cur_lr
         b = make_batch(
             samples, batch, crop, rng, p_night, n_classes, extended_night, sample_p, shop_fronts,
-            low_light,
+            low_light, floodlit,
         )  # fmt: skip
         b = {k: v.to(dev) for k, v in b.items()}
         losses = train_step(model, opt, ema, b)
@@ -886,6 +930,11 @@ def main(argv: list[str] | None = None) -> None:
         action="store_true",
         help="with --extended-night: half the night crops as noisy auto-exposed captures",
     )
+    ap.add_argument(
+        "--floodlit",
+        action="store_true",
+        help="with --extended-night: a third of the night crops as facades floodlit from below",
+    )
     ap.add_argument("--p-night", type=float, default=0.5)
     ap.add_argument(
         "--lmf-share",
@@ -1005,6 +1054,7 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
             deadline=deadline_epoch(args.until), device=args.device,
             extended_night=args.extended_night, p_night=args.p_night, sample_p=sample_p,
             shop_fronts=args.shop_fronts, low_light=args.low_light,
+            floodlit=args.floodlit,
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
