@@ -374,9 +374,8 @@ def test_floodlit_facade_lights_the_wall_around_the_boxes_and_not_the_glass():
         wall, glass = out[115:125, 60:160].mean(), out[85:105, 105:115].mean()
         assert wall > 0.15 and glass < 0.5 * wall and np.all(out >= night)
         assert np.allclose(out[:20], night[:20]) and np.allclose(out[:, :15], night[:, :15])
-    assert np.array_equal(
-        floodlit_facade(night, day, boxes[:2], classes[:2], rng := np.random.default_rng(0)), night
-    )
+    two = floodlit_facade(night, day, boxes[:2], classes[:2], np.random.default_rng(0))
+    assert np.array_equal(two, night)
     s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
     a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
     b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, floodlit=True)
