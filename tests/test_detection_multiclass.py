@@ -18,11 +18,13 @@ from ogul_hloc.detection.labelme import Sample
 from ogul_hloc.detection.model import STRIDE, build_model, decode
 from ogul_hloc.detection.train import (
     dataset_shares,
+    floodlit_facade,
     ground_floor,
     initial_model,
     lamp_row,
     lit_shop_fronts,
     loss_fn,
+    low_light_capture,
     make_batch,
     make_targets,
     night_augment_extended,
@@ -331,6 +333,52 @@ def test_lit_shop_fronts_light_the_ground_floor_and_spill_below():
     s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
     a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
     b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, shop_fronts=True)
+    assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
+
+
+def test_low_light_capture_lifts_a_dark_image_and_adds_noise_that_grows_with_the_gain():
+    """A dark flat image comes back brighter and grainier; a darker one gets more gain, hence
+    more noise relative to its level; the structure of the scene survives."""
+    yy, xx = np.mgrid[0:128, 0:128]
+    scene = np.where(((xx // 16) + (yy // 16)) % 2 == 0, 0.04, 0.02)[..., None].repeat(3, 2)
+    scene = scene.astype(np.float32)
+    for seed in range(4):
+        out = low_light_capture(scene, np.random.default_rng(seed))
+        assert out.shape == scene.shape and out.dtype == np.float32
+        assert 0 <= out.min() and out.max() <= 1 and out.mean() > 2 * scene.mean()
+        dark, bright = out[scene[..., 0] < 0.03], out[scene[..., 0] > 0.03]
+        assert bright.mean() > dark.mean() + 0.02  # the checkerboard is still there
+    rel = []
+    for level in (0.01, 0.08):
+        out = low_light_capture(np.full((128, 128, 3), level, np.float32), np.random.default_rng(0))
+        rel.append(out.std() / out.mean())
+    assert rel[0] > rel[1]
+    s = Sample("x", (scene * 255 * 10).astype(np.uint8), np.zeros((0, 4), np.float32), 1.0,
+               np.zeros(0, np.int64), (0, 1, 2, 3))  # fmt: skip
+    a = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True)
+    b = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True, low_light=True)
+    assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
+
+
+def test_floodlit_facade_lights_the_wall_around_the_boxes_and_not_the_glass():
+    """The wall between the windows takes the floodlight, the glass stays dark, the sky above
+    and beside the facade stays as it was; with fewer than 3 boxes nothing changes."""
+    day = np.full((200, 200, 3), 0.6, np.float32)
+    night = day * 0.05
+    boxes = np.array(
+        [[x, y, x + 20, y + 30] for y in (80, 130) for x in (60, 100, 140)], np.float32
+    )
+    classes = np.zeros(6, np.int64)
+    for seed in range(5):
+        out = floodlit_facade(night, day, boxes, classes, np.random.default_rng(seed))
+        wall, glass = out[115:125, 60:160].mean(), out[85:105, 105:115].mean()
+        assert wall > 0.15 and glass < 0.5 * wall and np.all(out >= night)
+        assert np.allclose(out[:20], night[:20]) and np.allclose(out[:, :15], night[:, :15])
+    two = floodlit_facade(night, day, boxes[:2], classes[:2], np.random.default_rng(0))
+    assert np.array_equal(two, night)
+    s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
+    a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
+    b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, floodlit=True)
     assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 
