@@ -463,9 +463,7 @@ def box_repeatability(
     q0 = np.asarray(quads0, np.float64).reshape(-1, 4, 2)
     if not len(q0):
         return 0, 0
-    x = np.c_[q0.reshape(-1, 2), np.ones(4 * len(q0))] @ np.asarray(H, np.float64).T
-    z = x[:, 2].reshape(-1, 4)
-    p = (x[:, :2] / np.where(x[:, 2:] > 0, x[:, 2:], 1.0)).reshape(-1, 4, 2)
+    p, z = project(np.asarray(H, np.float64), q0)
     inside = (z > 0).all(1) & (p >= -0.5).all((1, 2)) & (p[..., 0] < w - 0.5).all(1)
     inside &= (p[..., 1] < h - 0.5).all(1)
     q1 = np.asarray(quads1, np.float64).reshape(-1, 4, 2)

@@ -28,6 +28,7 @@ import torch
 import torch.nn.functional as F
 
 from .. import logger
+from ..geometry.quads import boxes_to_quads
 from ..utils.classes import BOX_CLASSES
 from ..utils.device import resolve_device
 from ..utils.errors import USER_ERROR_STATUS, USER_ERRORS, error_line
@@ -226,7 +227,7 @@ def floodlit_facade(
     if len(boxes) < 3:
         return out
     size = float(np.median(np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])))
-    pts = np.concatenate([boxes[:, [0, 1]], boxes[:, [2, 1]], boxes[:, [2, 3]], boxes[:, [0, 3]]])
+    pts = boxes_to_quads(boxes).reshape(-1, 2)
     mask = np.zeros((h, w), np.uint8)
     cv2.fillConvexPoly(mask, cv2.convexHull(np.round(pts).astype(np.int32)), 1)
     k = 2 * max(int(0.4 * size), 1) + 1
