@@ -4,6 +4,7 @@ extended night augmentation and the per-class detection benchmark (CLI)."""
 from __future__ import annotations
 
 import json
+import logging
 from pathlib import Path
 
 import cv2
@@ -11,12 +12,14 @@ import numpy as np
 import pytest
 import torch
 
+from ogul_hloc import logger
 from ogul_hloc.benchmarks.detection import _class_metrics
 from ogul_hloc.detection.datasets import facade_mask, read_yolo_boxes
 from ogul_hloc.detection.detector import WindowDetector, detect
 from ogul_hloc.detection.labelme import Sample
 from ogul_hloc.detection.model import STRIDE, build_model, decode
 from ogul_hloc.detection.train import (
+    NightRendering,
     dataset_shares,
     floodlit_facade,
     ground_floor,
@@ -29,16 +32,19 @@ from ogul_hloc.detection.train import (
     make_targets,
     night_augment_extended,
     resume_path,
+    resumed_night,
     save_checkpoint,
     train,
     wall_projection,
     water_reflection,
 )
+from ogul_hloc.utils.io import InputError
 from tests.conftest import run_ogul
 from tests.test_detector import render_facade
 
 REPO = Path(__file__).resolve().parents[1]
 SMALL = {"widths": [8, 16, 24, 32, 48], "blocks": [0, 1, 1, 1, 1], "neck": 16}
+EXT = NightRendering(p_night=1.0, extended=True)  # every crop at night, extended rendering
 torch.set_num_threads(1)
 
 
@@ -228,16 +234,24 @@ def test_warm_start_keeps_the_window_detector(tmp_path):
     assert det.classes == ("window", "door", "sign", "arch")
 
 
-def test_resume_continues_exactly(tmp_path):
-    """2 steps, then resume for 2 more, equals 4 steps in one run (model, EMA, optimiser, RNG)."""
+def tiny_facades() -> list[Sample]:
+    """Two rendered facades of windows, a door and a sign (the tiny training runs' data)."""
     samples = []
     for i in range(2):
         img, bx = render_facade(i, (160, 200), rows=2, cols=3)
         samples.append(Sample(f"f{i}", img, bx, 1.0, np.array([0, 1, 2, 0, 0, 0]), (0, 1, 2)))
+    return samples
+
+
+def test_resume_continues_exactly(tmp_path):
+    """2 steps, then resume for 2 more, equals 4 steps in one run (model, EMA, optimiser, RNG,
+    and the night rendering, which the resumes take from the state: they give none)."""
+    samples = tiny_facades()
     cls = ["window", "door", "sign"]
-    kw = dict(batch=2, crop=96, config=SMALL, classes=cls, extended_night=True)
-    train(samples, tmp_path / "a.pt", max_steps=4, **kw)
-    train(samples, tmp_path / "b.pt", max_steps=4, deadline=0.0, **kw)  # stops at once
+    kw = dict(batch=2, crop=96, config=SMALL, classes=cls)
+    night = NightRendering(extended=True)
+    train(samples, tmp_path / "a.pt", max_steps=4, night=night, **kw)
+    train(samples, tmp_path / "b.pt", max_steps=4, deadline=0.0, night=night, **kw)  # stops at once
     assert torch.load(resume_path(tmp_path / "b.pt"), weights_only=False)["step"] == 0
     res = resume_path(tmp_path / "b.pt")
     train(samples, tmp_path / "b.pt", resume=res, stop_step=2, **kw)
@@ -253,7 +267,87 @@ def test_resume_continues_exactly(tmp_path):
         torch.testing.assert_close(a["model"][k], b["model"][k])
         torch.testing.assert_close(a["ema"][k], b["ema"][k])
     ck = torch.load(tmp_path / "b.pt", weights_only=False)
-    assert ck["classes"] == cls and ck["meta"]["final"]
+    assert ck["classes"] == cls and ck["meta"]["final"] and ck["meta"]["extended_night"]
+
+
+def test_night_rendering_options_are_checked():
+    """The sub-renderings need the extended rendering; the night share lies in [0, 1]."""
+    assert NightRendering() == NightRendering(0.5, False, False, False, False)
+    NightRendering(p_night=1.0, extended=True, shop_fronts=True, low_light=True, floodlit=True)
+    for sub in ("shop_fronts", "low_light", "floodlit"):
+        with pytest.raises(ValueError, match=f"{sub} .*need.* extended"):
+            NightRendering(**{sub: True})
+    for p in (-0.1, 1.5, float("nan")):
+        with pytest.raises(ValueError, match="p_night must lie in"):
+            NightRendering(p_night=p)
+    with pytest.raises(AttributeError):  # frozen
+        NightRendering().extended = True
+
+
+def test_equal_night_options_and_seed_give_identical_batches_and_each_option_counts():
+    """Same seed and options: bit-identical batches; each option changes them."""
+    boxes = np.array([[x, y, x + 20, y + 30] for y in (40, 90) for x in (30, 70, 110)], np.float32)
+    classes = np.array([0, 0, 0, 0, 1, 2])
+    day = np.full((160, 160, 3), 150, np.uint8)
+    day[::7] = 60  # some texture for the lights to act on
+    s = Sample("x", day, boxes, 1.0, classes, (0, 1, 2, 3))
+
+    def batch(night: NightRendering | None) -> torch.Tensor:
+        return make_batch([s], 8, 96, np.random.default_rng(5), 4, night=night)["image"]
+
+    base = NightRendering(p_night=1.0, extended=True)
+    assert torch.equal(batch(None), batch(NightRendering()))
+    assert torch.equal(batch(base), batch(NightRendering(p_night=1.0, extended=True)))
+    others = [NightRendering(), NightRendering(p_night=0.0), NightRendering(p_night=1.0)] + [
+        NightRendering(p_night=1.0, extended=True, **{sub: True})
+        for sub in ("shop_fronts", "low_light", "floodlit")
+    ]
+    for night in others:
+        assert not torch.equal(batch(base), batch(night)), night
+
+
+def test_resume_restores_the_stored_night_options_and_refuses_others(tmp_path):
+    """The resume state stores the night options: a resume that gives none takes them, one
+    that gives others is refused naming the file and the fields, a state written before they
+    were stored takes the given ones with a warning."""
+    samples = tiny_facades()
+    kw = dict(batch=2, crop=96, config=SMALL, classes=["window", "door", "sign"], max_steps=2)
+    night = NightRendering(p_night=0.7, extended=True, floodlit=True)
+    train(samples, tmp_path / "a.pt", deadline=0.0, night=night, **kw)  # a state at step 0
+    res = resume_path(tmp_path / "a.pt")
+    assert torch.load(res, weights_only=False)["night"] == {
+        "p_night": 0.7, "extended": True, "shop_fronts": False, "low_light": False,
+        "floodlit": True}  # fmt: skip
+    with pytest.raises(InputError) as e:
+        train(samples, tmp_path / "a.pt", resume=res, night=NightRendering(extended=True), **kw)
+    msg = str(e.value)
+    assert str(res) in msg and "p_night" in msg and "floodlit" in msg and "\n" not in msg
+    assert "low_light" not in msg and torch.load(res, weights_only=False)["step"] == 0
+    train(samples, tmp_path / "a.pt", resume=res, night=night, stop_step=1, **kw)  # the same
+    train(samples, tmp_path / "a.pt", resume=res, **kw)  # none given: the stored ones
+    meta = torch.load(tmp_path / "a.pt", weights_only=False)["meta"]
+    assert meta["steps"] == 2 and meta["final"]
+    assert (meta["p_night"], meta["extended_night"], meta["floodlit"]) == (0.7, True, True)
+    assert not meta["shop_fronts"] and not meta["low_light"]
+    assert torch.load(res, weights_only=False)["night"]["p_night"] == 0.7
+    # a state from before (at step 1): the given options, unchecked, and a warning
+    train(samples, tmp_path / "b.pt", night=night, stop_step=1, **kw)
+    old = torch.load(resume_path(tmp_path / "b.pt"), weights_only=False)
+    del old["night"]
+    torch.save(old, tmp_path / "old.resume.pt")
+    seen = []
+    handler = logging.Handler()
+    handler.emit = lambda record: seen.append(record.getMessage())
+    logger.addHandler(handler)
+    try:
+        given = NightRendering(p_night=0.2)
+        train(samples, tmp_path / "b.pt", resume=tmp_path / "old.resume.pt", night=given, **kw)
+    finally:
+        logger.removeHandler(handler)
+    assert any("old.resume.pt" in m and "unchecked" in m for m in seen)
+    meta = torch.load(tmp_path / "b.pt", weights_only=False)["meta"]
+    assert meta["steps"] == 2 and meta["p_night"] == 0.2 and not meta["extended_night"]
+    assert resumed_night(res, night, None) == night == resumed_night(res, night, night)
 
 
 def test_extended_night_reflection_and_lit_signs():
@@ -331,8 +425,9 @@ def test_lit_shop_fronts_light_the_ground_floor_and_spill_below():
     assert below > night.mean() + 0.1 and further == pytest.approx(night.mean())
     assert np.all(out[:, 145:] == night[:, 145:])  # nothing beside the shops
     s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
-    a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
-    b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, shop_fronts=True)
+    a = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=EXT)
+    night = NightRendering(p_night=1.0, extended=True, shop_fronts=True)
+    b = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=night)
     assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 
@@ -355,8 +450,9 @@ def test_low_light_capture_lifts_a_dark_image_and_adds_noise_that_grows_with_the
     assert rel[0] > rel[1]
     s = Sample("x", (scene * 255 * 10).astype(np.uint8), np.zeros((0, 4), np.float32), 1.0,
                np.zeros(0, np.int64), (0, 1, 2, 3))  # fmt: skip
-    a = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True)
-    b = make_batch([s], 8, 64, np.random.default_rng(1), 1.0, 4, True, low_light=True)
+    a = make_batch([s], 8, 64, np.random.default_rng(1), 4, night=EXT)
+    night = NightRendering(p_night=1.0, extended=True, low_light=True)
+    b = make_batch([s], 8, 64, np.random.default_rng(1), 4, night=night)
     assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 
@@ -377,8 +473,9 @@ def test_floodlit_facade_lights_the_wall_around_the_boxes_and_not_the_glass():
     two = floodlit_facade(night, day, boxes[:2], classes[:2], np.random.default_rng(0))
     assert np.array_equal(two, night)
     s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, classes, (0, 1, 2, 3))
-    a = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True)
-    b = make_batch([s], 8, 128, np.random.default_rng(1), 1.0, 4, True, floodlit=True)
+    a = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=EXT)
+    night = NightRendering(p_night=1.0, extended=True, floodlit=True)
+    b = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=night)
     assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 

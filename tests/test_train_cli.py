@@ -22,11 +22,15 @@ def _train(*args: object, cwd: Path) -> subprocess.CompletedProcess:
 
 def test_trains_three_classes_on_spb_and_resumes(tmp_path, shared):
     """A 4-step schedule stopped at step 2 (four SPB photos) writes a checkpoint of three
-    classes, not final, and a resume state; resuming that state finishes the schedule."""
+    classes, not final, and a resume state; a resume with other night flags is refused (one
+    line naming the state, status 2), and resuming without them finishes the schedule with the
+    stored ones."""
     spb = shared("data", "spb-facades")
     common = ["--spb", spb, "--classes", "window,door,sign", "--batch", 2, "--crop", 128,
               "--max-images", 4, "--no-calibrate"]  # fmt: skip
-    r = _train(*common, "--steps", 4, "--stop-step", 2, "--out", tmp_path / "x.pt", cwd=tmp_path)
+    night = ["--extended-night", "--low-light", "--p-night", 0.8]
+    r = _train(*common, *night, "--steps", 4, "--stop-step", 2, "--out", tmp_path / "x.pt",
+               cwd=tmp_path)  # fmt: skip
     assert r.returncode == 0, r.stderr
     ckpt = torch.load(tmp_path / "x.pt", map_location="cpu", weights_only=False)
     assert ckpt["classes"] == ["window", "door", "sign"]
@@ -34,11 +38,18 @@ def test_trains_three_classes_on_spb_and_resumes(tmp_path, shared):
     assert not ckpt["meta"]["final"]
     assert ckpt["meta"]["licence"] == "Trained on SPB facades (CC0)."
     assert (tmp_path / "x.resume.pt").exists()
-    r = _train(*common, "--resume", tmp_path / "x.resume.pt", "--out", tmp_path / "x.pt",
-               cwd=tmp_path)  # fmt: skip
+    resume = ["--resume", tmp_path / "x.resume.pt", "--out", tmp_path / "x.pt"]
+    r = _train(*common, *resume, "--extended-night", "--floodlit", cwd=tmp_path)
+    assert r.returncode == 2, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert str(tmp_path / "x.resume.pt") in r.stderr and "floodlit" in r.stderr
+    assert "low_light" not in r.stderr and "extended (" not in r.stderr
+    r = _train(*common, *resume, "--low-light", cwd=tmp_path)  # as stored: absent ones too
     assert r.returncode == 0, r.stderr
     ckpt = torch.load(tmp_path / "x.pt", map_location="cpu", weights_only=False)
     assert ckpt["meta"]["steps"] == 4 and ckpt["meta"]["final"]
+    assert ckpt["meta"]["extended_night"] and ckpt["meta"]["low_light"]
+    assert ckpt["meta"]["p_night"] == 0.8 and not ckpt["meta"]["floodlit"]
 
 
 def test_bad_input_is_one_line_naming_it_with_status_2(tmp_path):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -32,12 +33,72 @@ from ..geometry.quads import boxes_to_quads
 from ..utils.classes import BOX_CLASSES
 from ..utils.device import resolve_device
 from ..utils.errors import USER_ERROR_STATUS, USER_ERRORS, error_line
+from ..utils.io import InputError
 from .labelme import Sample, load_samples, load_split
 from .model import STRIDE, build_model
 
 DEFAULT_CONFIG = {"widths": [16, 32, 80, 160, 224], "blocks": [0, 1, 2, 3, 2], "neck": 48}
 # a class other than windows gets its own operating threshold with at least this many val boxes
 MIN_CLASS_GT = 30
+
+
+# ----------------------------------------------------------------------------- night options
+# the command-line flag of each NightRendering field
+NIGHT_FLAGS = {"p_night": "--p-night", "extended": "--extended-night",
+               "shop_fronts": "--shop-fronts", "low_light": "--low-light",
+               "floodlit": "--floodlit"}  # fmt: skip
+
+
+@dataclasses.dataclass(frozen=True)
+class NightRendering:
+    """How training renders night crops: their share and which extended renderings are on."""
+
+    p_night: float = 0.5  # share of the crops rendered at night (the rest: day jitter)
+    extended: bool = False  # night_augment_extended instead of night_augment
+    shop_fronts: bool = False  # with extended: lit ground-floor shop windows
+    low_light: bool = False  # with extended: half the renderings as noisy auto-exposed captures
+    floodlit: bool = False  # with extended: a third of them floodlit from below
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.p_night <= 1.0:  # NaN fails too
+            raise ValueError(f"night rendering: p_night must lie in [0, 1], got {self.p_night}")
+        subs = [f for f in ("shop_fronts", "low_light", "floodlit") if getattr(self, f)]
+        if subs and not self.extended:
+            flags = ", ".join(f"{f} ({NIGHT_FLAGS[f]})" for f in subs)
+            raise ValueError(
+                f"night rendering: {flags} need(s) extended ({NIGHT_FLAGS['extended']})"
+            )
+
+
+def stored_night(state: dict) -> NightRendering | None:
+    """The night rendering a resume state stores (None: written before it was stored)."""
+    stored = state.get("night")
+    return None if stored is None else NightRendering(**stored)
+
+
+def resumed_night(
+    resume: Path, stored: NightRendering | None, given: NightRendering | None
+) -> NightRendering:
+    """The night options of a run resumed from ``resume``: the stored ones (others refused)."""
+    if stored is None:  # a state written before they were stored: the given ones, unchecked
+        night = given or NightRendering()
+        logger.warning("%s stores no night rendering options (written before they were stored): "
+                       "resuming with %s, unchecked", resume, night)  # fmt: skip
+        return night
+    if given is not None:
+        refuse_other_night(resume, dataclasses.asdict(given), stored)
+    return stored
+
+
+def refuse_other_night(resume: Path, given: dict, stored: NightRendering) -> None:
+    """InputError naming ``resume`` and the ``given`` fields that differ from ``stored``, if any."""
+    diff = [f"{k} ({NIGHT_FLAGS[k]}): given {v}, stored {getattr(stored, k)}"
+            for k, v in given.items() if v != getattr(stored, k)]  # fmt: skip
+    if diff:
+        raise InputError(
+            f"{resume}: the night rendering differs from the one the run was trained with: "
+            f"{'; '.join(diff)} (leave the night options out to resume with the stored ones)"
+        )
 
 
 # ----------------------------------------------------------------------------- augmentation
@@ -252,17 +313,16 @@ def night_augment_extended(
     boxes: np.ndarray,
     classes: np.ndarray,
     rng: np.random.Generator,
-    shop_fronts: bool = False,
-    low_light: bool = False,
-    floodlit: bool = False,
+    night: NightRendering | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The night rendering plus what night failures show: reflections of lit facades in water,
     lamp rows, glare and light projected on walls, lit signs and doors, dark unlit windows, and
-    with ``shop_fronts`` lit shop windows on the ground floor (off by default: the runs so far
-    trained without it); with ``low_light`` half the renderings become an auto-exposed noisy
-    capture (``low_light_capture``); with ``floodlit`` a third of them light the facade from
-    below (``floodlit_facade``). Returns the image and which boxes stay visible (not under
-    water)."""
+    with ``night.shop_fronts`` lit shop windows on the ground floor (off by default: the runs
+    so far trained without it); with ``night.low_light`` half the renderings become an
+    auto-exposed noisy capture (``low_light_capture``); with ``night.floodlit`` a third of them
+    light the facade from below (``floodlit_facade``). Only these three fields of ``night`` are
+    read (None: all off). Returns the image and which boxes stay visible (not under water)."""
+    night = night or NightRendering()
     h, w = img.shape[:2]
     classes = np.zeros(len(boxes), np.int64) if classes is None else classes
     lit = np.zeros(len(boxes), bool)
@@ -285,10 +345,10 @@ def night_augment_extended(
         else:  # door / shop front / arch
             warm = np.array([1.0, rng.uniform(0.7, 0.95), rng.uniform(0.4, 0.7)], np.float32)
             out[sl] = np.maximum(out[sl], warm * (0.3 + 0.7 * img[sl]) * rng.uniform(0.5, 1.0))
-    if shop_fronts and len(boxes) and rng.random() < 0.5:  # lit shop windows at street level
+    if night.shop_fronts and len(boxes) and rng.random() < 0.5:  # lit shop windows at street level
         shop = ground_floor(boxes, classes) & ~lit & ~dark & (rng.random(len(boxes)) < 0.7)
         out = lit_shop_fronts(out, img, boxes, shop, rng)
-    if floodlit and rng.random() < 0.33:
+    if night.floodlit and rng.random() < 0.33:
         out = floodlit_facade(out, img, boxes, classes, rng)
     if rng.random() < 0.5:
         out = lamps_and_projections(out, rng)
@@ -296,7 +356,7 @@ def night_augment_extended(
     if rng.random() < 0.25:
         out, yh = water_reflection(np.clip(out, 0, 1), rng)
         keep = (boxes[:, 1] + boxes[:, 3]) / 2 < yh if len(boxes) else keep
-    if low_light and rng.random() < 0.5:
+    if night.low_light and rng.random() < 0.5:
         out = low_light_capture(np.clip(out, 0, 1), rng)
     return np.clip(out, 0, 1).astype(np.float32), keep
 
@@ -414,31 +474,26 @@ def make_batch(
     batch: int,
     crop: int,
     rng: np.random.Generator,
-    p_night: float = 0.5,
     n_classes: int = 1,
-    extended_night: bool = False,
+    *,
+    night: NightRendering | None = None,
     sample_p: np.ndarray | None = None,
-    shop_fronts: bool = False,
-    low_light: bool = False,
-    floodlit: bool = False,
 ) -> dict[str, torch.Tensor]:
     """Sample a training batch of augmented crops with their targets.
 
     ``cmask`` (B,C) marks the classes each crop's dataset labels (a LabelMeFacade crop says
     nothing about signs, so its sign channel gets no loss). ``sample_p`` (N,) draws the images
-    with these probabilities instead of uniformly; ``shop_fronts`` adds lit ground-floor shop
-    windows to the extended night rendering, ``low_light`` noisy auto-exposed captures,
-    ``floodlit`` facades lit from below."""
+    with these probabilities instead of uniformly; ``night`` (None: the defaults) says which
+    share of the crops is rendered at night and how (``NightRendering``)."""
+    night = night or NightRendering()
     imgs, heats, regs, wgts, cmask = [], [], [], [], []
     for _ in range(batch):
         i = rng.integers(len(samples)) if sample_p is None else rng.choice(len(samples), p=sample_p)
         s = samples[i]
         img, boxes, classes = random_crop(s, crop, rng)
-        if rng.random() < p_night:
-            if extended_night:
-                img, keep = night_augment_extended(
-                    img, boxes, classes, rng, shop_fronts, low_light, floodlit
-                )
+        if rng.random() < night.p_night:
+            if night.extended:
+                img, keep = night_augment_extended(img, boxes, classes, rng, night)
                 boxes, classes = boxes[keep], classes[keep]
             else:
                 img = night_augment(img, boxes, rng)
@@ -630,13 +685,9 @@ def train(
     ckpt_steps: int | None = None,
     deadline: float | None = None,
     device: str | None = "cpu",
-    extended_night: bool = False,
-    p_night: float = 0.5,
+    night: NightRendering | None = None,
     stop_step: int | None = None,
     sample_p: np.ndarray | None = None,
-    shop_fronts: bool = False,
-    low_light: bool = False,
-    floodlit: bool = False,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -647,7 +698,9 @@ def train(
     ``deadline`` (epoch seconds) stops the run early with a checkpoint; ``ckpt_steps``
     checkpoints every N steps besides every ``ckpt_minutes``; ``stop_step`` stops (with a
     checkpoint) at that step without changing the schedule. ``sample_p`` weights the images
-    a batch draws (see ``dataset_shares``).
+    a batch draws (see ``dataset_shares``). ``night`` says how crops are rendered at night
+    (None: ``NightRendering()``); the resume state stores it, and a resumed run uses the stored
+    one (``resumed_night``: given options that differ are refused, InputError).
     """
     classes = list(classes or ["window"])
     n_classes = len(classes) if classes != ["window"] else 1
@@ -656,6 +709,7 @@ def train(
     rng = np.random.default_rng(seed)
     state = torch.load(resume, map_location="cpu", weights_only=False) if resume else None
     if state is not None:
+        night = resumed_night(resume, stored_night(state), night)
         classes, n_classes = state["classes"], len(state["classes"])
         n_classes = 1 if classes == ["window"] else n_classes
         model = build_model(state["config"])
@@ -666,6 +720,7 @@ def train(
         logger.info("Resuming %s at step %d (%.1f min)", resume, state["step"],
                     state["elapsed_s"] / 60)  # fmt: skip
     else:
+        night = night or NightRendering()
         model, meta_extra = initial_model(init, config, meta_extra, n_classes)
     model.to(dev)
     nparam = sum(p.numel() for p in model.parameters())
@@ -701,10 +756,11 @@ def train(
                 meta_extra.get("train_sets", ["labelmefacade"]), meta_extra.get("init_licence")
             ),
             "classes": classes,
-            "extended_night": extended_night,
-            "shop_fronts": shop_fronts,
-            "low_light": low_light,
-            "floodlit": floodlit,
+            "extended_night": night.extended,
+            "shop_fronts": night.shop_fronts,
+            "low_light": night.low_light,
+            "floodlit": night.floodlit,
+            "p_night": night.p_night,
             **meta_extra,
         }
 
@@ -718,6 +774,7 @@ def train(
             "run_loss": run_loss, "elapsed_s": time.time() - t0, "config": model.config,
             "classes": classes, "meta_extra": meta_extra, "minutes": minutes,
             "max_steps": max_steps, "lr": lr, "batch": batch, "crop": crop,
+            "night": dataclasses.asdict(night),
         }  # fmt: skip
         _atomic_save(full, resume_path(out))
 
@@ -735,10 +792,7 @@ def train(
         cur_lr = learning_rate(lr, step, frac)
         for gparam in opt.param_groups:
             gparam["lr"] = cur_lr
-        b = make_batch(
-            samples, batch, crop, rng, p_night, n_classes, extended_night, sample_p, shop_fronts,
-            low_light, floodlit,
-        )  # fmt: skip
+        b = make_batch(samples, batch, crop, rng, n_classes, night=night, sample_p=sample_p)
         b = {k: v.to(dev) for k, v in b.items()}
         losses = train_step(model, opt, ema, b)
         step += 1
@@ -916,27 +970,37 @@ def main(argv: list[str] | None = None) -> None:
         "--stop-step", type=int, default=None, help="stop (with a checkpoint) at step N"
     )
     ap.add_argument("--device", default="cpu", help="cpu, cuda, cuda:0 ... (None: auto)")
+    # the night options default to None: on --resume an absent one means "as the state stores"
     ap.add_argument(
         "--extended-night",
         action="store_true",
+        default=None,
         help="water reflections, lamps, lit signs/shop fronts, dark windows",
     )
     ap.add_argument(
         "--shop-fronts",
         action="store_true",
+        default=None,
         help="with --extended-night: also light ground-floor windows as shop windows",
     )
     ap.add_argument(
         "--low-light",
         action="store_true",
+        default=None,
         help="with --extended-night: half the night crops as noisy auto-exposed captures",
     )
     ap.add_argument(
         "--floodlit",
         action="store_true",
+        default=None,
         help="with --extended-night: a third of the night crops as facades floodlit from below",
     )
-    ap.add_argument("--p-night", type=float, default=0.5)
+    ap.add_argument(
+        "--p-night",
+        type=float,
+        default=None,
+        help="share of the crops rendered at night (default 0.5; on --resume: as stored)",
+    )
     ap.add_argument(
         "--lmf-share",
         type=float,
@@ -982,6 +1046,25 @@ def main(argv: list[str] | None = None) -> None:
         raise SystemExit(USER_ERROR_STATUS) from None
 
 
+def night_from_args(args: argparse.Namespace) -> NightRendering | None:
+    """The night options the flags ask for (on ``--resume``: None or the stored ones)."""
+    # absent flags are None: the defaults, or on --resume the stored options (flags that
+    # differ from those are refused); a state that stores none takes the flags, as before
+    values = {"p_night": args.p_night, "extended": args.extended_night,
+              "shop_fronts": args.shop_fronts, "low_light": args.low_light,
+              "floodlit": args.floodlit}  # fmt: skip
+    given = {k: v for k, v in values.items() if v is not None}
+    if args.resume is None:
+        return NightRendering(**given)
+    if not given:
+        return None
+    stored = stored_night(torch.load(args.resume, map_location="cpu", weights_only=False))
+    if stored is None:  # an older state: the flags over the defaults, as before
+        return NightRendering(**given)
+    refuse_other_night(args.resume, given, stored)  # before the data are loaded
+    return stored
+
+
 def _run(args: argparse.Namespace) -> None:
     """Train and / or calibrate as ``args`` say (``main``'s parsed command line)."""
     flips = tuple(float(f) for f in args.flip_scales.split(",") if f.strip())
@@ -994,8 +1077,9 @@ def _run(args: argparse.Namespace) -> None:
                        ("--resume", args.resume), ("--split", args.split)):  # fmt: skip
         if path is not None and not Path(path).exists():
             raise FileNotFoundError(f"{flag} {path}: no such file or folder")
+    night = night_from_args(args) if not args.calibrate_only else None
     if args.spb is not None or classes != ["window"] or args.resume is not None:
-        _main_multi(args, classes)
+        _main_multi(args, classes, night)
         return
     if args.data is None:
         raise ValueError("--data (LabelMeFacade root) is required")
@@ -1007,6 +1091,7 @@ def _run(args: argparse.Namespace) -> None:
             samples, args.out, minutes=args.minutes, max_steps=args.steps, batch=args.batch,
             crop=args.crop, lr=args.lr, seed=args.seed, ckpt_minutes=args.ckpt_minutes,
             meta_extra={"n_train_images": len(names), "threads": args.threads}, init=args.init,
+            night=night,
         )  # fmt: skip
     if not args.no_calibrate:
         out_json = args.out.with_suffix(".val.json")
@@ -1027,7 +1112,9 @@ def deadline_epoch(hhmm: str | None) -> float | None:
     return t.timestamp()
 
 
-def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
+def _main_multi(
+    args: argparse.Namespace, classes: list[str], night: NightRendering | None = None
+) -> None:
     """Multi-class training on the scene split of LabelMeFacade and/or SPB (val for calibration)."""
     from .datasets import load_class_samples
     from .scenes import load_scene_split
@@ -1052,10 +1139,8 @@ def _main_multi(args: argparse.Namespace, classes: list[str]) -> None:
                         "train_sets": [key for _, key, _ in sets], "lmf_share": share},
             init=args.init, classes=classes, resume=args.resume, ckpt_steps=args.ckpt_steps,
             stop_step=args.stop_step,
-            deadline=deadline_epoch(args.until), device=args.device,
-            extended_night=args.extended_night, p_night=args.p_night, sample_p=sample_p,
-            shop_fronts=args.shop_fronts, low_light=args.low_light,
-            floodlit=args.floodlit,
+            deadline=deadline_epoch(args.until), device=args.device, night=night,
+            sample_p=sample_p,
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
