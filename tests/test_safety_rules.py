@@ -119,24 +119,25 @@ def _repeated_facade() -> dict:
 
 
 def test_mutual_nn_veto_rejects_a_homography_its_mutual_nn_contradict():
-    """The veto checked against every mutual NN match (``aliked+ogul-mcheck30``:
-    nn_check_ratio None): the one-period-off homography is vetoed and the output is exactly
-    mutual NN; checked against the ratio-0.8 NN matches (none here) it adds wrong matches."""
+    """The shipped ``ogul-aliked`` veto, checked against every mutual NN match
+    (nn_check_ratio None, 30 or more in the support): the one-period-off homography is vetoed
+    and the output is exactly mutual NN; checked against the ratio-0.8 NN matches (none here,
+    the ``aliked+ogul-rcheck`` conf) it adds wrong matches."""
     from ogul_hloc.match_features import confs
     from ogul_hloc.methods import method_conf
 
     pair = _repeated_facade()
     data = matcher_data(pair, True)
-    variant = method_conf("aliked+ogul-mcheck30")["matcher"]["model"]
-    base = {k: v for k, v in confs["ogul-aliked"]["model"].items() if k != "name"}
-    conf = {**base, **variant}
+    conf = {k: v for k, v in confs["ogul-aliked"]["model"].items() if k != "name"}
     assert conf["nn_check_ratio"] is None and conf["nn_check_min_matches"] == 30
+    rcheck = method_conf("aliked+ogul-rcheck")["matcher"]["model"]
+    assert rcheck == {"nn_check_ratio": 0.8, "nn_check_min_matches": 12}
     ref = NearestNeighbor({})(data)["matches0"][0]
     assert (NearestNeighbor({"ratio_threshold": 0.8})(data)["matches0"][0] >= 0).sum() < 12
     out = OGuL(conf)(data)
     assert (out["diagnostics"]["candidate_status"] == 2).all()
     assert torch.equal(out["matches0"][0], ref)
-    old = OGuL({**conf, "nn_check_ratio": 0.8})(data)
+    old = OGuL({**conf, **rcheck})(data)
     d = old["diagnostics"]
     g = d["match_source"] == 1
     assert (d["candidate_status"] == 0).any() and g.sum() > 50

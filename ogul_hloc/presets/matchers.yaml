@@ -18,10 +18,18 @@ ogul:
   output: matches-ogul
   model: {name: ogul}
 # learned descriptors (ALIKED): mutual NN matches are kept, guided matches of verified
-# homographies fill in (an unverified one adds nothing); without a homography: mutual NN
+# homographies fill in (an unverified one adds nothing); without a homography: mutual NN.
+# The veto reads every mutual NN match (learned ones are mostly right by day, and few pass a
+# ratio test): a homography is dropped where 30 or more lie in its support and fewer than
+# 0.3 of them agree with it (a facade period off, say)
 ogul-aliked:
   base: ogul
   output: matches-ogul-aliked
   # its fallback is every mutual NN match already: no epipolar fallback to add to it
   model:
-    {keep_mutual_nn: true, unverified: drop, fallback_ratio_threshold: null, fallback_epipolar_px: null}
+    keep_mutual_nn: true
+    unverified: drop
+    fallback_ratio_threshold: null
+    fallback_epipolar_px: null
+    nn_check_ratio: null
+    nn_check_min_matches: 30

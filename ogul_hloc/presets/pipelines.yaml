@@ -262,16 +262,9 @@ aliked+ogul-refit:
     preset: ogul-aliked
     output: matches-ogul-aliked-refit
     model: {guided_refit_px: 1.5, refit_min_fraction: 0.5}
-# the ALIKED veto against every mutual NN match in a support, not only the ratio-0.8 ones:
-# with 12 of them there (mcheck) or 30 (mcheck30: fixes the city's gross day losses of seed 0,
-# loses 5 night queries and a homography-set pair for 3 day and 2 night queries won; not kept
-# by the all-sets rule); rcheck: the shipped ogul-aliked conf, spelled out
-aliked+ogul-mcheck30:
-  base: aliked+ogul
-  matcher:
-    preset: ogul-aliked
-    output: matches-ogul-aliked-mcheck30
-    model: {nn_check_ratio: null, nn_check_min_matches: 30}
+# the ALIKED veto against every mutual NN match in a support, not only the ratio-0.8 ones, is
+# ogul-aliked's default since 2026-12-24 (min 30 matches; mcheck: 12); rcheck: the veto on the
+# ratio-0.8 NN matches (min 12), the ogul-aliked conf before that
 aliked+ogul-rcheck:
   base: aliked+ogul
   matcher:
