@@ -26,6 +26,7 @@ import numpy as np
 ABLATIONS = {
     "default": {},
     "aliked": {"keep_mutual_nn": True, "unverified": "drop", "fallback_ratio_threshold": None},
+    "mveto": {"nn_check_ratio": None, "nn_check_min_matches": 30},
     "vp": {"vp_constraint": True},
     "noadd": {"additional_matches": False},
     "nocheck": {"nn_check": False},
@@ -140,6 +141,18 @@ def compare(a: dict, b: dict) -> list[str]:
         elif a[k].shape != b[k].shape or not np.array_equal(a[k], b[k], equal_nan=True):
             bad.add(f"{case} ({k.rsplit('/', 1)[-1]})")
     return sorted(bad)
+
+
+def unscore_vetoed(arrays: dict) -> dict:
+    """``arrays`` with each vetoed candidate's ``homography_score`` NaN: since the veto runs
+    before verification, a vetoed candidate is not scored (a checkout before that scored it)."""
+    out = dict(arrays)
+    for k, v in arrays.items():
+        if k.endswith("homography_score"):
+            status = arrays.get(k[: -len("homography_score")] + "candidate_status")
+            if status is not None and status.shape == v.shape:
+                out[k] = np.where(status == 2, np.nan, v)
+    return out
 
 
 def cases(arrays: dict) -> set[str]:

@@ -170,6 +170,7 @@ def test_matches_equal_those_of_the_frozen_checkout(tmp_path):
     args = [sys.executable, str(script), "synthetic", str(base), "--images", str(tmp_path / "b")]
     subprocess.run(args, env=env, check=True, capture_output=True, timeout=600)
     ours = ogul_equivalence.synthetic(False, tmp_path / "ours")
-    theirs = dict(np.load(base))
+    # a vetoed candidate is no longer verified, so its score is NaN (the only difference)
+    theirs = ogul_equivalence.unscore_vetoed(dict(np.load(base)))
     assert len(ogul_equivalence.cases(ours)) == 16
     assert ogul_equivalence.compare(ours, theirs) == []

@@ -117,6 +117,31 @@ def test_image_evidence_prefers_the_true_homography_over_one_window_shift(facade
     assert out["verified"].tolist() == [True, False]
 
 
+def test_skipped_homographies_are_unscored_and_leave_the_others_scores_unchanged(facade_pair):
+    """``skip`` (the vetoed candidates): NaN and not verified, and every other homography gets
+    the very scores of a call without it (its null shifts are its own draw)."""
+    p = facade_pair
+    ev0, ev1 = image_evidence(p["img0"], 0.5), image_evidence(p["img1"], 0.5)
+    rng = np.random.default_rng(0)
+    kp0 = rng.uniform([60, 40], [700, 560], (600, 2))
+    kp1 = project(p["H"], kp0)[0] + rng.normal(0, 0.5, (600, 2))
+    sim = rng.uniform(-0.2, 0.5, (600, 600)).astype(np.float32)
+    sim[np.arange(600), np.arange(600)] = 0.9
+    hull = convex_hull(p["q0"][[7, 8, 13, 14]].reshape(-1, 2))
+    Hs = np.stack([p["H"], _period_shift(p), p["H"]])
+    args = (Hs, [hull] * 3, [np.array([7, 8, 13, 14])] * 3, p["q1"], kp0, kp1, sim, _conf())
+    full = score_candidates(*args, ev0, ev1)
+    assert np.isfinite(full["z_feat"]).all() and np.isfinite(full["z_img"]).all()
+    for skip in ([True, False, False], [False, True, False]):
+        out = score_candidates(*args, ev0, ev1, np.array(skip))
+        keep = ~np.array(skip)
+        for k in ("z_feat", "z_img", "per_feat", "per_img", "score"):
+            assert np.isnan(out[k][~keep]).all()
+            np.testing.assert_array_equal(out[k][keep], full[k][keep])
+        assert not out["verified"][~keep].any()
+        assert (out["verified"][keep] == full["verified"][keep]).all()
+
+
 def test_zero_shift_score_is_the_unshifted_score_kept_from_verification(facade_pair, monkeypatch):
     from ogul_hloc.ogul import verify
 

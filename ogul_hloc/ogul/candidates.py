@@ -71,17 +71,29 @@ class Candidates:
 
 
 def verify(
-    cand: BoxMatches, hulls: list, obj1: dict, kp0, kp1, sim: torch.Tensor, conf: dict, ev
+    cand: BoxMatches,
+    hulls: list,
+    obj1: dict,
+    kp0,
+    kp1,
+    sim: torch.Tensor,
+    conf: dict,
+    ev,
+    skip: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Evidence scores of every box homography; all verified when ``verify`` is off."""
+    """Evidence scores of every box homography but the ``skip`` ones (vetoed: NaN, and no
+    image is read for them); all verified when ``verify`` is off."""
     n = len(cand)
     if not conf["verify"] or n == 0:
         return {"verified": np.ones(n, bool), "score": np.full(n, np.nan)}
+    if skip is not None and np.all(skip):
+        return {"verified": np.zeros(n, bool), "score": np.full(n, np.nan)}
     ev0, ev1 = ev.get()
     support1 = [cand.boxes_of(h)[1] for h in range(n)]
     return score_candidates(
-        cand.homographies, hulls, support1, obj1["boxes"], kp0, kp1, sim.numpy(), conf, ev0, ev1
-    )
+        cand.homographies, hulls, support1, obj1["boxes"], kp0, kp1, sim.numpy(), conf, ev0, ev1,
+        skip,
+    )  # fmt: skip
 
 
 def check_candidates(
@@ -97,18 +109,24 @@ def check_candidates(
     status = np.zeros(len(cand), np.uint8)
     vetoed = np.zeros(len(cand), bool)
     conf_nn = mut_nn = top = None
-    ver = verify(cand, hulls, obj1, kp0, kp1, sim, conf, ev)
-    lap("verification")
-    if len(cand) and (conf["nn_check"] or keeps_nn(conf) or not ver["verified"].all()):
+
+    def nn_lists() -> None:
         # NN's own top-2 lists (the same call, so exactly tied similarities of duplicate
         # keypoints come in NN's order); the NN pass on the remaining features reuses them
         # where both entries are free and searches the other rows / columns again
+        nonlocal top, conf_nn, mut_nn
         if n0 and n1:
             top = full_top() if full_top is not None else topk_rows_cols(sim, 2)
         conf_nn, mut_nn = full_nn(top, n0, conf["nn_check_ratio"])
-    lap("top-k")
-    if len(cand) and conf["nn_check"]:
+        lap("top-k")
+
+    if len(cand) and conf["nn_check"]:  # the veto first: a vetoed homography is not verified
+        nn_lists()
         vetoed = appearance_veto(kp0, kp1, conf_nn, cand.homographies, hulls, conf)
+    ver = verify(cand, hulls, obj1, kp0, kp1, sim, conf, ev, vetoed)
+    lap("verification")
+    if len(cand) and conf_nn is None and (keeps_nn(conf) or not ver["verified"].all()):
+        nn_lists()
     drop = vetoed | (~ver["verified"] & (conf["unverified"] == "drop"))
     status[~ver["verified"]] = STATUS_UNVERIFIED
     status[drop & ~vetoed] = STATUS_REJECTED

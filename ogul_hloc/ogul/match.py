@@ -69,8 +69,9 @@ def match_ogul(
     match_homography (N0,) or -1, num_vetoed (), and per candidate (kept, unverified, vetoed or
     rejected): candidate_homographies, candidate_final, candidate_box_pairs, candidate_status
     (0 verified, 1 unverified, 2 vetoed, 3 rejected), candidate_r_search, homography_score (its
-    evidence z-score); and ``timings``, seconds per stage (similarity, image reading, image
-    maps, boxes, verification, top-k, refinement, guided, nn, other).
+    evidence z-score; NaN for a vetoed one, which is not verified); and ``timings``, seconds
+    per stage (similarity, image reading, image maps, boxes, verification, top-k, refinement,
+    guided, nn, other).
     """
     clock = _Clock()
     with charged_to(clock.charge):

@@ -424,6 +424,7 @@ def score_candidates(
     conf: dict,
     ev0: ImageEvidence | None = None,
     ev1: ImageEvidence | None = None,
+    skip: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Evidence of each homography (A,) against its shifted projections.
 
@@ -431,7 +432,8 @@ def score_candidates(
     of H moved by ``verify_null_shifts`` shifts of 2-4·r_search, in units of the null's
     spread; per_feat / per_img: margins over H moved by one window period (``facade_periods``).
     score: the mean of the available z; verified: score ≥ verify_min_score and the summed
-    period margins ≥ 0 (H beats its period shifts).
+    period margins ≥ 0 (H beats its period shifts). ``skip`` (A,) bool: homographies left
+    unscored (NaN, not verified; the others' scores are those of a call without it).
     """
     n = len(Hs)
     out = {k: np.full(n, np.nan) for k in ("z_feat", "z_img", "per_feat", "per_img", "score")}
@@ -445,9 +447,15 @@ def score_candidates(
     n_null = int(conf["verify_null_shifts"])
     shifts, sels = [], []
     _LAST_ZERO.clear()
+    skip = np.zeros(n, bool) if skip is None else np.asarray(skip, bool)
     for h in range(n):
+        null = null_shifts(n_null, r, rng)  # drawn for every h: each keeps its own shifts
+        if skip[h]:
+            shifts.append(np.zeros((1 + 4 + n_null, 2)))
+            sels.append(np.zeros(0, np.int64))
+            continue
         per = facade_periods(boxes1, support1[h], neighbours)
-        shifts.append(np.concatenate([np.zeros((1, 2)), per, null_shifts(n_null, r, rng)]))
+        shifts.append(np.concatenate([np.zeros((1, 2)), per, null]))
         poly = dilated_polygon(hulls[h], *margin)
         if ev0 is not None and ev1 is not None:
             H = np.asarray(Hs[h], np.float64)
@@ -463,7 +471,7 @@ def score_candidates(
     if len(kp1):
         kp1f, tree1 = keypoint_tree(kp1)
         v = similarity_scores(kp0, tree1, len(kp1f), sim, Hs, sels, np.stack(shifts), r)
-        for h in range(n):
+        for h in np.nonzero(~skip)[0]:
             out["z_feat"][h], out["per_feat"][h] = _z(v[h], 4)
     z = np.stack([out["z_feat"], out["z_img"]], 1)
     fin = np.isfinite(z)
