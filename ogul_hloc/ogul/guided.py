@@ -303,6 +303,11 @@ def _top_on_remaining(
     subset that contains the full maximum is the same); only the others are recomputed.
     """
     k = min(k, len(cols))
+    if top_s is not None and top_s.shape[1] >= k and k > 0 and col_free.all():
+        # every partner free: each row's list as it is (all rows: no gather at all)
+        if len(rows) == len(top_s):
+            return top_s[:, :k], top_i[:, :k]
+        return top_s[rows, :k], top_i[rows, :k]
     s = torch.empty(len(rows), k, dtype=sim.dtype)
     i = torch.empty(len(rows), k, dtype=torch.long)
     dirty = torch.ones(len(rows), dtype=torch.bool)
