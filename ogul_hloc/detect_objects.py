@@ -418,6 +418,11 @@ def _in_plane_columns(quads: np.ndarray, columns: Any, width: int) -> np.ndarray
 # --------------------------------------------------------------------------------------------
 
 
+# recorded, not compared on resume: where the descriptor's weights lie (one file per model
+# name; a relative and an absolute path to it are one store)
+OBJECTS_FINGERPRINT_IGNORED = ("conf.descriptor.weights",)
+
+
 def objects_fingerprint(pipeline: ObjectPipeline) -> dict:
     """What an objects store's items depend on: detector, geometry and descriptor settings."""
     return {"conf": {k: json.loads(v) for k, v in pipeline.attrs().items()}}
@@ -442,7 +447,9 @@ def run_pipeline(
     """
     attrs = pipeline.attrs()
     bad: list[str] = []
-    with io.StoreWriter(objects_path, "objects", objects_fingerprint(pipeline), overwrite) as w:
+    fp = objects_fingerprint(pipeline)
+    ignored = OBJECTS_FINGERPRINT_IGNORED
+    with io.StoreWriter(objects_path, "objects", fp, overwrite, ignore=ignored) as w:
         done = w.done()
         todo = [n for n in names if n not in done]
         if len(todo) < len(names):

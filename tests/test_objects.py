@@ -301,6 +301,30 @@ def test_pipeline_resumes_and_skips(tmp_path, fake_detector, monkeypatch):
         assert json.loads(out["attrs"]["descriptor"])["backbone"] == "raw"
 
 
+def test_resume_takes_the_same_weights_by_another_path(tmp_path, fake_detector, monkeypatch):
+    """A store whose descriptor weights were named by a relative path resumes with the same
+    file named by its absolute path (the path is recorded, not compared); another setting is
+    still refused, naming the file and the key, and the store is kept."""
+    images = tmp_path / "images"
+    names = write_images(images, 3)
+    objects = tmp_path / "objects.h5"
+    (tmp_path / "w").mkdir()
+    (tmp_path / "w" / "raw.pth").write_bytes(b"weights")
+    monkeypatch.chdir(tmp_path)
+    rel = {**RAW_CONF, "descriptor": {**RAW_CONF["descriptor"], "weights": "w/raw.pth"}}
+    dobj.main(rel, images, image_list=names[:1], objects_path=objects)
+    first = io.read_objects(objects, names[0])["boxes"].copy()
+    absolute = {**rel, "descriptor": {**rel["descriptor"], "weights": str(tmp_path / "w/raw.pth")}}
+    dobj.main(absolute, images, objects_path=objects)
+    assert io.names_in_store(objects) == set(names)
+    np.testing.assert_array_equal(io.read_objects(objects, names[0])["boxes"], first)
+    assert io.store_fingerprint(objects)["conf"]["descriptor"]["weights"] == "w/raw.pth"
+    other = {**absolute, "descriptor": {**absolute["descriptor"], "grid": 4}}
+    with pytest.raises(io.StoreError, match=r"objects\.h5.*conf\.descriptor\.grid"):
+        dobj.main(other, images, objects_path=objects)
+    assert io.names_in_store(objects) == set(names)
+
+
 def test_corrupt_image_names_it_and_keeps_store(tmp_path, fake_detector):
     images = tmp_path / "images"
     names = write_images(images, 1)

@@ -128,10 +128,12 @@ def _flatten(value: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix or "(fingerprint)": value}
 
 
-def fingerprint_diff(old: Any, new: Any) -> list[str]:
-    """Dotted keys whose values differ between two fingerprints (nested dicts flattened)."""
+def fingerprint_diff(old: Any, new: Any, ignore: tuple[str, ...] = ()) -> list[str]:
+    """Dotted keys whose values differ between two fingerprints (nested dicts flattened),
+    less the ``ignore`` keys."""
     a, b = _flatten(_jsonable(old)), _flatten(_jsonable(new))
-    return sorted(k for k in set(a) | set(b) if a.get(k, "<absent>") != b.get(k, "<absent>"))
+    keys = (set(a) | set(b)) - set(ignore)
+    return sorted(k for k in keys if a.get(k, "<absent>") != b.get(k, "<absent>"))
 
 
 # --------------------------------------------------------------------------------------------
@@ -543,6 +545,8 @@ class StoreWriter:
     one whose fingerprint differs from ``fingerprint``, is refused with a :class:`StoreError`
     naming the file and the differing keys (``overwrite=True`` replaces the whole store; a file
     without a fingerprint is refused unless ``fingerprint`` is None, an unchecked low-level write).
+    ``ignore``: dotted fingerprint keys that are recorded but not compared (where a file lies,
+    say, when its bytes do not change the items).
     Each :meth:`write` / :meth:`write_many` call is atomic (one journal record); the journal is
     committed into the main file when it outgrows ``commit_fraction`` × the main file (and
     ``commit_bytes``), and on exit, also after an exception.
@@ -558,12 +562,14 @@ class StoreWriter:
         wait_s: float | None = None,
         commit_bytes: int | None = None,
         commit_fraction: float | None = None,
+        ignore: tuple[str, ...] = (),
     ):
         if kind is not None and kind not in KINDS:
             raise ValueError(f"Unknown store kind {kind!r}; expected one of {KINDS}")
         self.path = Path(path)
         self.kind = kind
         self.fingerprint = None if fingerprint is None else _jsonable(fingerprint)
+        self.ignore = tuple(ignore)
         self.overwrite = overwrite
         env = os.environ.get(COMMIT_BYTES_ENV)
         default = int(env) if env else DEFAULT_COMMIT_BYTES
@@ -659,9 +665,9 @@ class StoreWriter:
                 f"{self.path} is a {meta.get('kind')} store, not a {self.kind} store; "
                 "give another output path"
             )
-        if self.fingerprint is not None and meta.get("fingerprint") != self.fingerprint:
-            old = meta.get("fingerprint")
-            keys = fingerprint_diff(old, self.fingerprint) if old is not None else ["(none)"]
+        old = meta.get("fingerprint")
+        keys = ["(none)"] if old is None else fingerprint_diff(old, self.fingerprint, self.ignore)
+        if self.fingerprint is not None and old != self.fingerprint and keys:
             what = "another conf or input" if old is not None else "no fingerprint"
             raise StoreError(
                 f"{self.path} was written with {what} (differs in: {', '.join(keys)}); "
