@@ -44,22 +44,21 @@ def agreement(
     return inside, np.nan_to_num(err, nan=np.inf)
 
 
-def appearance_veto(
+def nn_agreement(
     kp0: np.ndarray, kp1: np.ndarray, m: np.ndarray, Hs: np.ndarray, hulls: list, conf: dict
 ) -> np.ndarray:
-    """(H,) True for homographies that most confident NN matches ``m`` in their support reject."""
+    """(H,) share of the NN matches ``m`` in each homography's support that agree with it
+    (NaN where fewer than ``nn_check_min_matches`` lie there: not judged)."""
     idx = np.nonzero(m >= 0)[0]
-    veto = np.zeros(len(Hs), bool)
+    frac = np.full(len(Hs), np.nan)
     if len(idx) < conf["nn_check_min_matches"]:
-        return veto
+        return frac
     p0, p1 = kp0[idx], kp1[m[idx]]
     for h, (H, hull) in enumerate(zip(Hs, hulls)):
         inside, err = agreement(p0, p1, H, hull, conf)
-        if inside.sum() < conf["nn_check_min_matches"]:
-            continue
-        frac = float(np.mean(err[inside] < conf["nn_check_radius"]))
-        veto[h] = frac < conf["nn_check_min_fraction"]
-    return veto
+        if inside.sum() >= conf["nn_check_min_matches"]:
+            frac[h] = float(np.mean(err[inside] < conf["nn_check_radius"]))
+    return frac
 
 
 def kept_nn(
