@@ -85,9 +85,6 @@ default_conf: dict[str, Any] = {
         "distance_threshold": None,  # descriptor distance limit of the NN matches
         "do_mutual_check": True,  # mutual NN matches only
         "additional_matches": True,  # NN matches among the features not guided-matched
-        # with a kept homography, those are "search": NN searched again among the features
-        # left, or "full": only the whole matrix's NN matches whose two features are left
-        "nn_remaining": "search",
         "fallback_nn": True,  # a pair with no homography gets plain NN matches
         "fallback_ratio_threshold": 0.95,  # their ratio test (None: ratio_threshold)
         # epipolar-checked fallback (ogul.epipolar; None: off, the ratio fallback alone): the

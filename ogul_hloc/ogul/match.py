@@ -249,14 +249,15 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1
     used0 = st.source > 0
     used1 = np.zeros(n1, bool)
     used1[st.m0[st.m0 >= 0].numpy()] = True
-    nn = (ratio, c["nn"]["distance_threshold"], c["nn"]["do_mutual_check"])
-    if n_kept and c["nn_remaining"] == "full":
-        a0, a_s = nn_on_remaining(sim, np.zeros_like(used0), np.zeros_like(used1), *nn, top)
-        a0 = torch.where(torch.from_numpy(used1)[a0.clamp(min=0)], -1, a0)
-    elif c["nn_remaining"] in ("search", "full"):
-        a0, a_s = nn_on_remaining(sim, used0, used1, *nn, top)
-    else:
-        raise ValueError(f"OGuL conf: nn_remaining {c['nn_remaining']!r} is not search or full")
+    a0, a_s = nn_on_remaining(
+        sim,
+        used0,
+        used1,
+        ratio,
+        c["nn"]["distance_threshold"],
+        c["nn"]["do_mutual_check"],
+        top,
+    )
     add = (a0 >= 0) & (st.m0 < 0)
     px = c["additional_epipolar_px"]
     if n_kept and px is not None and add.any():

@@ -291,14 +291,6 @@ aliked+ogul-conf7:
     preset: ogul-aliked
     output: matches-ogul-aliked-conf7
     model: {nn_confirm_fraction: 0.7}
-# issue 24, session 2026-12-24g: with a kept homography, the additional NN matches are only the
-# whole matrix's (mutual) NN matches whose features are left, not NN searched again among them
-aliked+ogul-nf:
-  base: aliked+ogul
-  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-nf, model: {nn_remaining: full}}
-sift+ogul-nf:
-  base: sift+ogul
-  matcher: {preset: ogul, output: matches-ogul-nf, model: {nn_remaining: full}}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
