@@ -13,7 +13,7 @@ import torch
 
 from ..utils.nn import topk_rows_cols
 from .guided import convex_hull
-from .nn_checks import full_nn, keeps_nn, nn_agreement
+from .nn_checks import appearance_veto, full_nn, keeps_nn
 from .object_matching import BoxMatches
 from .refine import refine_homography
 from .verify import (
@@ -120,19 +120,14 @@ def check_candidates(
         conf_nn, mut_nn = full_nn(top, n0, conf["nn_check_ratio"])
         lap("top-k")
 
-    agree = np.full(len(cand), np.nan)  # share of the NN matches in a support that agree
     if len(cand) and conf["nn_check"]:  # the veto first: a vetoed homography is not verified
         nn_lists()
-        agree = nn_agreement(kp0, kp1, conf_nn, cand.homographies, hulls, conf)
-        vetoed = np.nan_to_num(agree, nan=1.0) < conf["nn_check_min_fraction"]
+        vetoed = appearance_veto(kp0, kp1, conf_nn, cand.homographies, hulls, conf)
     ver = verify(cand, hulls, obj1, kp0, kp1, sim, conf, ev, vetoed)
     lap("verification")
     if len(cand) and conf_nn is None and (keeps_nn(conf) or not ver["verified"].all()):
         nn_lists()
-    confirmed = np.zeros(len(cand), bool)
-    if conf["nn_confirm_fraction"] is not None:  # the NN matches vouch for an unverified one
-        confirmed = np.nan_to_num(agree, nan=-1.0) >= conf["nn_confirm_fraction"]
-    drop = vetoed | (~ver["verified"] & (conf["unverified"] == "drop") & ~confirmed)
+    drop = vetoed | (~ver["verified"] & (conf["unverified"] == "drop"))
     status[~ver["verified"]] = STATUS_UNVERIFIED
     status[drop & ~vetoed] = STATUS_REJECTED
     status[vetoed] = STATUS_VETOED

@@ -44,21 +44,22 @@ def agreement(
     return inside, np.nan_to_num(err, nan=np.inf)
 
 
-def nn_agreement(
+def appearance_veto(
     kp0: np.ndarray, kp1: np.ndarray, m: np.ndarray, Hs: np.ndarray, hulls: list, conf: dict
 ) -> np.ndarray:
-    """(H,) share of the NN matches ``m`` in each homography's support that agree with it
-    (NaN where fewer than ``nn_check_min_matches`` lie there: not judged)."""
+    """(H,) True for homographies that most confident NN matches ``m`` in their support reject."""
     idx = np.nonzero(m >= 0)[0]
-    frac = np.full(len(Hs), np.nan)
+    veto = np.zeros(len(Hs), bool)
     if len(idx) < conf["nn_check_min_matches"]:
-        return frac
+        return veto
     p0, p1 = kp0[idx], kp1[m[idx]]
     for h, (H, hull) in enumerate(zip(Hs, hulls)):
         inside, err = agreement(p0, p1, H, hull, conf)
-        if inside.sum() >= conf["nn_check_min_matches"]:
-            frac[h] = float(np.mean(err[inside] < conf["nn_check_radius"]))
-    return frac
+        if inside.sum() < conf["nn_check_min_matches"]:
+            continue
+        frac = float(np.mean(err[inside] < conf["nn_check_radius"]))
+        veto[h] = frac < conf["nn_check_min_fraction"]
+    return veto
 
 
 def kept_nn(

@@ -277,20 +277,6 @@ aliked+ogul-mcheck:
     preset: ogul-aliked
     output: matches-ogul-aliked-mcheck
     model: {nn_check_ratio: null, nn_check_min_matches: 12}
-# issue 24, session 2026-12-24g: an unverified homography that drop would drop is kept where at
-# least half (conf5) or 0.7 (conf7) of the mutual NN matches in its support (30 or more) agree
-aliked+ogul-conf5:
-  base: aliked+ogul
-  matcher:
-    preset: ogul-aliked
-    output: matches-ogul-aliked-conf5
-    model: {nn_confirm_fraction: 0.5}
-aliked+ogul-conf7:
-  base: aliked+ogul
-  matcher:
-    preset: ogul-aliked
-    output: matches-ogul-aliked-conf7
-    model: {nn_confirm_fraction: 0.7}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
