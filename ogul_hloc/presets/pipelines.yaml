@@ -277,6 +277,14 @@ aliked+ogul-mcheck:
     preset: ogul-aliked
     output: matches-ogul-aliked-mcheck
     model: {nn_check_ratio: null, nn_check_min_matches: 12}
+# issue 24, session 2026-12-24g: a homography of only 2 box pairs (min_support) is verified at
+# z >= 3.6 (zm36) or 4.5 (zm45) instead of 2.5 (the homography set's keep misses: z 3.0-4.2)
+sift+ogul-zm36:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-zm36, model: {verify_min_score_minimal: 3.6}}
+sift+ogul-zm45:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-zm45, model: {verify_min_score_minimal: 4.5}}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
