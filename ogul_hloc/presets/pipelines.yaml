@@ -285,6 +285,9 @@ sift+ogul-zm36:
 sift+ogul-zm45:
   base: sift+ogul
   matcher: {preset: ogul, output: matches-ogul-zm45, model: {verify_min_score_minimal: 4.5}}
+aliked+ogul-zm36:
+  base: aliked+ogul
+  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-zm36, model: {verify_min_score_minimal: 3.6}}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
