@@ -434,3 +434,35 @@ def test_preemptive_scoring_recovers_a_large_facade():
     pre = match_boxes(s["objects0"], s["objects1"], {"max_projections": 2000})
     assert pre.support[0] >= 0.95 * full.support[0] >= 80
     assert corner_error(pre.homographies[0], s["H"], s["facade_pts0"]) < 1.0
+
+
+def test_a_homography_of_two_box_pairs_needs_the_higher_evidence(monkeypatch):
+    """verify_min_score_minimal: a candidate of only min_support (2) box pairs is verified at
+    that z, a larger one at verify_min_score; None gives every candidate the same threshold."""
+    from ogul_hloc.ogul import candidates
+    from ogul_hloc.ogul.conf import flat_conf
+    from ogul_hloc.ogul.object_matching import BoxMatches
+
+    boxes = np.array([[[x, 0.0], [x + 10, 0.0], [x + 10, 20], [x, 20]] for x in range(0, 80, 20)])
+    # candidates 0 and 1 of two box pairs, candidate 2 of three; z 3.0, 4.0 and 3.0
+    pairs = np.array([[0, 0, 0], [1, 1, 0], [0, 0, 1], [2, 2, 1], [1, 1, 2], [2, 2, 2], [3, 3, 2]])
+    cand = BoxMatches(
+        homographies=np.repeat(np.eye(3)[None], 3, 0),
+        box_pairs=pairs,
+        support=np.array([2, 2, 3]),
+        vp_used=np.zeros(3, np.uint8),
+    )
+    score = np.array([3.0, 4.0, 3.0])
+    monkeypatch.setattr(
+        candidates, "verify", lambda *a, **k: {"verified": score >= 2.5, "score": score.copy()}
+    )
+    obj = {"boxes": boxes}
+    kp = np.zeros((0, 2))
+    sim = torch.zeros(0, 0)
+    for z_min, want in ((3.6, [False, True, True]), (None, [True, True, True])):
+        conf = flat_conf({"verify_min_score_minimal": z_min, "nn_check": False})
+        chk = candidates.check_candidates(cand, obj, obj, kp, kp, sim, conf, None, lambda _: None)
+        verified = chk.status == 0
+        assert verified.tolist() == want
+        # SIFT's unverified: add keeps the weak one, unverified
+        assert len(chk.kept_ids) == 3 and chk.trusted.tolist() == want

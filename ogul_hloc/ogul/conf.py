@@ -36,7 +36,7 @@ default_conf: dict[str, Any] = {
         "verify": True,  # off: every homography is verified
         "verify_min_score": 2.5,  # z-score (feature + image evidence) a verified one needs
         # the z a homography of only min_support box pairs needs (None: verify_min_score)
-        "verify_min_score_minimal": None,
+        "verify_min_score_minimal": 3.6,
         "verify_null_shifts": 12,  # shifts (2-4 r_search, all directions) making the null
         "verify_image_scale": 0.5,  # image evidence (orientation fields) at this fraction of size
         "verify_max_keypoints": 150,  # most support keypoints of the feature evidence (strided)

@@ -278,16 +278,20 @@ aliked+ogul-mcheck:
     output: matches-ogul-aliked-mcheck
     model: {nn_check_ratio: null, nn_check_min_matches: 12}
 # issue 24, session 2026-12-24g: a homography of only 2 box pairs (min_support) is verified at
-# z >= 3.6 (zm36) or 4.5 (zm45) instead of 2.5 (the homography set's keep misses: z 3.0-4.2)
-sift+ogul-zm36:
+# z >= 3.6 since then (zm36, the default; the homography set's keep misses had z 3.0-4.2);
+# zmoff: at 2.5 like the others (the default before), zm45: at 4.5
+sift+ogul-zmoff:
   base: sift+ogul
-  matcher: {preset: ogul, output: matches-ogul-zm36, model: {verify_min_score_minimal: 3.6}}
+  matcher: {preset: ogul, output: matches-ogul-zmoff, model: {verify_min_score_minimal: null}}
 sift+ogul-zm45:
   base: sift+ogul
   matcher: {preset: ogul, output: matches-ogul-zm45, model: {verify_min_score_minimal: 4.5}}
-aliked+ogul-zm36:
+aliked+ogul-zmoff:
   base: aliked+ogul
-  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-zm36, model: {verify_min_score_minimal: 3.6}}
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-zmoff
+    model: {verify_min_score_minimal: null}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
