@@ -161,6 +161,13 @@ def test_cli_bad_root_is_a_one_line_error(tmp_path):
     assert str(tmp_path / "missing") in r.stderr and len(r.stderr.strip().splitlines()) == 1
 
 
+def test_cli_missing_detector_weights_is_a_one_line_error(tmp_path):
+    r = _cli("--out", str(tmp_path), "--detector-weights", str(tmp_path / "none.pt"))
+    assert r.returncode == 2
+    assert "none.pt" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "results.json").exists()
+
+
 @pytest.mark.shared
 @pytest.mark.slow
 def test_cli_tiny_set(tmp_path):
@@ -189,3 +196,18 @@ def test_cli_tiny_set(tmp_path):
     # a rerun reuses the images and stores
     r2 = _cli(*args)
     assert r2.returncode == 0 and "Skipping extraction" in r2.stderr
+    # the shipped weights given as a file: their own object store, the same OGuL rows
+    wn = tmp_path / "wn.pt"
+    wn.write_bytes((ROOT / "ogul_hloc" / "weights" / "windownet.pt").read_bytes())
+    r3 = _cli(*args, "--detector-weights", str(wn))
+    assert r3.returncode == 0, r3.stderr[-2000:]
+    res3 = json.loads((tmp_path / "results.json").read_text())
+    assert res3["conf"]["detector_weights"] == str(wn)
+
+    def untimed(rows: dict) -> dict:
+        return {k: {f: v for f, v in row.items() if f != "match_time_s"} for k, row in rows.items()}
+
+    assert untimed(res3["methods"]["sift+ogul"]["pairs"]) == untimed(
+        res["methods"]["sift+ogul"]["pairs"]
+    )
+    assert list(tmp_path.glob("*-work/objects-*-wn-*.h5"))

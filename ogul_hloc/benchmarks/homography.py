@@ -480,12 +480,14 @@ def run_method(
     records: list[dict],
     weights_dir: Path | None,
     census_cache: dict | None = None,
+    detector_weights: Path | None = None,
 ) -> dict[str, dict]:
     """Per-pair metrics of one method ({pair id: {...}}), with the census for OGuL methods
-    (shared through ``census_cache`` by methods of one object store and census conf)."""
+    (shared through ``census_cache`` by methods of one object store and census conf);
+    ``detector_weights``: the WindowNet checkpoint of the object stage (None: the shipped one)."""
     census_cache = {} if census_cache is None else census_cache
     images = sorted({n for r in records for n in r["names"]})
-    prepared = wxbs.prepare_method(method, image_dir, work, images, weights_dir)
+    prepared = wxbs.prepare_method(method, image_dir, work, images, weights_dir, detector_weights)
     confs, feats, objects, model, cache = prepared
     oconf = confs["objects"]
     key = hashlib.sha1(json.dumps([confs, USAC, CORRECT_PX], default=str).encode())
@@ -527,10 +529,13 @@ def run(
     methods: list[str] | tuple[str, ...] = DEFAULT_METHODS,
     weights_dir: str | Path | None = None,
     seed: int = 0,
+    detector_weights: str | Path | None = None,
 ) -> dict:
-    """Build the set under out, run every method, write out/results.json, print the tables."""
+    """Build the set under out, run every method, write out/results.json, print the tables
+    (``detector_weights``: the OGuL methods' WindowNet checkpoint, None: the shipped one)."""
     root, out = Path(root), Path(out)
     weights_dir = Path(weights_dir) if weights_dir else None
+    detector_weights = Path(detector_weights) if detector_weights else None
     image_dir, records = build_set(root, out, num_pairs, seed, night)
     work = image_dir.with_name(image_dir.name + "-work")
     work.mkdir(parents=True, exist_ok=True)
@@ -544,6 +549,7 @@ def run(
             "thresholds": list(THRESHOLDS),
             "correct_px": CORRECT_PX,
             "usac": USAC,
+            "detector_weights": None if detector_weights is None else str(detector_weights),
         },
         "pairs": records,
         "methods": {},
@@ -552,7 +558,9 @@ def run(
     for method in methods:
         t = time.perf_counter()
         result["methods"][method] = {
-            "pairs": run_method(method, image_dir, work, records, weights_dir, census_cache)
+            "pairs": run_method(
+                method, image_dir, work, records, weights_dir, census_cache, detector_weights
+            )
         }
         result["methods"][method]["wall_s"] = time.perf_counter() - t
         path = out / "results.json"  # written after each method: a late failure keeps the rest
@@ -711,6 +719,12 @@ def cli(argv: list[str] | None = None) -> dict:
     p.add_argument("--weights-dir", type=Path, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--root", type=Path, default=DEFAULT_ROOT, help="../shared/data")
+    p.add_argument(
+        "--detector-weights",
+        type=Path,
+        default=None,
+        help="WindowNet checkpoint for the OGuL methods' object stage (default: the shipped one)",
+    )
     a = p.parse_args(argv)
     methods = [m for m in a.methods.split(",") if m]
     unknown = [m for m in methods if m not in METHODS]
@@ -720,4 +734,6 @@ def cli(argv: list[str] | None = None) -> dict:
         p.error("--pairs must be >= 1")
     if not a.root.is_dir():
         raise FileNotFoundError(f"Homography set root {a.root} does not exist")
-    return run(a.root, a.out, a.pairs, a.night, methods, a.weights_dir, a.seed)
+    if a.detector_weights is not None and not a.detector_weights.is_file():
+        raise FileNotFoundError(f"--detector-weights {a.detector_weights}: no such file")
+    return run(a.root, a.out, a.pairs, a.night, methods, a.weights_dir, a.seed, a.detector_weights)
