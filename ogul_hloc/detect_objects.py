@@ -448,8 +448,9 @@ def run_pipeline(
     attrs = pipeline.attrs()
     bad: list[str] = []
     fp = objects_fingerprint(pipeline)
-    ignored = OBJECTS_FINGERPRINT_IGNORED
-    with io.StoreWriter(objects_path, "objects", fp, overwrite, ignore=ignored) as w:
+    with io.StoreWriter(
+        objects_path, "objects", fp, overwrite, ignore=OBJECTS_FINGERPRINT_IGNORED
+    ) as w:
         done = w.done()
         todo = [n for n in names if n not in done]
         if len(todo) < len(names):

@@ -440,6 +440,7 @@ def test_a_homography_of_two_box_pairs_needs_the_higher_evidence(monkeypatch):
     """verify_min_score_minimal: a candidate of only min_support (2) box pairs is verified at
     that z, a larger one at verify_min_score; None gives every candidate the same threshold."""
     from ogul_hloc.ogul import candidates
+    from ogul_hloc.ogul import verify as verify_module
     from ogul_hloc.ogul.conf import flat_conf
     from ogul_hloc.ogul.object_matching import BoxMatches
 
@@ -452,16 +453,19 @@ def test_a_homography_of_two_box_pairs_needs_the_higher_evidence(monkeypatch):
         support=np.array([2, 2, 3]),
         vp_used=np.zeros(3, np.uint8),
     )
-    score = np.array([3.0, 4.0, 3.0])
-    monkeypatch.setattr(
-        candidates, "verify", lambda *a, **k: {"verified": score >= 2.5, "score": score.copy()}
-    )
     obj = {"boxes": boxes}
-    kp = np.zeros((0, 2))
-    sim = torch.zeros(0, 0)
+    kp = np.array([[5.0, 10.0], [25.0, 10.0]])
+    sim = torch.zeros(2, 2)
+    no_images = candidates.PairEvidence(None, 0.5)
     for z_min, want in ((3.6, [False, True, True]), (None, [True, True, True])):
+        # each candidate's feature evidence in turn: z 3.0, 4.0, 3.0, each above its periods
+        z = iter([(3.0, 1.0), (4.0, 1.0), (3.0, 1.0)])
+        monkeypatch.setattr(verify_module, "_z", lambda values, n_per, z=z: next(z))
         conf = flat_conf({"verify_min_score_minimal": z_min, "nn_check": False})
-        chk = candidates.check_candidates(cand, obj, obj, kp, kp, sim, conf, None, lambda _: None)
+        chk = candidates.check_candidates(
+            cand, obj, obj, kp, kp, sim, conf, no_images, lambda _: None
+        )
+        np.testing.assert_array_equal(chk.score, [3.0, 4.0, 3.0])
         verified = chk.status == 0
         assert verified.tolist() == want
         # SIFT's unverified: add keeps the weak one, unverified

@@ -124,12 +124,6 @@ def check_candidates(
         nn_lists()
         vetoed = appearance_veto(kp0, kp1, conf_nn, cand.homographies, hulls, conf)
     ver = verify(cand, hulls, obj1, kp0, kp1, sim, conf, ev, vetoed)
-    z_min = conf["verify_min_score_minimal"]
-    if z_min is not None and conf["verify"] and len(cand):
-        # a homography of the fewest box pairs allowed needs more evidence
-        pairs = np.bincount(cand.box_pairs[:, 2], minlength=len(cand))
-        weak = (pairs <= conf["min_support"]) & ~(np.nan_to_num(ver["score"], nan=-np.inf) >= z_min)
-        ver = {**ver, "verified": ver["verified"] & ~weak}
     lap("verification")
     if len(cand) and conf_nn is None and (keeps_nn(conf) or not ver["verified"].all()):
         nn_lists()

@@ -431,7 +431,8 @@ def score_candidates(
     z_feat / z_img: the guided similarity / the orientation correlation of H against the null
     of H moved by ``verify_null_shifts`` shifts of 2-4·r_search, in units of the null's
     spread; per_feat / per_img: margins over H moved by one window period (``facade_periods``).
-    score: the mean of the available z; verified: score ≥ verify_min_score and the summed
+    score: the mean of the available z; verified: score ≥ verify_min_score (with only
+    min_support box pairs in ``support1``: ≥ verify_min_score_minimal, where set) and the summed
     period margins ≥ 0 (H beats its period shifts). ``skip`` (A,) bool: homographies left
     unscored (NaN, not verified; the others' scores are those of a call without it).
     """
@@ -479,7 +480,11 @@ def score_candidates(
         fin.any(1), np.where(fin, z, 0).sum(1) / np.maximum(fin.sum(1), 1), np.nan
     )
     pm = np.nansum(np.stack([out["per_feat"], out["per_img"]], 1), 1)
-    out["verified"] = np.nan_to_num(out["score"], nan=-np.inf) >= conf["verify_min_score"]
+    z_need = np.full(n, float(conf["verify_min_score"]))
+    if conf["verify_min_score_minimal"] is not None:  # the fewest box pairs: more evidence
+        minimal = np.array([len(s) for s in support1]) <= conf["min_support"]
+        z_need[minimal] = float(conf["verify_min_score_minimal"])
+    out["verified"] = np.nan_to_num(out["score"], nan=-np.inf) >= z_need
     out["verified"] &= pm >= 0
     return out
 

@@ -665,9 +665,11 @@ class StoreWriter:
                 f"{self.path} is a {meta.get('kind')} store, not a {self.kind} store; "
                 "give another output path"
             )
-        old = meta.get("fingerprint")
-        keys = ["(none)"] if old is None else fingerprint_diff(old, self.fingerprint, self.ignore)
-        if self.fingerprint is not None and old != self.fingerprint and keys:
+        old, keys = meta.get("fingerprint"), []
+        if self.fingerprint is not None and old != self.fingerprint:
+            diff = fingerprint_diff(old, self.fingerprint, self.ignore)
+            keys = ["(none)"] if old is None else diff
+        if keys:
             what = "another conf or input" if old is not None else "no fingerprint"
             raise StoreError(
                 f"{self.path} was written with {what} (differs in: {', '.join(keys)}); "
