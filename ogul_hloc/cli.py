@@ -76,13 +76,32 @@ def _demo(argv: list[str]) -> int:
         help="localize every query N times (PnP RANSAC seeds 0..N-1, same matches and model); "
         "the table gives the mean recall over the states",
     )
+    p.add_argument(
+        "--detector-weights",
+        type=Path,
+        default=None,
+        help="a WindowNet checkpoint for the OGuL methods' object stage (default: the shipped "
+        "one); its boxes go to a store of their own",
+    )
     p.add_argument("--verbose", action="store_true", help="show COLMAP's own log lines")
     a = p.parse_args(argv)
     if a.ransac_states < 1:
         p.error("--ransac-states must be at least 1")
+    if a.detector_weights is not None and not a.detector_weights.is_file():
+        raise FileNotFoundError(f"--detector-weights {a.detector_weights}: no such file")
     seeds = [int(x) for x in a.seeds.split(",") if x] if a.seeds else None
     methods = [m for m in a.methods.split(",") if m]
-    demo.main(a.out, methods, a.city, a.weights_dir, seeds, a.pairs, a.verbose, a.ransac_states)
+    demo.main(
+        a.out,
+        methods,
+        a.city,
+        a.weights_dir,
+        seeds,
+        a.pairs,
+        a.verbose,
+        a.ransac_states,
+        a.detector_weights,
+    )
     if a.city == "tiny":  # beside the table it qualifies
         print(TINY_NOTE)
     return 0

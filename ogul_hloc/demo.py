@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import evaluate, logger, pipeline
+from . import detect_objects, evaluate, logger, pipeline
 from .methods import method_conf
 
 OBJECTS = "windownet-raw"  # object preset of the OGuL methods: weight-free box descriptors
@@ -25,17 +25,22 @@ def run_city(
     pairs: str = "poses",
     verbose: bool = False,
     ransac_states: int = 1,
+    detector_weights: str | Path | None = None,
 ) -> dict[str, dict]:
     """Generate (or reuse) one city under out/city and run each method; method -> summary.
 
     ``pairs``: query pairs from the ground-truth poses ("poses") or retrieved ("retrieval").
     ``ransac_states``: each query localized with PnP seeds 0..N-1 on the same matches and model.
+    ``detector_weights``: the WindowNet checkpoint of the OGuL methods' object stage (None:
+    the shipped one), whose boxes go to a store of their own.
     """
     from .synth import generate_city
 
     confs = {}
     for method in methods:
         conf = dict(method_conf(method, OBJECTS), name=method, weights_dir=weights_dir)
+        if detector_weights is not None and (objects := pipeline.resolve(conf)["objects"]):
+            conf["objects"] = detect_objects.with_detector_weights(objects, detector_weights)
         conf["pairs"] = {"query": pairs}
         conf["localization"] = {**conf.get("localization", {}), "ransac_states": ransac_states}
         conf["verbose"] = verbose
@@ -132,6 +137,7 @@ def main(
     pairs: str = "poses",
     verbose: bool = False,
     ransac_states: int = 1,
+    detector_weights: str | Path | None = None,
 ) -> dict:
     """Generate (or reuse) the city under out/city and run each method; write results.json.
 
@@ -141,6 +147,7 @@ def main(
     retrieval recall is reported beside the table). ``verbose``: COLMAP's own log lines.
     ``ransac_states`` N > 1: every query localized N times (PnP seeds 0..N-1, same matches and
     model); the tables give the mean recall over the states, results.json each state's.
+    ``detector_weights``: a WindowNet checkpoint for the OGuL methods' object stage.
     """
     from .synth import CITY_CONFS
 
@@ -149,7 +156,14 @@ def main(
     if not seeds:
         results = _results(
             summaries := run_city(
-                out, methods, city_conf, weights_dir, pairs, verbose, ransac_states
+                out,
+                methods,
+                city_conf,
+                weights_dir,
+                pairs,
+                verbose,
+                ransac_states,
+                detector_weights,
             )
         )
         table = format_city_table(summaries)
@@ -159,7 +173,7 @@ def main(
             sub = out / f"seed{seed}"
             city_s = {**city_conf, "seed": seed}
             per_seed[seed] = run_city(
-                sub, methods, city_s, weights_dir, pairs, verbose, ransac_states
+                sub, methods, city_s, weights_dir, pairs, verbose, ransac_states, detector_weights
             )
             (sub / "results.json").write_text(json.dumps(_results(per_seed[seed]), indent=2))
             tables.append(f"seed {seed}\n" + format_city_table(per_seed[seed]))
@@ -168,6 +182,7 @@ def main(
         results["per_seed"] = {str(s): _results(v) for s, v in per_seed.items()}
         table = "\n\n".join([*tables, format_seed_table(stats, list(seeds))])
     results["ransac_states"] = int(ransac_states)
+    results["detector_weights"] = None if detector_weights is None else str(detector_weights)
     (out / "results.json").write_text(json.dumps(results, indent=2))
     print(table)
     (out / "results.txt").write_text(table + "\n")

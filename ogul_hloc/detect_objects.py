@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import copy
 import functools
+import hashlib
 import json
 from collections.abc import Iterable, Mapping
 from pathlib import Path
@@ -113,6 +114,21 @@ def resolve_weights(conf: dict | None, weights_dir: str | Path | None) -> dict |
         backbone = {**_DESCRIPTOR_DEFAULTS, **desc}["backbone"]
         backbone_class(backbone).resolve_weights(desc, weights_dir)
     return conf
+
+
+def with_detector_weights(conf: Mapping[str, Any], path: str | Path) -> dict:
+    """An objects conf whose WindowNet loads ``path`` instead of the shipped weights, written
+    to its own store (output tagged with the file's stem and a hash of its bytes)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"--detector-weights {path}: no such file")
+    objects = copy.deepcopy(dict(conf))
+    if objects["detector"].get("name", "windownet") != "windownet":
+        return objects
+    objects["detector"].setdefault("options", {})["path"] = str(path.resolve())
+    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:8]
+    objects["output"] = f"{objects['output']}-{path.stem}-{digest}"
+    return objects
 
 
 def check_weights(conf: Mapping[str, Any]) -> None:

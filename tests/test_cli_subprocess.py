@@ -146,6 +146,30 @@ def test_demo_as_a_process(tmp_path):
     assert bad.returncode == 2 and "--ransac-states" in bad.stderr
 
 
+def test_demo_detector_weights_as_a_process(tmp_path):
+    """`ogul demo --detector-weights W`: the OGuL object stage loads W into a store of its own
+    (W's operating threshold in its attributes); a missing file is one line, exit 2."""
+    import torch
+
+    ckpt = Path(__file__).parents[1] / "training" / "checkpoints" / "multiclass_last.pt"
+    thr = float(torch.load(ckpt, map_location="cpu", weights_only=False)["score_threshold"])
+    out = tmp_path / "demo"
+    _ogul("demo", "--out", out, "--city", "tiny", "--methods", "sift+ogul",
+          "--detector-weights", ckpt, cwd=tmp_path)  # fmt: skip
+    assert json.loads((out / "results.json").read_text())["detector_weights"] == str(ckpt)
+    (store,) = (out / "outputs").glob("objects-*-multiclass_last-*.h5")
+    with h5py.File(store, "r") as f:
+        name = next(n for n in _names(store) if n.endswith(".png"))
+        det = json.loads(f[name].attrs["detector"])
+    assert det["options"]["path"] == str(ckpt.resolve())
+    assert abs(det["score_threshold"] - thr) < 1e-6
+    bad = run_ogul("demo", "--out", tmp_path / "bad", "--city", "tiny",
+                   "--detector-weights", tmp_path / "nope.pt", cwd=tmp_path)  # fmt: skip
+    lines = [line for line in bad.stderr.splitlines() if line.strip()]
+    assert bad.returncode == 2 and len(lines) == 1 and "nope.pt" in lines[0]
+    assert not (tmp_path / "bad").exists()
+
+
 def test_reconstruct_without_a_model_is_a_one_line_error(city):
     photos = city / "city" / "images" / "db"  # 6 small views: too few verified matches
     p = run_ogul("reconstruct", "--images", photos, "--outputs", city / "rec-none",

@@ -11,8 +11,6 @@ its pairs' means.
 from __future__ import annotations
 
 import argparse
-import copy
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -20,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from .. import logger, match_features, pipeline
+from .. import detect_objects, logger, match_features, pipeline
 from ..methods import METHODS, method_conf
 from ..orchestrate import Stages
 from ..utils.geometry import fit_fundamental_usac, usac_params
@@ -120,21 +118,6 @@ def pair_recall(F: np.ndarray | None, corrs: np.ndarray, thresholds=THRESHOLDS) 
     return [float(np.mean(d <= t)) for t in thresholds]
 
 
-def with_detector_weights(objects: dict, path: Path) -> dict:
-    """An objects conf whose WindowNet loads ``path`` instead of the shipped weights, written
-    to its own store (output tagged with the file's stem and a hash of its bytes)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"--detector-weights {path}: no such file")
-    if objects["detector"].get("name", "windownet") != "windownet":
-        return objects
-    objects = copy.deepcopy(objects)
-    objects["detector"].setdefault("options", {})["path"] = str(path.resolve())
-    digest = hashlib.sha1(path.read_bytes()).hexdigest()[:8]
-    objects["output"] = f"{objects['output']}-{path.stem}-{digest}"
-    return objects
-
-
 def method_stage_confs(
     method: str, weights_dir: Path | None, detector_weights: Path | None = None
 ) -> dict:
@@ -143,7 +126,7 @@ def method_stage_confs(
     conf = pipeline.resolve({**method_conf(method, OBJECTS), "weights_dir": weights_dir})
     out = {k: conf[k] for k in ("features", "matcher", "objects")}
     if detector_weights is not None and out["objects"] is not None:
-        out["objects"] = with_detector_weights(out["objects"], detector_weights)
+        out["objects"] = detect_objects.with_detector_weights(out["objects"], detector_weights)
     return out
 
 
