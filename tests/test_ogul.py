@@ -639,3 +639,27 @@ def test_every_box_a_window_matches_as_before():
             res = match_boxes(o0, o1)
             np.testing.assert_array_equal(res.box_pairs, ref.box_pairs)
             np.testing.assert_array_equal(res.homographies, ref.homographies)
+
+
+def test_a_vetoed_homography_frees_its_boxes_for_the_truth():
+    """On a window grid whose one-column shift ties with the truth and wins, a veto inside box
+    matching (``veto``: here an oracle of the true H) frees the shift's boxes, and the next
+    round finds the truth; without it, the shift has taken every box and the truth is lost."""
+    conf = {"K": 20}
+    for seed in range(4):
+        o0, o1, H, pts = _grid_tie_pair("same", seed)
+        o0, o1 = {**o0, "box_class": None}, {**o1, "box_class": None}
+        asked: list[float] = []
+
+        def veto(H_fit, b0, H=H, pts=pts, asked=asked) -> bool:
+            asked.append(corner_error(H_fit, H, pts))
+            return asked[-1] > 50
+
+        plain = match_boxes(o0, o1, conf)
+        assert [corner_error(h, H, pts) > 50 for h in plain.homographies] == [True]
+        res = match_boxes(o0, o1, conf, veto=veto)
+        errors = [corner_error(h, H, pts) for h in res.homographies]
+        assert errors[0] > 50 and errors[1] < 1e-3 and asked == errors
+        # the truth reuses the vetoed shift's image-0 boxes
+        b = res.box_pairs
+        assert set(b[b[:, 2] == 1, 0]) == set(b[b[:, 2] == 0, 0])

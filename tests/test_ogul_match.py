@@ -174,3 +174,35 @@ def test_matches_equal_those_of_the_frozen_checkout(tmp_path):
     theirs = ogul_equivalence.unscore_vetoed(dict(np.load(base)))
     assert len(ogul_equivalence.cases(ours)) == 16
     assert ogul_equivalence.compare(ours, theirs) == []
+
+
+def test_veto_in_greedy_frees_the_boxes_of_a_vetoed_homography(monkeypatch):
+    """``veto_in_greedy``: the appearance veto judges each homography inside box matching,
+    the same verdict ``check_candidates`` gives it (status vetoed), and a vetoed one's boxes go
+    to the next; off, the vetoed homography keeps its boxes. The veto here is an oracle that
+    rejects the first fitted homography (the truth of this pair)."""
+    import ogul_hloc.ogul.candidates as cands
+    import ogul_hloc.ogul.match as match
+
+    pair = make_facade_pair(3, grid=(4, 6), n_distractors=4)
+    feats = [{"keypoints": pair[f"kp{i}"], "descriptors": pair[f"desc{i}"]} for i in (0, 1)]
+    first = match_ogul(*feats, pair["objects0"], pair["objects1"])["diagnostics"]
+    H_first = np.asarray(first["candidate_homographies"])[0]
+    calls = []
+
+    def oracle(kp0, kp1, m, Hs, hulls, conf):
+        calls.append(len(Hs))
+        return np.array([np.abs(H - H_first).max() < 1e-9 for H in np.asarray(Hs)], bool)
+
+    monkeypatch.setattr(match, "appearance_veto", oracle)
+    monkeypatch.setattr(cands, "appearance_veto", oracle)
+    for on in (False, True):
+        calls.clear()
+        d = match_ogul(*feats, pair["objects0"], pair["objects1"], None, {"veto_in_greedy": on})
+        d = d["diagnostics"]
+        status, bp = np.asarray(d["candidate_status"]), np.asarray(d["candidate_box_pairs"])
+        assert status[0] == 2 and (status[1:] != 2).all()
+        reused = set(bp[bp[:, 2] == 0, 0]) & set(bp[bp[:, 2] > 0, 0])
+        assert bool(reused) == on
+        # on: one call per fitted homography in box matching, then check_candidates' one
+        assert calls == [1] * (len(status) if on else 0) + [len(status)]

@@ -50,6 +50,8 @@ default_conf: dict[str, Any] = {
         "nn_check_min_matches": 12,  # confident NN matches in the support needed to judge
         "nn_check_min_fraction": 0.3,  # vetoed when fewer of them agree with the homography
         "nn_check_radius": 20.0,  # agreement: |H(p0) - p1| below this (px)
+        # in box matching: a vetoed homography frees its boxes for the next one
+        "veto_in_greedy": False,
     },
     "refinement": {  # verified homographies aligned on the images (needs images)
         "refine": "ecc",  # "ecc" (direct alignment, ours), "opencv-ecc" (OpenCV's) or None

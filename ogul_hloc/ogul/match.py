@@ -31,8 +31,8 @@ from ..utils.nn import topk_rows_cols
 from .candidates import Candidates, PairEvidence, check_candidates, evidence_rules, refine_kept
 from .conf import flat_conf
 from .epipolar import consistent_with_fit, epipolar_fallback
-from .guided import nn_on_remaining, similarity_matrix
-from .nn_checks import full_nn, keeps_nn, kept_nn
+from .guided import convex_hull, nn_on_remaining, similarity_matrix
+from .nn_checks import appearance_veto, full_nn, keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
 from .safety import apply_guided_refit
 from .verify import (
@@ -89,7 +89,7 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
     ranker = None
     if c["verify"] and c["rank_by_evidence"]:
         ranker = _ranker(obj0, obj1, kp0, kp1, sim, c, ev)
-    cand = match_boxes(obj0, obj1, c, ranker)
+    cand = match_boxes(obj0, obj1, c, ranker, _greedy_veto(obj0, kp0, kp1, full_top, c))
     clock.lap("boxes")
     chk = check_candidates(cand, obj0, obj1, kp0, kp1, sim, c, ev, clock.lap, full_top)
     chk = evidence_rules(chk, c)
@@ -136,6 +136,22 @@ def evidence_ranker(
     kp0, kp1, sim, _ = _features(features0, features1, c)
     obj0, obj1 = _checked_objects(objects0, objects1, names)
     return _ranker(obj0, obj1, kp0, kp1, sim, c, PairEvidence(images, c["verify_image_scale"]))
+
+
+def _greedy_veto(obj0: dict, kp0, kp1, full_top: TopK, c: dict):
+    """The appearance veto of one fitted homography (H, its image-0 boxes) for box matching
+    (``veto_in_greedy``), on the same NN matches as ``check_candidates``; None when off."""
+    if not (c["nn_check"] and c["veto_in_greedy"] and len(kp0) and len(kp1)):
+        return None
+    nn: list[np.ndarray] = []
+
+    def veto(H: np.ndarray, b0: np.ndarray) -> bool:
+        if not nn:
+            nn.append(full_nn(full_top(), len(kp0), c["nn_check_ratio"])[0])
+        hull = convex_hull(obj0["boxes"][b0].reshape(-1, 2))
+        return bool(appearance_veto(kp0, kp1, nn[0], H[None], [hull], c)[0])
+
+    return veto
 
 
 def _ranker(obj0, obj1, kp0, kp1, sim, c: dict, ev: PairEvidence) -> EvidenceRanker:

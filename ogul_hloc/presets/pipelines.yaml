@@ -292,6 +292,18 @@ aliked+ogul-zmoff:
     preset: ogul-aliked
     output: matches-ogul-aliked-zmoff
     model: {verify_min_score_minimal: null}
+# issue 24/25, session 2026-12-24h: the appearance veto inside box matching (vg): a vetoed
+# homography frees its boxes, so a right one that shared them (a tie on a window grid) can win
+# the next round
+sift+ogul-vg:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-vg, model: {veto_in_greedy: true}}
+aliked+ogul-vg:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-vg
+    model: {veto_in_greedy: true}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
