@@ -663,3 +663,42 @@ def test_a_vetoed_homography_frees_its_boxes_for_the_truth():
         # the truth reuses the vetoed shift's image-0 boxes
         b = res.box_pairs
         assert set(b[b[:, 2] == 1, 0]) == set(b[b[:, 2] == 0, 0])
+
+
+def _oracle_rank(o0: dict, o1: dict, H: np.ndarray, pts: np.ndarray, sign: float):
+    """A ``rank`` callback scoring a box set by its fit's corner error to H (sign 1: the
+    closer the better; -1: the farther)."""
+    q0 = np.asarray(o0["boxes"], np.float64).reshape(-1, 4, 2)
+    q1 = np.asarray(o1["boxes"], np.float64).reshape(-1, 4, 2)
+
+    def rank(b0s, b1s):
+        fits = [
+            fit_homography(q0[b0].reshape(-1, 2), q1[b1].reshape(-1, 2)) for b0, b1 in zip(b0s, b1s)
+        ]
+        return np.array([-sign * corner_error(G, H, pts) for G in fits])
+
+    return rank
+
+
+def test_evidence_breaks_only_the_ties_of_support():
+    """``rank_by_evidence: ties``: on the grid tie the evidence picks between the truth and
+    its shift (either way, as the evidence says), while on a facade whose truth has the larger
+    support an adversarial evidence cannot override it, as evidence first (True) does."""
+    ties = {"K": 20, "rank_by_evidence": "ties"}
+    for seed in range(3):
+        o0, o1, H, pts = _grid_tie_pair("same", seed)
+        o0, o1 = {**o0, "box_class": None}, {**o1, "box_class": None}
+        assert corner_error(match_boxes(o0, o1, {"K": 20}).homographies[0], H, pts) > 50
+        good = match_boxes(o0, o1, ties, _oracle_rank(o0, o1, H, pts, 1.0))
+        bad = match_boxes(o0, o1, ties, _oracle_rank(o0, o1, H, pts, -1.0))
+        assert corner_error(good.homographies[0], H, pts) < 1e-3
+        assert corner_error(bad.homographies[0], H, pts) > 50
+    for seed in range(3):
+        s = make_facade_pair(seed, grid=(4, 6), n_distractors=6)
+        pts = np.array([[0, 0], [640, 0], [640, 480], [0, 480]], np.float64)
+        o0, o1 = s["objects0"], s["objects1"]
+        adversary = _oracle_rank(o0, o1, s["H"], pts, -1.0)
+        res = match_boxes(o0, o1, {"rank_by_evidence": "ties"}, adversary)
+        assert corner_error(res.homographies[0], s["H"], pts) < 5
+        first = match_boxes(o0, o1, {"rank_by_evidence": True}, adversary)
+        assert corner_error(first.homographies[0], s["H"], pts) > 50

@@ -26,7 +26,9 @@ default_conf: dict[str, Any] = {
         "lo_iterations": 3,  # local optimisation: refits of the best hypotheses on their support
         "lo_candidates": 10,  # hypotheses refitted per round (largest refined support wins)
         "max_projections": 5000,  # box projections scored at once (beyond: preemptive scoring)
-        "rank_by_evidence": False,  # choose each homography among the LO candidates by evidence
+        # choose each homography among the LO candidates by evidence (True), or by support
+        # with the evidence breaking its ties ("ties")
+        "rank_by_evidence": False,
     },
     "homography": {  # degenerate-homography limits, for box matching and every refit
         "max_scale": 8.0,  # linear scale on the support within [1/max_scale, max_scale]

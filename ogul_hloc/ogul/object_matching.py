@@ -432,7 +432,8 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
     The top hypotheses are locally optimised; the largest refined support wins (a facade grid
     shifted by one window scores almost as well as the truth before it), then the most distinct
     anchor classes (``anchor_classes``), then summed IoU; or the best evidence ``rank`` when
-    given, that key breaking ties.
+    given, that key breaking ties (``rank_by_evidence: ties``: the evidence only breaks the
+    ties of support and anchors).
     """
     hyp, i0, i1, iou = scored
     cands = []
@@ -443,7 +444,16 @@ def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, ran
     los = _local_optimization(cands, q0, q1, free0, free1, conf, index1, classes)
     anchors = [int(anchor_classes(np.zeros(len(lo[0])), lo[0], classes, 1)[0]) for lo in los]
     key = [(len(lo[0]), a, lo[2]) for lo, a in zip(los, anchors)]
-    if rank is not None and len(los) > 1:  # evidence first, box support breaks ties
+    if rank is not None and len(los) > 1 and conf["rank_by_evidence"] == "ties":
+        # support and anchors first; the evidence breaks their ties, then summed IoU
+        best = max(k[:2] for k in key)
+        tied = [i for i, k in enumerate(key) if k[:2] == best]
+        score = np.full(len(key), -np.inf)
+        if len(tied) > 1:
+            sc = rank([los[i][0] for i in tied], [los[i][1] for i in tied])
+            score[tied] = np.nan_to_num(np.asarray(sc, np.float64), nan=-np.inf)
+        key = [(k[0], k[1], sc, k[2]) for k, sc in zip(key, score)]
+    elif rank is not None and len(los) > 1:  # evidence first, box support breaks ties
         score = np.asarray(rank([lo[0] for lo in los], [lo[1] for lo in los]), np.float64)
         key = [(sc, *k) for sc, k in zip(np.nan_to_num(score, nan=-np.inf), key)]
     i_best = max(range(len(los)), key=lambda i: key[i])  # the first on ties

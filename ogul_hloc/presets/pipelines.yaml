@@ -304,6 +304,17 @@ aliked+ogul-vg:
     preset: ogul-aliked
     output: matches-ogul-aliked-vg
     model: {veto_in_greedy: true}
+# the same session: support (then anchors) ranks each round's candidates, and the verification
+# evidence breaks their ties (rt) instead of the summed IoU
+sift+ogul-rt:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-rt, model: {rank_by_evidence: ties}}
+aliked+ogul-rt:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-rt
+    model: {rank_by_evidence: ties}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
