@@ -72,9 +72,16 @@ def test_kill_9_then_resume_equals_uninterrupted_run(
 
 
 def test_kill_9_during_commits(runner, inputs, work, references):
-    r = faults.run_kills(runner, "store", inputs, work, 8, 12, references("store"))
-    _assert_clean(r, 8)
-    assert r["in_commit"] >= 1  # some kills landed while a commit was being written
+    """Kills of the commit-heavy writer, every one clean; at least one lands in a commit
+    (random moments: on a loaded machine 8 kills can all miss one, so up to 3 rounds)."""
+    in_commit = 0
+    for seed in (12, 13, 14):
+        r = faults.run_kills(runner, "store", inputs, work, 8, seed, references("store"))
+        _assert_clean(r, 8)
+        in_commit += r["in_commit"]
+        if in_commit:
+            break
+    assert in_commit >= 1  # some kills landed while a commit was being written
 
 
 def test_kill_9_of_the_ogul_command(inputs, work, references):
