@@ -206,3 +206,32 @@ def test_veto_in_greedy_frees_the_boxes_of_a_vetoed_homography(monkeypatch):
         assert bool(reused) == on
         # on: one call per fitted homography in box matching, then check_candidates' one
         assert calls == [1] * (len(status) if on else 0) + [len(status)]
+
+
+@pytest.mark.parametrize("aliked", [False, True])
+def test_remaining_nn_off_leaves_the_kept_nn_and_guided_matches(aliked):
+    """``remaining_nn: False``: with a kept homography, the matches are the ones that
+    ``remaining_nn: True`` gives minus its NN matches among the leftover features, row for
+    row; a pair without boxes (the fallback) is the same either way."""
+    pair = make_facade_pair(5, grid=(4, 6), n_distractors=4)
+    feats = [{"keypoints": pair[f"kp{i}"], "descriptors": pair[f"desc{i}"]} for i in (0, 1)]
+    base = {"nn": {"keep_mutual_nn": True}} if aliked else {}
+    runs = {}
+    for on in (True, False):
+        conf = {**base, "nn": {**base.get("nn", {}), "remaining_nn": on}}
+        runs[on] = match_ogul(*feats, pair["objects0"], pair["objects1"], None, conf)
+    d_on, d_off = runs[True]["diagnostics"], runs[False]["diagnostics"]
+    assert len(d_on["homographies"]) >= 1
+    src_on, src_off = np.asarray(d_on["match_source"]), np.asarray(d_off["match_source"])
+    m_on, m_off = runs[True]["matches0"].numpy(), runs[False]["matches0"].numpy()
+    kept = m_off >= 0
+    np.testing.assert_array_equal(m_on[kept], m_off[kept])
+    np.testing.assert_array_equal(src_on[kept], src_off[kept])
+    extra = (m_on >= 0) & ~kept
+    assert extra.sum() > 0 and (src_on[extra] == 2).all()  # only NN matches were left out
+    empty = {**pair["objects1"], "boxes": np.zeros((0, 4, 2), np.float32)}
+    empty["box_descriptors"] = np.zeros((len(pair["objects1"]["box_descriptors"]), 0))
+    nn = base.get("nn", {})
+    fb = [match_ogul(*feats, pair["objects0"], empty, None, {"nn": {**nn, "remaining_nn": on}})
+          for on in (True, False)]  # fmt: skip
+    assert torch.equal(fb[0]["matches0"], fb[1]["matches0"])

@@ -102,6 +102,9 @@ default_conf: dict[str, Any] = {
         # with a kept homography: additional NN matches kept only within this many px of an F
         # fitted to the kept NN and verified guided matches (None: off; min_inliers as above)
         "additional_epipolar_px": None,
+        # with a kept homography: NN matches among the features still unmatched after the kept
+        # NN and guided ones (False: none; the kept NN matches and the fallback stay)
+        "remaining_nn": True,
         "keep_confident_nn": True,  # confident NN matches kept before guided ones (False: paper)
         "keep_mutual_nn": False,  # every mutual NN match kept before guided ones (ALIKED)
     },

@@ -315,6 +315,17 @@ aliked+ogul-rt:
     preset: ogul-aliked
     output: matches-ogul-aliked-rt
     model: {rank_by_evidence: ties}
+# the same session: with a kept homography, no NN matches among the features left unmatched
+# after the kept NN and guided ones (nrem; on the city 1 % of those are right)
+sift+ogul-nrem:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-nrem, model: {remaining_nn: false}}
+aliked+ogul-nrem:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-nrem
+    model: {remaining_nn: false}
 aliked+ogul-s2:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-s2, model: {nn: *nn-ratio}}
