@@ -106,7 +106,7 @@ def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names
         clock.lap("top-k")
     union = bool(c["fallback_epipolar_union"])
     done = fallback and not union and _epipolar_pass(st, kp0, kp1, sim, top, c, False)
-    remaining = fallback or n_kept == 0 or c["remaining_nn"]
+    remaining = n_kept == 0 or c["remaining_nn"]  # a fallback pair keeps none
     if not done and (c["additional_matches"] or fallback) and remaining:
         _nn_pass(st, sim, len(kp1), top, n_kept, c, kp0, kp1, chk.trusted)
     if fallback and union:  # the fallback's matches plus the F-consistent mutual NN ones

@@ -667,8 +667,9 @@ class StoreWriter:
             )
         old, keys = meta.get("fingerprint"), []
         if self.fingerprint is not None and old != self.fingerprint:
-            diff = fingerprint_diff(old, self.fingerprint, self.ignore)
-            keys = ["(none)"] if old is None else diff
+            keys = (
+                ["(none)"] if old is None else fingerprint_diff(old, self.fingerprint, self.ignore)
+            )
         if keys:
             what = "another conf or input" if old is not None else "no fingerprint"
             raise StoreError(
