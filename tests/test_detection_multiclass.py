@@ -20,6 +20,7 @@ from ogul_hloc.detection.labelme import Sample
 from ogul_hloc.detection.model import STRIDE, build_model, decode
 from ogul_hloc.detection.train import (
     NightRendering,
+    PseudoLabels,
     dataset_shares,
     floodlit_facade,
     ground_floor,
@@ -545,3 +546,55 @@ def test_pairs_keep_stems_with_dots(tmp_path):
     stems = ["img-10.21op3-p-016t000", "plain.jpg"]
     got = _pairs(tmp_path / "images", tmp_path / "labels", None, "yolo", stems)
     assert [n for n, _ in got] == ["img-10.21op3-p-016t000.jpg", "plain.jpg"]
+
+
+def _dark_windows(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A stand-in teacher: each dark blob of a [0, 1] crop is a window, scored by its darkness."""
+    grey = img.mean(2)
+    n, lab, st, _ = cv2.connectedComponentsWithStats((grey < 0.5).astype(np.uint8))
+    boxes = np.array(
+        [[x - 0.5, y - 0.5, x + w - 0.5, y + h - 0.5] for x, y, w, h, a in st[1:] if a >= 20],
+        np.float32,
+    ).reshape(-1, 4)
+    scores = [1.0 - grey[lab == i].mean() for i in range(1, n) if st[i, 4] >= 20]
+    return boxes, np.array(scores, np.float32)
+
+
+def test_pseudo_labels_add_a_teachers_windows_to_incomplete_crops_only(tmp_path):
+    """Three windows, one labelled: the teacher adds the two unlabelled dark ones (not the
+    labelled one, not the faint one below its threshold) to an incomplete crop's targets, by day
+    and by night; a complete crop, and the crop images, stay as they were."""
+    img = np.full((96, 96, 3), 200, np.uint8)
+    wins = [(10, 10), (40, 10), (70, 10)]
+    for x, y in wins:
+        img[y : y + 30, x : x + 16] = 20
+    img[60:90, 40:56] = 110  # faint: score 0.57 < 0.7
+    gt = np.array([[9.5, 9.5, 25.5, 39.5]], np.float32)
+    pseudo = PseudoLabels(_dark_windows, threshold=0.7)
+    extra = pseudo.extra(img.astype(np.float32) / 255, gt)
+    assert sorted(np.round(extra[:, 0]).tolist()) == [40, 70] and len(extra) == 2
+    lmf = Sample("lmf", img, gt, 1.0, np.zeros(1, np.int64), (0,), complete=False)
+    spb = Sample("spb", img, gt, 1.0, np.zeros(1, np.int64), (0,), complete=True)
+    for night in (NightRendering(p_night=0.0), NightRendering(p_night=1.0, extended=True)):
+
+        def batch(s: Sample, p: PseudoLabels | None, night: NightRendering = night) -> dict:
+            return make_batch([s], 6, 96, np.random.default_rng(2), 1, night=night, pseudo=p)
+
+        def peaks(b: dict) -> int:
+            return int((b["heat"] >= 1.0).sum())
+
+        plain, with_pseudo = batch(lmf, None), batch(lmf, pseudo)
+        assert peaks(with_pseudo) > peaks(plain) and peaks(plain) >= 1
+        assert peaks(batch(spb, pseudo)) == peaks(batch(spb, None)) == peaks(plain)
+        if night.p_night == 0.0:  # the night rendering lights the labelled windows, so only
+            assert torch.equal(with_pseudo["image"], plain["image"])  # by day are crops equal
+    # a checkpoint as the teacher: its calibrated threshold, stored in the run's state
+    model = build_model(SMALL)
+    save_checkpoint(tmp_path / "t.pt", model, {"steps": 0}, ["window"])
+    teacher = PseudoLabels.from_file(tmp_path / "t.pt")
+    boxes, scores = teacher.detect(img.astype(np.float32) / 255)
+    assert boxes.shape[1:] == (4,) and (scores >= teacher.threshold).all()
+    train([lmf], tmp_path / "s.pt", max_steps=1, batch=2, crop=96, config=SMALL,
+          teacher=tmp_path / "t.pt", pseudo_threshold=0.9)  # fmt: skip
+    st = torch.load(resume_path(tmp_path / "s.pt"), weights_only=False)
+    assert st["pseudo"] == {"teacher": str(tmp_path / "t.pt"), "threshold": 0.9}

@@ -14,6 +14,7 @@ from ogul_hloc.geometry.quads import is_valid_quad
 from ogul_hloc.matchers.nearest_neighbor import NearestNeighbor
 from ogul_hloc.matchers.ogul import OGuL
 from ogul_hloc.ogul.box_index import BoxIndex
+from ogul_hloc.ogul.candidates import PairEvidence, refine_kept
 from ogul_hloc.ogul.guided import convex_hull, similarity_matrix
 from ogul_hloc.ogul.homography import corner_error, project
 from ogul_hloc.ogul.object_matching import (
@@ -21,7 +22,7 @@ from ogul_hloc.ogul.object_matching import (
     score_hypotheses,
     top_k_stable,
 )
-from ogul_hloc.ogul.refine import REFINE_DEFAULTS, ecc_align, refine_homography
+from ogul_hloc.ogul.refine import REFINE_DEFAULTS, ecc_align, refine_homography, refined_radius
 from ogul_hloc.ogul.verify import (
     STATUS_UNVERIFIED,
     contrast_weight,
@@ -200,6 +201,37 @@ def test_ecc_refinement_reduces_the_error_of_a_perturbed_homography(facade_pair,
         assert ok and after < 0.5 * before and after < 1.5
     # without images nothing is refined
     assert refine_homography(None, None, p["H"], poly, conf) == (p["H"], False)
+
+
+def test_refined_radius_narrows_where_ecc_correlates_well(facade_pair):
+    """ECC's final correlation falls with the pair's difficulty, the refined H's error rises with
+    it, and with ``refined_radius_rho`` the radius follows: narrow by day, wide by night."""
+    p = facade_pair
+    day, _ = _facade(np.random.default_rng(3), False)
+    day1 = cv2.warpPerspective(day, p["G1"], (760, 620))
+    noise = np.random.default_rng(1).normal(0, 30, day1.shape)
+    night1 = np.clip(p["img1"] + noise, 0, 255).astype(np.uint8)  # a noisy night shot
+    idx = [7, 8, 9, 13, 14, 15]
+    hull = convex_hull(p["q0"][idx].reshape(-1, 2))
+    noisy = p["q1"][idx] + np.random.default_rng(0).uniform(-4, 4, (6, 4, 2))
+    H0 = cv2.findHomography(p["q0"][idx].reshape(-1, 2), noisy.reshape(-1, 2))[0]
+    band = {"refined_radius_rho": [0.25, 0.5], "refined_radius_min": 2.0, "r_search_refined": 5.0}
+    conf = _conf(**{**REFINE_DEFAULTS, **band})
+    out = {}
+    for name, img1 in (("day", day1), ("night", night1)):
+        ev = PairEvidence((p["img0"], img1), 0.5)
+        stats: dict = {}
+        H1, ok = refine_homography(*ev.get(), H0, dilated_polygon(hull, 0.25, 10.0), conf, stats)
+        Hs, radius, refined = refine_kept(H0[None], [hull], np.array([True]), conf, ev)
+        assert ok and refined.tolist() == [1] and np.allclose(Hs[0], H1)
+        out[name] = (stats["rho"], corner_error(H1, p["H"], hull), float(radius[0]))
+    (rho_d, err_d, r_d), (rho_n, err_n, r_n) = out["day"], out["night"]
+    assert rho_d > 0.9 and rho_n < 0.3 and err_d < err_n
+    assert r_d == 2.0 and 4.5 < r_n <= 5.0
+    # off (the default), every refined homography keeps r_search_refined
+    off = _conf(**{**REFINE_DEFAULTS, **band, "refined_radius_rho": None})
+    assert refine_kept(H0[None], [hull], np.array([True]), off, ev)[1].tolist() == [5.0]
+    assert [refined_radius(r, conf) for r in (None, 0.1, 0.375, 0.9)] == [5.0, 5.0, 3.5, 2.0]
 
 
 def test_ecc_align_recovers_a_known_homography_across_a_contrast_change():

@@ -62,6 +62,11 @@ def test_bad_input_is_one_line_naming_it_with_status_2(tmp_path):
     r = _train("--classes", "door", "--out", tmp_path / "y.pt", cwd=tmp_path)
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--classes" in r.stderr
+    teacher = tmp_path / "no-teacher.pt"
+    r = _train("--pseudo-teacher", teacher, "--steps", 1, "--out", tmp_path / "y.pt", cwd=tmp_path)
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1 and "--pseudo-teacher" in r.stderr
+    assert str(teacher) in r.stderr
     assert not list(tmp_path.glob("y*"))
 
 

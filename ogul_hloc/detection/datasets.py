@@ -128,7 +128,9 @@ def load_class_samples(
         if s < 1.0:
             img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
             boxes = (boxes + 0.5) * s - 0.5
-        out.append(Sample(by_stem[stem].name, img, boxes.astype(np.float32), s, cls, known))
+        sample = Sample(by_stem[stem].name, img, boxes.astype(np.float32), s, cls, known)
+        sample.complete = fmt != "labelme"  # LabelMeFacade leaves windows unlabelled
+        out.append(sample)
     logger.info(
         "loaded %d images, %d boxes from %s", len(out), sum(len(x.boxes) for x in out), root
     )

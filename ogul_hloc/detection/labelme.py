@@ -119,6 +119,7 @@ class Sample:
     scale: float  # cached size / original size
     classes: np.ndarray | None = None  # (M,) int64 indices into BOX_CLASSES (None: windows)
     labelled: tuple[int, ...] = (0,)  # classes this image's labels annotate
+    complete: bool = True  # every window is labelled (SPB); LabelMeFacade's labels miss some
 
 
 def load_samples(root: Path, names: list[str], max_side: int = 640) -> list[Sample]:
@@ -134,7 +135,7 @@ def load_samples(root: Path, names: list[str], max_side: int = 640) -> list[Samp
         if s < 1.0:
             img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
             boxes = (boxes + 0.5) * s - 0.5
-        out.append(Sample(name, img, boxes.astype(np.float32), s))
+        out.append(Sample(name, img, boxes.astype(np.float32), s, complete=False))
     logger.info(
         "loaded %d images, %d boxes from %s", len(out), sum(len(s.boxes) for s in out), root
     )

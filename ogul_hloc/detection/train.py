@@ -21,6 +21,7 @@ import math
 import os
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -469,6 +470,44 @@ def make_targets(
     return {"heat": heat, "reg": reg, "wgt": wgt}
 
 
+class PseudoLabels:
+    """A teacher's confident windows as extra labels of the crops whose window labels are
+    incomplete (LabelMeFacade): found on the day crop before any night rendering, so that the
+    night rendering lights them and the student learns them by night too. ``detect(crop)``
+    gives (K, 4) boxes and (K,) scores of windows in crop pixels."""
+
+    def __init__(self, detect: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+                 threshold: float, max_iou: float = 0.3):  # fmt: skip
+        self.detect, self.threshold, self.max_iou = detect, float(threshold), float(max_iou)
+
+    @classmethod
+    def from_file(cls, path: Path, threshold: float | None = None) -> PseudoLabels:
+        """A WindowDetector checkpoint as the teacher (threshold None: its calibrated one)."""
+        from .detector import WindowDetector
+
+        det = WindowDetector.from_file(path, base_size=None, flip_scales=(), device="cpu")
+        thr = det.score_threshold if threshold is None else float(threshold)
+
+        def detect(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            u8 = np.clip(np.round(img * 255.0), 0, 255).astype(np.uint8)
+            boxes, scores, cls = det.detect_single(u8, 1.0, thr, with_classes=True)
+            win = cls == 0
+            return boxes[win], scores[win]
+
+        return cls(detect, thr)
+
+    def extra(self, img: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+        """(K, 4) float32 teacher windows at or above the threshold that overlap no label box
+        by IoU ``max_iou`` or more (img: a float [0, 1] crop, boxes: its labels)."""
+        from .evaluate import box_iou
+
+        found, scores = self.detect(img)
+        found = np.asarray(found, np.float32).reshape(-1, 4)[np.asarray(scores) >= self.threshold]
+        if len(found) and len(boxes):
+            found = found[box_iou(found, np.asarray(boxes, np.float32)).max(1) < self.max_iou]
+        return found
+
+
 def make_batch(
     samples: list[Sample],
     batch: int,
@@ -478,19 +517,25 @@ def make_batch(
     *,
     night: NightRendering | None = None,
     sample_p: np.ndarray | None = None,
+    pseudo: PseudoLabels | None = None,
 ) -> dict[str, torch.Tensor]:
     """Sample a training batch of augmented crops with their targets.
 
     ``cmask`` (B,C) marks the classes each crop's dataset labels (a LabelMeFacade crop says
     nothing about signs, so its sign channel gets no loss). ``sample_p`` (N,) draws the images
     with these probabilities instead of uniformly; ``night`` (None: the defaults) says which
-    share of the crops is rendered at night and how (``NightRendering``)."""
+    share of the crops is rendered at night and how (``NightRendering``). ``pseudo`` adds a
+    teacher's windows to the labels of crops whose labels are incomplete (``PseudoLabels``)."""
     night = night or NightRendering()
     imgs, heats, regs, wgts, cmask = [], [], [], [], []
     for _ in range(batch):
         i = rng.integers(len(samples)) if sample_p is None else rng.choice(len(samples), p=sample_p)
         s = samples[i]
         img, boxes, classes = random_crop(s, crop, rng)
+        if pseudo is not None and not s.complete:  # (no random draw: the batches stay the same)
+            more = pseudo.extra(img, boxes)
+            boxes = np.concatenate([boxes, more]).astype(np.float32)
+            classes = np.concatenate([classes, np.zeros(len(more), classes.dtype)])
         if rng.random() < night.p_night:
             if night.extended:
                 img, keep = night_augment_extended(img, boxes, classes, rng, night)
@@ -688,6 +733,8 @@ def train(
     night: NightRendering | None = None,
     stop_step: int | None = None,
     sample_p: np.ndarray | None = None,
+    teacher: Path | None = None,
+    pseudo_threshold: float | None = None,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -700,7 +747,9 @@ def train(
     checkpoint) at that step without changing the schedule. ``sample_p`` weights the images
     a batch draws (see ``dataset_shares``). ``night`` says how crops are rendered at night
     (None: ``NightRendering()``); the resume state stores it, and a resumed run uses the stored
-    one (``resumed_night``: given options that differ are refused, InputError).
+    one (``resumed_night``: given options that differ are refused, InputError). ``teacher``
+    (a checkpoint) labels the windows that incomplete labels miss (``PseudoLabels``, at
+    ``pseudo_threshold``; None: the teacher's own); a resumed run keeps its state's teacher.
     """
     classes = list(classes or ["window"])
     n_classes = len(classes) if classes != ["window"] else 1
@@ -717,12 +766,22 @@ def train(
         meta_extra = {**state["meta_extra"], **(meta_extra or {})}
         minutes, max_steps = state["minutes"], state["max_steps"]
         lr, batch, crop = state["lr"], state["batch"], state["crop"]
+        stored = state.get("pseudo") or {}
+        if teacher is not None and Path(teacher) != Path(stored.get("teacher", teacher)):
+            logger.warning("%s: resuming with its stored teacher %s", resume, stored["teacher"])
+        teacher = Path(stored["teacher"]) if stored else teacher
+        pseudo_threshold = stored.get("threshold", pseudo_threshold)
         logger.info("Resuming %s at step %d (%.1f min)", resume, state["step"],
                     state["elapsed_s"] / 60)  # fmt: skip
     else:
         night = night or NightRendering()
         model, meta_extra = initial_model(init, config, meta_extra, n_classes)
     model.to(dev)
+    pseudo, pseudo_state = None, None
+    if teacher is not None:
+        pseudo = PseudoLabels.from_file(Path(teacher), pseudo_threshold)
+        pseudo_state = {"teacher": str(teacher), "threshold": pseudo.threshold}
+        logger.info("Pseudo-labels of incomplete crops: %s at %.3f", teacher, pseudo.threshold)
     nparam = sum(p.numel() for p in model.parameters())
     logger.info("WindowNet %s, %.2f M params, classes %s, on %s", model.config, nparam / 1e6,
                 classes, dev)  # fmt: skip
@@ -761,6 +820,7 @@ def train(
             "low_light": night.low_light,
             "floodlit": night.floodlit,
             "p_night": night.p_night,
+            "pseudo": pseudo_state,
             **meta_extra,
         }
 
@@ -774,7 +834,7 @@ def train(
             "run_loss": run_loss, "elapsed_s": time.time() - t0, "config": model.config,
             "classes": classes, "meta_extra": meta_extra, "minutes": minutes,
             "max_steps": max_steps, "lr": lr, "batch": batch, "crop": crop,
-            "night": dataclasses.asdict(night),
+            "night": dataclasses.asdict(night), "pseudo": pseudo_state,
         }  # fmt: skip
         _atomic_save(full, resume_path(out))
 
@@ -792,7 +852,9 @@ def train(
         cur_lr = learning_rate(lr, step, frac)
         for gparam in opt.param_groups:
             gparam["lr"] = cur_lr
-        b = make_batch(samples, batch, crop, rng, n_classes, night=night, sample_p=sample_p)
+        b = make_batch(
+            samples, batch, crop, rng, n_classes, night=night, sample_p=sample_p, pseudo=pseudo
+        )
         b = {k: v.to(dev) for k, v in b.items()}
         losses = train_step(model, opt, ema, b)
         step += 1
@@ -1030,6 +1092,18 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint")
     ap.add_argument(
+        "--pseudo-teacher",
+        type=Path,
+        default=None,
+        help="a checkpoint whose confident windows label what LabelMeFacade's labels miss",
+    )
+    ap.add_argument(
+        "--pseudo-threshold",
+        type=float,
+        default=None,
+        help="the teacher's score a pseudo-label needs (default: its calibrated threshold)",
+    )
+    ap.add_argument(
         "--flip-scales",
         default="",
         help="scales at which the mirrored image is averaged in at inference (comma list; "
@@ -1074,7 +1148,8 @@ def _run(args: argparse.Namespace) -> None:
     if classes != list(BOX_CLASSES[: len(classes)]):
         raise ValueError(f"--classes must be a prefix of {','.join(BOX_CLASSES)}")
     for flag, path in (("--data", args.data), ("--spb", args.spb), ("--init", args.init),
-                       ("--resume", args.resume), ("--split", args.split)):  # fmt: skip
+                       ("--resume", args.resume), ("--split", args.split),
+                       ("--pseudo-teacher", args.pseudo_teacher)):  # fmt: skip
         if path is not None and not Path(path).exists():
             raise FileNotFoundError(f"{flag} {path}: no such file or folder")
     night = night_from_args(args) if not args.calibrate_only else None
@@ -1140,7 +1215,7 @@ def _main_multi(
             init=args.init, classes=classes, resume=args.resume, ckpt_steps=args.ckpt_steps,
             stop_step=args.stop_step,
             deadline=deadline_epoch(args.until), device=args.device, night=night,
-            sample_p=sample_p,
+            sample_p=sample_p, teacher=args.pseudo_teacher, pseudo_threshold=args.pseudo_threshold,
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]

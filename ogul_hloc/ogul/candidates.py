@@ -15,7 +15,7 @@ from ..utils.nn import topk_rows_cols
 from .guided import convex_hull
 from .nn_checks import appearance_veto, full_nn, keeps_nn
 from .object_matching import BoxMatches
-from .refine import refine_homography
+from .refine import refine_homography, refined_radius
 from .verify import (
     STATUS_REJECTED,
     STATUS_UNVERIFIED,
@@ -201,8 +201,10 @@ def refine_kept(
     ev0, ev1 = ev.get()
     margin = (conf["support_margin"], conf["support_margin_px"])
     for h in np.nonzero(trusted)[0]:
-        Hs[h], ok = refine_homography(ev0, ev1, Hs[h], dilated_polygon(hulls[h], *margin), conf)
+        stats: dict = {}
+        poly = dilated_polygon(hulls[h], *margin)
+        Hs[h], ok = refine_homography(ev0, ev1, Hs[h], poly, conf, stats)
         if ok:
-            radius[h] = conf["r_search_refined"]
+            radius[h] = refined_radius(stats.get("rho"), conf)
             refined[h] = 1
     return Hs, radius, refined

@@ -62,6 +62,10 @@ default_conf: dict[str, Any] = {
         "ecc_blur": 3,  # Gaussian pre-filter of ECC's images (odd size, px)
         "ecc_max_pixels": 100000,  # larger supports are aligned on crops downscaled to this
         "grow_refined": 0.5,  # a refined support grows by this fraction of sqrt(hull area)
+        # (lo, hi): a refined homography's radius narrows from r_search_refined at ECC's final
+        # correlation <= lo to refined_radius_min at >= hi (None: r_search_refined for all)
+        "refined_radius_rho": None,
+        "refined_radius_min": 2.0,
     },
     "guided": {  # homography-guided matching within each homography's support (Sec. 3.4)
         "r_search": 10.0,  # search radius (px) around a feature's projection

@@ -6,7 +6,9 @@ the two supports' contrast-normalised gradient magnitudes (invariant to the cont
 of day against night) over a full homography, starting from the box fit. The result is kept
 only when the evidence improves (``accept_refinement``) and it moves the support by less than
 ``refine_max_shift``·r_search; guided matching then searches within ``r_search_refined`` of its
-projections.
+projections, or (``refined_radius_rho``) within a radius that narrows as ECC's final correlation
+rises: on the synthetic city a refined H is 0.3 px off at a correlation above 0.6, 0.9 px at
+0.25-0.4 and 3.6 px below 0.25.
 """
 
 from __future__ import annotations
@@ -23,6 +25,19 @@ from .verify_kernels import centred_gather, ecc_jacobian
 # refinement's defaults (keys documented in ``ogul.conf.default_conf``)
 REFINE_DEFAULTS = stage_defaults("refinement")
 # guided matching then searches within ``r_search_refined`` (GUIDED_DEFAULTS) of a refined H
+
+
+def refined_radius(rho: float | None, conf: dict) -> float:
+    """A refined homography's search radius: ``r_search_refined``, or with ``refined_radius_rho``
+    (lo, hi), linear in ECC's final correlation rho from it at rho <= lo down to
+    ``refined_radius_min`` at rho >= hi."""
+    r = float(conf["r_search_refined"])
+    band = conf["refined_radius_rho"]
+    if band is None or rho is None or not np.isfinite(rho):
+        return r
+    lo, hi = (float(b) for b in band)
+    t = float(np.clip((rho - lo) / max(hi - lo, 1e-9), 0.0, 1.0))
+    return r + t * (min(float(conf["refined_radius_min"]), r) - r)
 
 
 def _crop(lo: np.ndarray, hi: np.ndarray, shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
@@ -43,6 +58,7 @@ def ecc_align(
     iterations: int = 50,
     eps: float = 1e-4,
     blur: int = 3,
+    stats: dict | None = None,
 ) -> np.ndarray | None:
     """W (3, 3; template px to image px) refined by inverse-compositional ECC; None on divergence.
 
@@ -50,6 +66,7 @@ def ecc_align(
     the template and the image warped by W, over the template pixels that W maps into ``mask``
     at the start. The template's Jacobian and Hessian are computed once, so an iteration is one
     warp and nine dot products. It stops when the correlation changes by less than ``eps``.
+    A ``stats`` dict receives ``rho``, the last correlation.
     """
     th, tw = template.shape
     T, I = np.asarray(template, np.float32), np.asarray(image, np.float32)
@@ -106,29 +123,42 @@ def ecc_align(
         W /= W[2, 2]
         if not np.isfinite(W).all():
             return None
+    if stats is not None:
+        stats["rho"] = float(rho)
     return W
 
 
 def _ecc(
-    template: np.ndarray, image: np.ndarray, W: np.ndarray, mask: np.ndarray, conf: dict
+    template: np.ndarray,
+    image: np.ndarray,
+    W: np.ndarray,
+    mask: np.ndarray,
+    conf: dict,
+    stats: dict | None = None,
 ) -> np.ndarray | None:
     """``ecc_align`` with the conf's iterations, eps and blur."""
     return ecc_align(
-        template, image, mask, W, conf["ecc_iterations"], conf["ecc_eps"], conf["ecc_blur"]
+        template, image, mask, W, conf["ecc_iterations"], conf["ecc_eps"], conf["ecc_blur"], stats
     )
 
 
 def _opencv_ecc(
-    template: np.ndarray, image: np.ndarray, W: np.ndarray, mask: np.ndarray, conf: dict
+    template: np.ndarray,
+    image: np.ndarray,
+    W: np.ndarray,
+    mask: np.ndarray,
+    conf: dict,
+    stats: dict | None = None,
 ) -> np.ndarray | None:
-    """``ecc_align``'s W by OpenCV's forward-additive ECC; None when it fails."""
+    """``ecc_align``'s W by OpenCV's forward-additive ECC (``stats``: its ``rho``); None when it
+    fails."""
     crit = (
         cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT,
         conf["ecc_iterations"],
         conf["ecc_eps"],
     )
     try:
-        _, W = cv2.findTransformECC(
+        rho, W = cv2.findTransformECC(
             np.ascontiguousarray(template), np.ascontiguousarray(image),
             (W / W[2, 2]).astype(np.float32), cv2.MOTION_HOMOGRAPHY, crit, mask,
             int(conf["ecc_blur"]),
@@ -136,19 +166,28 @@ def _opencv_ecc(
     except cv2.error as e:
         logger.debug(f"ECC refinement failed: {e}")
         return None
-    return W.astype(np.float64) if np.isfinite(W).all() else None
+    if not np.isfinite(W).all():
+        return None
+    if stats is not None:
+        stats["rho"] = float(rho)
+    return W.astype(np.float64)
 
 
-# the aligners of the conf key ``refine``: (template, image, W, mask, conf) -> W or None
+# the aligners of the conf key ``refine``: (template, image, W, mask, conf, stats) -> W or None
 ALIGNERS = {"ecc": _ecc, "opencv-ecc": _opencv_ecc}
 
 
 def ecc_refine(
-    ev0: ImageEvidence, ev1: ImageEvidence, H: np.ndarray, poly0: np.ndarray, conf: dict
+    ev0: ImageEvidence,
+    ev1: ImageEvidence,
+    H: np.ndarray,
+    poly0: np.ndarray,
+    conf: dict,
+    stats: dict | None = None,
 ) -> np.ndarray | None:
     """H refined by ECC on the contrast-normalised gradient magnitudes of the support poly0
     (image 0) and its image under H (image 1), at full resolution on crops of the two
-    supports; None when ECC fails or the support leaves image 1."""
+    supports; None when ECC fails or the support leaves image 1 (``stats``: the aligner's)."""
     poly0 = np.asarray(poly0, np.float64)
     H = np.asarray(H, np.float64)
     q, w = project(H, poly0)
@@ -173,7 +212,7 @@ def ecc_refine(
         return None
     # ECC's warp maps template pixels to input pixels: the inverse of H between the crops
     W = S @ translation(-lo0) @ np.linalg.inv(H) @ translation(lo1) @ np.linalg.inv(S)
-    W = ALIGNERS[conf["refine"]](template, image, W, mask, conf)
+    W = ALIGNERS[conf["refine"]](template, image, W, mask, conf, stats)
     if W is None:
         return None
     W = np.linalg.inv(S) @ W @ S
@@ -187,11 +226,13 @@ def refine_homography(
     H: np.ndarray,
     poly0: np.ndarray,
     conf: dict,
+    stats: dict | None = None,
 ) -> tuple[np.ndarray, bool]:
-    """(H refined, True) when the refinement is accepted, else (H, False)."""
+    """(H refined, True) when the refinement is accepted, else (H, False); ``stats`` receives
+    the aligner's final correlation ``rho``."""
     if conf.get("refine") not in ALIGNERS or ev0 is None or ev1 is None:
         return H, False
-    H_new = ecc_refine(ev0, ev1, H, poly0, conf)
+    H_new = ecc_refine(ev0, ev1, H, poly0, conf, stats)
     if H_new is None:
         return H, False
     lim = {"max_scale": conf["max_scale"], "max_condition": conf["max_condition"]}

@@ -342,3 +342,12 @@ sift+ogul-cvecc:
 aliked+ogul-cvecc:
   base: aliked+ogul
   matcher: {preset: ogul-aliked, output: matches-ogul-aliked-cvecc, model: {refine: opencv-ecc}}
+sift+ogul-rho:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-rho, model: {refined_radius_rho: [0.25, 0.5]}}
+aliked+ogul-rho:
+  base: aliked+ogul
+  matcher:
+    preset: ogul-aliked
+    output: matches-ogul-aliked-rho
+    model: {refined_radius_rho: [0.25, 0.5]}
