@@ -128,28 +128,16 @@ def ecc_align(
     return W
 
 
-def _ecc(
-    template: np.ndarray,
-    image: np.ndarray,
-    W: np.ndarray,
-    mask: np.ndarray,
-    conf: dict,
-    stats: dict | None = None,
-) -> np.ndarray | None:
+def _ecc(template: np.ndarray, image: np.ndarray, W: np.ndarray, mask: np.ndarray,
+         conf: dict, stats: dict | None = None) -> np.ndarray | None:  # fmt: skip
     """``ecc_align`` with the conf's iterations, eps and blur."""
     return ecc_align(
         template, image, mask, W, conf["ecc_iterations"], conf["ecc_eps"], conf["ecc_blur"], stats
     )
 
 
-def _opencv_ecc(
-    template: np.ndarray,
-    image: np.ndarray,
-    W: np.ndarray,
-    mask: np.ndarray,
-    conf: dict,
-    stats: dict | None = None,
-) -> np.ndarray | None:
+def _opencv_ecc(template: np.ndarray, image: np.ndarray, W: np.ndarray, mask: np.ndarray,
+                conf: dict, stats: dict | None = None) -> np.ndarray | None:  # fmt: skip
     """``ecc_align``'s W by OpenCV's forward-additive ECC (``stats``: its ``rho``); None when it
     fails."""
     crit = (
