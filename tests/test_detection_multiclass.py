@@ -598,3 +598,9 @@ def test_pseudo_labels_add_a_teachers_windows_to_incomplete_crops_only(tmp_path)
           teacher=tmp_path / "t.pt", pseudo_threshold=0.9)  # fmt: skip
     st = torch.load(resume_path(tmp_path / "s.pt"), weights_only=False)
     assert st["pseudo"] == {"teacher": str(tmp_path / "t.pt"), "threshold": 0.9}
+    # a resume keeps its state's teacher: none stays none, another one given is not taken
+    train([lmf], tmp_path / "n.pt", max_steps=2, stop_step=1, batch=2, crop=96, config=SMALL)
+    for out, want in (("n.pt", None), ("s.pt", st["pseudo"])):
+        res = resume_path(tmp_path / out)
+        train([lmf], tmp_path / out, resume=res, batch=2, crop=96, teacher=tmp_path / "t.pt")
+        assert torch.load(res, weights_only=False)["pseudo"] == want

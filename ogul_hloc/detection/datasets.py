@@ -117,6 +117,7 @@ def load_class_samples(
     root = Path(root)
     by_stem = {p.stem: p for p in (root / "images").iterdir() if p.suffix.lower() in IMAGE_EXTS}
     known = labelled_classes(fmt)
+    full = fmt != "labelme"  # LabelMeFacade leaves windows unlabelled
     out = []
     for stem in tqdm(stems, desc=desc, leave=False):
         if stem not in by_stem:
@@ -128,9 +129,7 @@ def load_class_samples(
         if s < 1.0:
             img = cv2.resize(img, (round(w * s), round(h * s)), interpolation=cv2.INTER_AREA)
             boxes = (boxes + 0.5) * s - 0.5
-        sample = Sample(by_stem[stem].name, img, boxes.astype(np.float32), s, cls, known)
-        sample.complete = fmt != "labelme"  # LabelMeFacade leaves windows unlabelled
-        out.append(sample)
+        out.append(Sample(by_stem[stem].name, img, boxes.astype(np.float32), s, cls, known, full))
     logger.info(
         "loaded %d images, %d boxes from %s", len(out), sum(len(x.boxes) for x in out), root
     )

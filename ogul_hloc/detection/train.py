@@ -766,11 +766,12 @@ def train(
         meta_extra = {**state["meta_extra"], **(meta_extra or {})}
         minutes, max_steps = state["minutes"], state["max_steps"]
         lr, batch, crop = state["lr"], state["batch"], state["crop"]
-        stored = state.get("pseudo") or {}
-        if teacher is not None and Path(teacher) != Path(stored.get("teacher", teacher)):
-            logger.warning("%s: resuming with its stored teacher %s", resume, stored["teacher"])
-        teacher = Path(stored["teacher"]) if stored else teacher
-        pseudo_threshold = stored.get("threshold", pseudo_threshold)
+        if "pseudo" in state:  # (an older state stores none: the teacher given, as for night)
+            given, stored = teacher, state["pseudo"] or {}
+            teacher = Path(stored["teacher"]) if stored else None
+            pseudo_threshold = stored.get("threshold")
+            if given is not None and Path(given) != teacher:
+                logger.warning("%s: resuming with its stored teacher %s", resume, teacher)
         logger.info("Resuming %s at step %d (%.1f min)", resume, state["step"],
                     state["elapsed_s"] / 60)  # fmt: skip
     else:
