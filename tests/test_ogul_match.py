@@ -235,3 +235,33 @@ def test_remaining_nn_off_leaves_the_kept_nn_and_guided_matches(aliked):
     fb = [match_ogul(*feats, pair["objects0"], empty, None, {"nn": {**nn, "remaining_nn": on}})
           for on in (True, False)]  # fmt: skip
     assert torch.equal(fb[0]["matches0"], fb[1]["matches0"])
+
+
+def test_keep_mutual_nn_above_keeps_a_reliable_supports_mutual_nn():
+    """``keep_mutual_nn_above`` f: in the support of a homography that the share f of its
+    mutual NN matches agree with, every mutual NN match there is kept before guided matching
+    (a contradicting one too); outside it, or below f, or with fewer than
+    ``nn_check_min_matches`` of them, only the agreeing ones are (the default)."""
+    from ogul_hloc.ogul.nn_checks import kept_nn
+
+    rng = np.random.default_rng(3)
+    H = np.array([[1.1, 0.05, 20.0], [-0.03, 0.95, 10.0], [0.0, 0.0, 1.0]])
+    hull = np.array([[100, 100], [300, 100], [300, 300], [100, 300]], float)
+    n = 60
+    kp0 = np.concatenate([rng.uniform(110, 290, (n, 2)), rng.uniform(400, 500, (10, 2))])
+    q = np.concatenate([kp0, np.ones((len(kp0), 1))], 1) @ H.T
+    kp1 = q[:, :2] / q[:, 2:]
+    wrong = np.zeros(len(kp0), bool)
+    wrong[:n][rng.permutation(n)[:24]] = True  # 36 of 60 (0.6) agree inside the support
+    kp1[wrong] += rng.uniform(40, 80, (wrong.sum(), 2))  # beyond r_search
+    mut = np.arange(len(kp0))
+    conf_nn = np.full(len(kp0), -1)
+    conf = flat_conf()
+    inside = np.arange(len(kp0)) < n
+    agreeing = np.where(inside & ~wrong, mut, -1)
+    for above, want in ((None, agreeing), (0.5, np.where(inside, mut, -1)), (0.7, agreeing)):
+        c = {**conf, "keep_mutual_nn_above": above}
+        got = kept_nn(kp0, kp1, conf_nn, mut, H[None], [hull], c)
+        np.testing.assert_array_equal(got, want, err_msg=str(above))
+    few = {**conf, "keep_mutual_nn_above": 0.5, "nn_check_min_matches": n + 1}
+    np.testing.assert_array_equal(kept_nn(kp0, kp1, conf_nn, mut, H[None], [hull], few), agreeing)

@@ -111,6 +111,9 @@ default_conf: dict[str, Any] = {
         "remaining_nn": True,
         "keep_confident_nn": True,  # confident NN matches kept before guided ones (False: paper)
         "keep_mutual_nn": False,  # every mutual NN match kept before guided ones (ALIKED)
+        # every mutual NN match in a kept homography's support kept before guided ones where at
+        # least this share of them agree with it (None: only the agreeing ones)
+        "keep_mutual_nn_above": None,
     },
 }
 

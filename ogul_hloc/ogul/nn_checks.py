@@ -72,7 +72,10 @@ def kept_nn(
     conf: dict,
 ) -> np.ndarray:
     """NN matches0 kept before guided matching: the confident ones plus the mutual ones that
-    a kept homography agrees with (with ``keep_mutual_nn``: every mutual one)."""
+    a kept homography agrees with (with ``keep_mutual_nn``: every mutual one). With
+    ``keep_mutual_nn_above`` f, every mutual one in the support of a homography that at least
+    the share f of the mutual ones there agree with (and ``nn_check_min_matches`` of them are
+    there): where the plain matches are that reliable, guided ones only fill in."""
     if conf["keep_mutual_nn"]:
         return np.where(mut_nn >= 0, mut_nn, conf_nn)
     out = conf_nn.copy()
@@ -81,9 +84,17 @@ def kept_nn(
         return out
     p0, p1 = kp0[idx], kp1[mut_nn[idx]]
     agree = np.zeros(len(idx), bool)
+    above = conf["keep_mutual_nn_above"]
+    mut = np.nonzero(mut_nn >= 0)[0]
     for H, hull in zip(Hs, hulls):
         inside, err = agreement(p0, p1, H, hull, conf)
         agree |= inside & (err < conf["r_search"])
+        if above is None:
+            continue
+        m_in, m_err = agreement(kp0[mut], kp1[mut_nn[mut]], H, hull, conf)
+        if m_in.sum() >= conf["nn_check_min_matches"]:
+            if np.mean(m_err[m_in] < conf["r_search"]) >= above:
+                agree |= inside
     out[idx[agree]] = mut_nn[idx[agree]]
     return out
 

@@ -351,3 +351,6 @@ aliked+ogul-rho:
     preset: ogul-aliked
     output: matches-ogul-aliked-rho
     model: {refined_radius_rho: [0.25, 0.5]}
+sift+ogul-ka:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-ka, model: {keep_mutual_nn_above: 0.25}}
