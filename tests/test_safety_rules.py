@@ -143,3 +143,42 @@ def test_mutual_nn_veto_rejects_a_homography_its_mutual_nn_contradict():
     assert (d["candidate_status"] == 0).any() and g.sum() > 50
     m0 = old["matches0"][0].numpy()
     assert (m0[g] >= len(pair["kp1_true"])).mean() > 0.7  # mostly the 70 px copies
+
+
+def _two_views(rng: np.random.Generator) -> tuple:
+    """Keypoints of two views of a camera moved 1 m sideways: 100 scene points at 5-15 m (the
+    mutual NN matches), 40 on the plane z = 10 m matched by its homography (features 100-139)
+    and 40 more matched 25 px across the (horizontal) epipolar lines (140-179)."""
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    t = np.array([-1.0, 0, 0])
+    scene = np.c_[rng.uniform(-4, 4, (100, 2)), rng.uniform(5, 15, 100)]
+    plane = np.c_[rng.uniform(-4, 4, (80, 2)), np.full(80, 10.0)]
+    X = np.concatenate([scene, plane])
+    x0, x1 = X @ K.T, (X + t) @ K.T
+    kp0, kp1 = x0[:, :2] / x0[:, 2:], x1[:, :2] / x1[:, 2:]
+    kp1[140:, 1] += 25.0
+    mutual = np.full(len(X), -1)
+    mutual[:100] = np.arange(100)
+    m0 = np.full(len(X), -1)
+    m0[100:] = np.arange(100, 180)
+    hid = np.where(np.arange(len(X)) < 140, 0, 1)
+    hid[:100] = -1
+    g = {"matches0": m0, "homography": hid, "scores0": np.ones(len(X), np.float32)}
+    return kp0, kp1, mutual, g
+
+
+def test_epipolar_guided_veto_drops_a_homography_across_the_epipolar_lines():
+    """``guided_epipolar_px``: the homography whose guided matches cross the F of the mutual
+    NN matches loses them, the plane's own keeps its; nothing changes when the key is off or
+    when that F has too few inliers."""
+    from ogul_hloc.ogul.conf import flat_conf
+    from ogul_hloc.ogul.safety import epipolar_guided_veto
+
+    kp0, kp1, mutual, g = _two_views(np.random.default_rng(1))
+    conf = {**flat_conf(), "guided_epipolar_px": 2.0}
+    out = epipolar_guided_veto(g, kp0, kp1, mutual, conf)
+    np.testing.assert_array_equal(out["matches0"][100:140], np.arange(100, 140))
+    assert (out["matches0"][140:] == -1).all() and (out["homography"][140:] == -1).all()
+    assert (out["scores0"][140:] == 0).all() and (g["matches0"][140:] >= 0).all()  # a copy
+    for c in ({**conf, "guided_epipolar_px": None}, {**conf, "guided_epipolar_min_inliers": 101}):
+        assert epipolar_guided_veto(g, kp0, kp1, mutual, c) is g
