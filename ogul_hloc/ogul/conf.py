@@ -54,12 +54,6 @@ default_conf: dict[str, Any] = {
         "nn_check_radius": 20.0,  # agreement: |H(p0) - p1| below this (px)
         # in box matching: a vetoed homography frees its boxes for the next one
         "veto_in_greedy": False,
-        # a homography loses its guided matches when fewer than min_fraction of them lie
-        # within this many px (Sampson) of the F of the pair's mutual NN matches, an F with
-        # min_inliers inliers (None: off)
-        "guided_epipolar_px": None,
-        "guided_epipolar_min_inliers": 50,
-        "guided_epipolar_min_fraction": 0.15,
     },
     "refinement": {  # verified homographies aligned on the images (needs images)
         "refine": "ecc",  # "ecc" (direct alignment, ours), "opencv-ecc" (OpenCV's) or None

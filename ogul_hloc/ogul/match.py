@@ -34,7 +34,7 @@ from .epipolar import consistent_with_fit, epipolar_fallback
 from .guided import convex_hull, nn_on_remaining, similarity_matrix
 from .nn_checks import appearance_veto, full_nn, keeps_nn, kept_nn
 from .object_matching import BoxMatches, match_boxes
-from .safety import apply_guided_refit, epipolar_guided_veto
+from .safety import apply_guided_refit
 from .verify import (
     EvidenceRanker,
     candidate_diagnostics,
@@ -247,7 +247,6 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     )
     g["refined"] = np.maximum(g["refined"], refined)
     g = apply_guided_refit(g, kp0, kp1, c)
-    g = epipolar_guided_veto(g, kp0, kp1, chk.mut_nn, c)
     gm = (g["matches0"] >= 0) & (st.source == 0)
     st.m0[torch.from_numpy(gm)] = torch.from_numpy(g["matches0"][gm])
     st.s0[torch.from_numpy(gm)] = torch.from_numpy(g["scores0"][gm])

@@ -6,18 +6,12 @@ true one, so guided matching (within ``r_search`` of it) also takes near-miss fe
 from the true match; they outnumber the NN matches and pull a fitted H or F off. The refit
 homography is a least-squares fit on many matches, far closer to the true plane, and the
 near-misses stand out against it.
-
-``epipolar_guided_veto``: a homography whose guided matches mostly disagree with the F of the
-pair's mutual NN matches loses them. Two planes of one scene share one F, and with learned
-descriptors the mutual NN matches fix it well enough by night too; a homography a window period
-off across the epipolar lines cannot hide from it (along them it can).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .epipolar import consistent_with_fit
 from .homography import fit_homography, transfer_errors
 
 
@@ -95,36 +89,6 @@ def apply_guided_refit(g: dict, kp0: np.ndarray, kp1: np.ndarray, conf: dict) ->
     if not drop.any():
         return g
     out = {**g, "matches0": m0.copy(), "homography": np.asarray(g["homography"]).copy()}
-    out["scores0"] = np.asarray(g["scores0"]).copy()
-    out["matches0"][drop], out["homography"][drop], out["scores0"][drop] = -1, -1, 0
-    return out
-
-
-def epipolar_guided_veto(
-    g: dict, kp0: np.ndarray, kp1: np.ndarray, mutual_nn: np.ndarray, conf: dict
-) -> dict:
-    """Guided-matching output ``g`` without the guided matches of each homography of which
-    fewer than ``guided_epipolar_min_fraction`` lie within ``guided_epipolar_px`` (Sampson) of
-    the F fitted to ``mutual_nn`` (matches0); unchanged when the key is None or when that F has
-    fewer than ``guided_epipolar_min_inliers`` inliers (the flat OGuL conf)."""
-    px = conf.get("guided_epipolar_px")
-    m0 = np.asarray(g["matches0"])
-    if px is None or mutual_nn is None or not (m0 >= 0).any():
-        return g
-    ok = consistent_with_fit(
-        kp0, kp1, mutual_nn, m0, float(px), int(conf["guided_epipolar_min_inliers"])
-    )
-    if ok is None:
-        return g
-    hid = np.asarray(g["homography"])
-    drop = np.zeros(len(m0), bool)
-    for h in np.unique(hid[(m0 >= 0) & (hid >= 0)]):
-        mine = (m0 >= 0) & (hid == h)
-        if ok[mine].mean() < conf["guided_epipolar_min_fraction"]:
-            drop |= mine
-    if not drop.any():
-        return g
-    out = {**g, "matches0": m0.copy(), "homography": hid.copy()}
     out["scores0"] = np.asarray(g["scores0"]).copy()
     out["matches0"][drop], out["homography"][drop], out["scores0"][drop] = -1, -1, 0
     return out

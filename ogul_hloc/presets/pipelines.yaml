@@ -354,9 +354,3 @@ aliked+ogul-rho:
 sift+ogul-ka:
   base: sift+ogul
   matcher: {preset: ogul, output: matches-ogul-ka, model: {keep_mutual_nn_above: 0.25}}
-sift+ogul-ev:
-  base: sift+ogul
-  matcher: {preset: ogul, output: matches-ogul-ev, model: {guided_epipolar_px: 2.0}}
-aliked+ogul-ev:
-  base: aliked+ogul
-  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-ev, model: {guided_epipolar_px: 2.0}}
