@@ -82,20 +82,20 @@ def kept_nn(
     idx = np.nonzero((mut_nn >= 0) & (out < 0))[0]
     if len(idx) == 0:
         return out
-    p0, p1 = kp0[idx], kp1[mut_nn[idx]]
-    agree = np.zeros(len(idx), bool)
     above = conf["keep_mutual_nn_above"]
-    mut = np.nonzero(mut_nn >= 0)[0]
+    # with ``above``, the share is taken over every mutual match, the confident ones too
+    pts = np.nonzero(mut_nn >= 0)[0] if above is not None else idx
+    p0, p1 = kp0[pts], kp1[mut_nn[pts]]
+    keep = np.zeros(len(pts), bool)
     for H, hull in zip(Hs, hulls):
         inside, err = agreement(p0, p1, H, hull, conf)
-        agree |= inside & (err < conf["r_search"])
-        if above is None:
-            continue
-        m_in, m_err = agreement(kp0[mut], kp1[mut_nn[mut]], H, hull, conf)
-        if m_in.sum() >= conf["nn_check_min_matches"]:
-            if np.mean(m_err[m_in] < conf["r_search"]) >= above:
-                agree |= inside
-    out[idx[agree]] = mut_nn[idx[agree]]
+        ok = inside & (err < conf["r_search"])
+        keep |= ok
+        if above is not None and inside.sum() >= conf["nn_check_min_matches"]:
+            if ok[inside].mean() >= above:
+                keep |= inside
+    sel = pts[keep & (out[pts] < 0)]
+    out[sel] = mut_nn[sel]
     return out
 
 
