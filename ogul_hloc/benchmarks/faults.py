@@ -510,7 +510,8 @@ def reader_during_write(runner: Runner, inputs: dict, work: Path, reference: dic
     store = work / "polled.h5"
     for p in work.glob(f"{store.name}*"):
         p.unlink()
-    p = runner.start(stage_argv("match", inputs, store), work / "polled.log")
+    # a commit after every write: more states to read, and a write that lasts, however fast
+    p = runner.start(stage_argv("match", inputs, store), work / "polled.log", EVERY_WRITE)
     polls, errors, differs, seen = 0, [], 0, set()
     while p.poll() is None or polls == 0:
         if store.exists():
@@ -544,7 +545,9 @@ def two_writers(runner: Runner, inputs: dict, work: Path, reference: dict) -> di
         for p in work.glob(f"{store.name}*"):
             p.unlink()
         argv = stage_argv("match", inputs, store)
-        first = runner.start(argv, work / f"two-{wait}-a.log", {WAIT_ENV: wait})
+        # the first commits after every write, so that it still holds the lock when the second
+        # has started, however fast matching is
+        first = runner.start(argv, work / f"two-{wait}-a.log", {WAIT_ENV: wait, **EVERY_WRITE})
         _wait_for_lock(first, store)
         second = runner.start(argv, work / f"two-{wait}-b.log", {WAIT_ENV: wait})
         rcs = [second.wait(), first.wait()]

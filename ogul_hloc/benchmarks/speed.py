@@ -20,6 +20,7 @@ from ..ogul.box_kernels import warm_up
 from ..ogul.verify_kernels import warm_up as warm_up_verification
 from ..synth.facade_pair import make_facade_pair, matcher_data
 from ..utils.io import empty_objects
+from ..utils.nn_kernels import warm_up as warm_up_top2
 from ..utils.threads import set_threads
 from ..utils.weights import add_weights_option
 from . import wxbs
@@ -205,12 +206,12 @@ def format_wxbs(rows: list[dict], warm: bool = False) -> str:
 
 
 def _first_call_line() -> str:
-    """The compiled box stage's and verification's first calls in this process, which no
-    per-pair time includes."""
+    """The compiled box stage's, verification's and the top-2's first calls in this process,
+    which no per-pair time includes."""
     return (
         f"box stage kernels: first call {warm_up():.2f} s, verification kernels "
-        f"{warm_up_verification():.2f} s (numba compile, or load from its cache), made when "
-        "the matcher is built; not in the times above"
+        f"{warm_up_verification():.2f} s, top-2 (NN and OGuL) {warm_up_top2():.2f} s (numba "
+        "compile, or load from its cache), made when the matcher is built; not in the times above"
     )
 
 

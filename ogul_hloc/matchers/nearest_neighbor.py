@@ -5,6 +5,7 @@ from __future__ import annotations
 from ..utils.base_model import BaseModel
 from ..utils.device import resolve_device
 from ..utils.nn import nn_match
+from ..utils.nn_kernels import warm_up
 
 
 class NearestNeighbor(BaseModel):
@@ -24,6 +25,8 @@ class NearestNeighbor(BaseModel):
 
     def _init(self, conf: dict) -> None:
         self.device = resolve_device(conf["device"])
+        if self.device.type == "cpu":
+            warm_up()  # the compiled top-2: loaded here, not on the first pair
 
     def _forward(self, data: dict) -> dict:
         m0, s0 = nn_match(

@@ -16,6 +16,7 @@ from ..ogul.verify import EvidenceCache, EvidenceRanker
 from ..ogul.verify_kernels import warm_up as warm_up_verification
 from ..utils.base_model import BaseModel
 from ..utils.lru import ByteLRU
+from ..utils.nn_kernels import warm_up as warm_up_top2
 
 # per-process (per-worker) bound of the object cache: an image's objects are a few to ~100 KB
 DEFAULT_OBJECT_BYTES = 64 << 20
@@ -57,6 +58,7 @@ class OGuL(BaseModel):
         self.object_cache = ByteLRU(1 << 16, DEFAULT_OBJECT_BYTES)  # (store, name) -> objects
         warm_up()  # the box stage's compiled kernels: loaded here, not on the first pair
         warm_up_verification()  # and verification's
+        warm_up_top2()  # and the CPU top-2 of the similarity
         nn = self.match_conf["nn"]
         if not nn["additional_matches"] and (nn["keep_confident_nn"] or nn["keep_mutual_nn"]):
             # kept NN matches are additional matches: without them only guided matches remain

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+
+from .nn_kernels import column_state, top2_pass, top2_rows_cols
 
 
 def find_nn(sim: torch.Tensor, ratio_thresh: float | None, distance_thresh: float | None):
@@ -30,6 +33,18 @@ def mutual_check(m0: torch.Tensor, m1: torch.Tensor) -> torch.Tensor:
     return torch.where(valid & (back == inds0), m0, torch.full_like(m0, -1))
 
 
+def _compiled(sim: torch.Tensor, k: int) -> bool:
+    """Whether the compiled single-pass top-2 takes this matrix (CPU, float32, k = 2, at least
+    2 x 2); otherwise torch's top-k does."""
+    return (
+        k == 2
+        and sim.device.type == "cpu"
+        and sim.dtype == torch.float32
+        and min(sim.shape) >= 2
+        and not sim.requires_grad
+    )
+
+
 def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
     """Top-2 similarities/indices per row and per column of d0ᵀd1, in row blocks."""
     n0, n1 = d0.shape[1], d1.shape[1]
@@ -38,6 +53,16 @@ def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
     if n0 <= block:
         return top2(d0.t() @ d1)
     dev = d0.device
+    if dev.type == "cpu" and k == kc == 2 and not (d0.requires_grad or d1.requires_grad):
+        # one compiled pass per block, the columns folded in
+        row_s, row_i = np.empty((n0, 2), np.float32), np.empty((n0, 2), np.int64)
+        col_s, col_i = column_state(n1)
+        for start in range(0, n0, block):
+            sim = (d0[:, start : start + block].t() @ d1).numpy()
+            end = start + len(sim)
+            top2_pass(sim, row_s[start:end], row_i[start:end], col_s, col_i, start)
+        out = (row_s, row_i, col_s.T.copy(), col_i.T.copy())
+        return tuple(torch.from_numpy(a) for a in out)
     row_s = torch.empty(n0, k, device=dev)
     row_i = torch.empty(n0, k, dtype=torch.long, device=dev)
     col_s = torch.full((kc, n1), -float("inf"), device=dev)
@@ -62,10 +87,13 @@ def top2(sim: torch.Tensor):
 def topk_rows_cols(sim: torch.Tensor, k: int):
     """Sorted top-k similarities/indices per row (N0, k) and per column (N1, k) of a matrix.
 
-    The column pass runs on a transposed contiguous copy: a top-k along dim 0 of a row-major
-    matrix is 2-2.5x slower on the CPU than along dim 1 of its transpose.
+    On the CPU at k = 2 one compiled pass makes both (``nn_kernels``; exact ties: the lower
+    index first). Elsewhere the column pass runs on a transposed contiguous copy: a top-k along
+    dim 0 of a row-major matrix is 2-2.5x slower than along dim 1 of its transpose.
     """
     n0, n1 = sim.shape
+    if _compiled(sim, k):
+        return tuple(torch.from_numpy(a) for a in top2_rows_cols(sim.contiguous().numpy()))
     row_s, row_i = sim.topk(min(k, n1), dim=1)
     col_s, col_i = sim.t().contiguous().topk(min(k, n0), dim=1)
     return row_s, row_i, col_s, col_i
