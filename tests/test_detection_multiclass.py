@@ -32,6 +32,7 @@ from ogul_hloc.detection.train import (
     make_batch,
     make_targets,
     night_augment_extended,
+    projection_mapping,
     resume_path,
     resumed_night,
     save_checkpoint,
@@ -273,9 +274,9 @@ def test_resume_continues_exactly(tmp_path):
 
 def test_night_rendering_options_are_checked():
     """The sub-renderings need the extended rendering; the night share lies in [0, 1]."""
-    assert NightRendering() == NightRendering(0.5, False, False, False, False)
-    NightRendering(p_night=1.0, extended=True, shop_fronts=True, low_light=True, floodlit=True)
-    for sub in ("shop_fronts", "low_light", "floodlit"):
+    assert NightRendering() == NightRendering(0.5, False, False, False, False, False)
+    NightRendering(1.0, True, shop_fronts=True, low_light=True, floodlit=True, projection=True)
+    for sub in ("shop_fronts", "low_light", "floodlit", "projection"):
         with pytest.raises(ValueError, match=f"{sub} .*need.* extended"):
             NightRendering(**{sub: True})
     for p in (-0.1, 1.5, float("nan")):
@@ -301,7 +302,7 @@ def test_equal_night_options_and_seed_give_identical_batches_and_each_option_cou
     assert torch.equal(batch(base), batch(NightRendering(p_night=1.0, extended=True)))
     others = [NightRendering(), NightRendering(p_night=0.0), NightRendering(p_night=1.0)] + [
         NightRendering(p_night=1.0, extended=True, **{sub: True})
-        for sub in ("shop_fronts", "low_light", "floodlit")
+        for sub in ("shop_fronts", "low_light", "floodlit", "projection")
     ]
     for night in others:
         assert not torch.equal(batch(base), batch(night)), night
@@ -318,7 +319,7 @@ def test_resume_restores_the_stored_night_options_and_refuses_others(tmp_path):
     res = resume_path(tmp_path / "a.pt")
     assert torch.load(res, weights_only=False)["night"] == {
         "p_night": 0.7, "extended": True, "shop_fronts": False, "low_light": False,
-        "floodlit": True}  # fmt: skip
+        "floodlit": True, "projection": False}  # fmt: skip
     with pytest.raises(InputError) as e:
         train(samples, tmp_path / "a.pt", resume=res, night=NightRendering(extended=True), **kw)
     msg = str(e.value)
@@ -477,6 +478,37 @@ def test_floodlit_facade_lights_the_wall_around_the_boxes_and_not_the_glass():
     a = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=EXT)
     night = NightRendering(p_night=1.0, extended=True, floodlit=True)
     b = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=night)
+    assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
+
+
+def test_projection_mapping_covers_the_facade_and_keeps_its_albedo():
+    """Patterns land on the hull of the boxes (the sky beside it stays as it was), they are
+    brighter than the night they cover, and under them dark glass stays darker than the wall;
+    with fewer than 3 boxes the whole crop is projected on."""
+    day = np.full((200, 200, 3), 0.7, np.float32)
+    boxes = np.array(
+        [[x, y, x + 20, y + 30] for y in (80, 130) for x in (60, 100, 140)], np.float32
+    )
+    for b in boxes.astype(int):
+        day[b[1] : b[3], b[0] : b[2]] = 0.1  # dark glass
+    night = day * 0.05
+    glass = np.zeros((200, 200), bool)
+    for b in boxes.astype(int):
+        glass[b[1] : b[3], b[0] : b[2]] = True
+    facade = np.zeros((200, 200), bool)
+    facade[80:160, 60:160] = True
+    for seed in range(5):
+        out = projection_mapping(night, day, boxes, np.random.default_rng(seed))
+        assert np.allclose(out[:, :10], night[:, :10]) and np.allclose(out[:15], night[:15])
+        assert out[facade].mean() > 4 * night[facade].mean()
+        # the same light on glass and wall: the glass reflects less of it
+        assert out[glass].mean() < 0.8 * out[facade & ~glass].mean()
+    few = projection_mapping(night, day, boxes[:2], np.random.default_rng(0))
+    assert np.abs(few[:, :10] - night[:, :10]).max() > 0.05  # the whole crop
+    s = Sample("x", (day * 255).astype(np.uint8), boxes, 1.0, np.zeros(6, np.int64), (0, 1))
+    a = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=EXT)
+    night_opt = NightRendering(p_night=1.0, extended=True, projection=True)
+    b = make_batch([s], 8, 128, np.random.default_rng(1), 4, night=night_opt)
     assert not torch.equal(a["image"], b["image"])  # the option reaches the batches
 
 

@@ -105,6 +105,7 @@ def test_reader_polling_during_a_write(runner, inputs, work, match_reference):
 def test_two_writers(runner, inputs, work, match_reference):
     r = faults.two_writers(runner, inputs, work, match_reference)
     refused = r["wait_0s"]
+    assert refused["first_held_the_lock"] and r["wait_120s"]["first_held_the_lock"]
     assert refused["statuses"] == [2, 0]
     assert "being written by another process" in refused["second_message"]
     assert refused["second_message"].count("\n") == 0

@@ -24,6 +24,7 @@ import json
 import os
 import random
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -545,21 +546,39 @@ def two_writers(runner: Runner, inputs: dict, work: Path, reference: dict) -> di
         for p in work.glob(f"{store.name}*"):
             p.unlink()
         argv = stage_argv("match", inputs, store)
-        # the first commits after every write, so that it still holds the lock when the second
-        # has started, however fast matching is
-        first = runner.start(argv, work / f"two-{wait}-a.log", {WAIT_ENV: wait, **EVERY_WRITE})
+        first = runner.start(argv, work / f"two-{wait}-a.log", {WAIT_ENV: wait})
         _wait_for_lock(first, store)
+        # the first is stopped while it holds the lock, so that the second meets a writer in
+        # the middle of its run however fast matching is (a stopped writer keeps its lock)
+        held = first.poll() is None
+        if held:
+            os.kill(first.pid, signal.SIGSTOP)
         second = runner.start(argv, work / f"two-{wait}-b.log", {WAIT_ENV: wait})
-        rcs = [second.wait(), first.wait()]
+        if wait == "0":
+            rc_second = second.wait()
+            _resume(first, held)
+        else:  # the second waits for the lock: let the first finish meanwhile
+            time.sleep(1.0)
+            _resume(first, held)
+            rc_second = second.wait()
+        rcs = [rc_second, first.wait()]
         msg = (work / f"two-{wait}-b.log").read_text().strip().splitlines()
         final = item_differences(store_items(store), reference["items"], True)
         out[f"wait_{wait}s"] = {
             "statuses": rcs,
             "second_message": msg[-1] if msg else "",
             "final_differs": bool(final),
+            "first_held_the_lock": held,
         }
     out["lock_held_wait_0s"] = _writer_while_locked(runner, inputs, work, reference)
     return out
+
+
+def _resume(p: Any, stopped: bool) -> None:
+    """Let a child stopped with SIGSTOP go on (gone already: nothing to do)."""
+    if stopped:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(p.pid, signal.SIGCONT)
 
 
 def _writer_while_locked(runner: Runner, inputs: dict, work: Path, reference: dict) -> dict:

@@ -47,7 +47,11 @@ MIN_CLASS_GT = 30
 # the command-line flag of each NightRendering field
 NIGHT_FLAGS = {"p_night": "--p-night", "extended": "--extended-night",
                "shop_fronts": "--shop-fronts", "low_light": "--low-light",
-               "floodlit": "--floodlit"}  # fmt: skip
+               "floodlit": "--floodlit", "projection": "--projection"}  # fmt: skip
+
+
+# the extended rendering's own options (each needs ``extended``)
+NIGHT_SUBOPTIONS = ("shop_fronts", "low_light", "floodlit", "projection")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,11 +63,12 @@ class NightRendering:
     shop_fronts: bool = False  # with extended: lit ground-floor shop windows
     low_light: bool = False  # with extended: half the renderings as noisy auto-exposed captures
     floodlit: bool = False  # with extended: a third of them floodlit from below
+    projection: bool = False  # with extended: a quarter of them under a festival projection
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.p_night <= 1.0:  # NaN fails too
             raise ValueError(f"night rendering: p_night must lie in [0, 1], got {self.p_night}")
-        subs = [f for f in ("shop_fronts", "low_light", "floodlit") if getattr(self, f)]
+        subs = [f for f in NIGHT_SUBOPTIONS if getattr(self, f)]
         if subs and not self.extended:
             flags = ", ".join(f"{f} ({NIGHT_FLAGS[f]})" for f in subs)
             raise ValueError(
@@ -309,6 +314,50 @@ def floodlit_facade(
     return np.maximum(out, lit)
 
 
+def projection_mapping(
+    out: np.ndarray, day: np.ndarray, boxes: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """A festival projection over the facade: bright saturated patterns (stripes, rings,
+    checks, blobs of colour) thrown onto the hull of the boxes, or onto the whole crop when
+    there are fewer than 3. The light is reflected by the day texture, so the windows show only
+    as a change of albedo under patterns whose edges are stronger than theirs."""
+    h, w = out.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    if len(boxes) >= 3:
+        size = float(np.median(np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])))
+        mask = np.zeros((h, w), np.uint8)
+        pts = np.round(boxes_to_quads(boxes).reshape(-1, 2)).astype(np.int32)
+        cv2.fillConvexPoly(mask, cv2.convexHull(pts), 1)
+        k = 2 * max(int(0.6 * size), 1) + 1
+        mask = cv2.dilate(mask, np.ones((k, k), np.uint8)).astype(np.float32)
+        mask = cv2.GaussianBlur(mask, (0, 0), max(0.2 * size, 1.0))
+    else:
+        mask = np.ones((h, w), np.float32)
+    scale = max(h, w)
+    pattern = np.zeros((h, w, 3), np.float32)
+    for _ in range(int(rng.integers(2, 5))):
+        kind = int(rng.integers(4))
+        hue = np.clip(np.eye(3, dtype=np.float32)[rng.integers(3)] + rng.uniform(0, 0.8, 3), 0, 1)
+        period = rng.uniform(0.04, 0.3) * scale
+        if kind == 0:  # stripes at any angle
+            a = rng.uniform(0, np.pi)
+            v = np.cos(2 * np.pi * (xx * np.cos(a) + yy * np.sin(a)) / period + rng.uniform(0, 6))
+        elif kind == 1:  # rings about a point
+            cx, cy = rng.uniform(0, w), rng.uniform(0, h)
+            v = np.cos(2 * np.pi * np.hypot(xx - cx, yy - cy) / period)
+        elif kind == 2:  # checks
+            v = np.sign(np.sin(2 * np.pi * xx / period) * np.sin(2 * np.pi * yy / period))
+        else:  # a blob of colour
+            cx, cy, r = rng.uniform(0, w), rng.uniform(0, h), rng.uniform(0.1, 0.4) * scale
+            v = 2 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * r * r)) - 1
+        hard = rng.random() < 0.5  # hard-edged (a graphic) or soft (a gradient)
+        v = (v > 0).astype(np.float32) if hard else (v + 1) / 2
+        pattern += v[..., None] * hue
+    gain = rng.uniform(0.6, 1.4)
+    light = np.clip(pattern, 0, 1.5) * gain * mask[..., None]
+    return out * (1 - 0.7 * mask[..., None]) + light * (0.25 + 0.75 * np.clip(day, 0, 1))
+
+
 def night_augment_extended(
     img: np.ndarray,
     boxes: np.ndarray,
@@ -321,8 +370,10 @@ def night_augment_extended(
     with ``night.shop_fronts`` lit shop windows on the ground floor (off by default: the runs
     so far trained without it); with ``night.low_light`` half the renderings become an
     auto-exposed noisy capture (``low_light_capture``); with ``night.floodlit`` a third of them
-    light the facade from below (``floodlit_facade``). Only these three fields of ``night`` are
-    read (None: all off). Returns the image and which boxes stay visible (not under water)."""
+    light the facade from below (``floodlit_facade``); with ``night.projection`` a quarter of
+    them are under a festival projection (``projection_mapping``). Only these four fields of
+    ``night`` are read (None: all off). Returns the image and which boxes stay visible (not
+    under water)."""
     night = night or NightRendering()
     h, w = img.shape[:2]
     classes = np.zeros(len(boxes), np.int64) if classes is None else classes
@@ -351,6 +402,8 @@ def night_augment_extended(
         out = lit_shop_fronts(out, img, boxes, shop, rng)
     if night.floodlit and rng.random() < 0.33:
         out = floodlit_facade(out, img, boxes, classes, rng)
+    if night.projection and rng.random() < 0.25:
+        out = projection_mapping(out, img, boxes, rng)
     if rng.random() < 0.5:
         out = lamps_and_projections(out, rng)
     keep = np.ones(len(boxes), bool)
@@ -820,6 +873,7 @@ def train(
             "shop_fronts": night.shop_fronts,
             "low_light": night.low_light,
             "floodlit": night.floodlit,
+            "projection": night.projection,
             "p_night": night.p_night,
             "pseudo": pseudo_state,
             **meta_extra,
@@ -1059,6 +1113,12 @@ def main(argv: list[str] | None = None) -> None:
         help="with --extended-night: a third of the night crops as facades floodlit from below",
     )
     ap.add_argument(
+        "--projection",
+        action="store_true",
+        default=None,
+        help="with --extended-night: a quarter of the night crops under a festival projection",
+    )
+    ap.add_argument(
         "--p-night",
         type=float,
         default=None,
@@ -1127,7 +1187,7 @@ def night_from_args(args: argparse.Namespace) -> NightRendering | None:
     # differ from those are refused); a state that stores none takes the flags, as before
     values = {"p_night": args.p_night, "extended": args.extended_night,
               "shop_fronts": args.shop_fronts, "low_light": args.low_light,
-              "floodlit": args.floodlit}  # fmt: skip
+              "floodlit": args.floodlit, "projection": args.projection}  # fmt: skip
     given = {k: v for k, v in values.items() if v is not None}
     if args.resume is None:
         return NightRendering(**given)
