@@ -553,14 +553,14 @@ def two_writers(runner: Runner, inputs: dict, work: Path, reference: dict) -> di
         held = first.poll() is None
         if held:
             os.kill(first.pid, signal.SIGSTOP)
-        second = runner.start(argv, work / f"two-{wait}-b.log", {WAIT_ENV: wait})
-        if wait == "0":
+        try:
+            second = runner.start(argv, work / f"two-{wait}-b.log", {WAIT_ENV: wait})
+            if wait != "0":  # the second waits for the lock: let the first finish meanwhile
+                time.sleep(1.0)
+                _resume(first, held)
             rc_second = second.wait()
+        finally:  # never leave the first stopped
             _resume(first, held)
-        else:  # the second waits for the lock: let the first finish meanwhile
-            time.sleep(1.0)
-            _resume(first, held)
-            rc_second = second.wait()
         rcs = [rc_second, first.wait()]
         msg = (work / f"two-{wait}-b.log").read_text().strip().splitlines()
         final = item_differences(store_items(store), reference["items"], True)
@@ -575,7 +575,7 @@ def two_writers(runner: Runner, inputs: dict, work: Path, reference: dict) -> di
 
 
 def _resume(p: Any, stopped: bool) -> None:
-    """Let a child stopped with SIGSTOP go on (gone already: nothing to do)."""
+    """Let a child stopped with SIGSTOP go on (running or gone already: nothing changes)."""
     if stopped:
         with contextlib.suppress(ProcessLookupError):
             os.kill(p.pid, signal.SIGCONT)
