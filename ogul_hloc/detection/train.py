@@ -280,6 +280,18 @@ def low_light_capture(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED).astype(np.float32) / 255.0
 
 
+def soft_hull(boxes: np.ndarray, shape: tuple[int, int], grow: float, soften: float) -> np.ndarray:
+    """(h, w) float32 mask of the convex hull of the boxes, dilated by ``grow`` and blurred by
+    ``soften`` times their median size (the facade they lie on)."""
+    size = float(np.median(np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])))
+    mask = np.zeros(shape, np.uint8)
+    pts = np.round(boxes_to_quads(boxes).reshape(-1, 2)).astype(np.int32)
+    cv2.fillConvexPoly(mask, cv2.convexHull(pts), 1)
+    k = 2 * max(int(grow * size), 1) + 1
+    mask = cv2.dilate(mask, np.ones((k, k), np.uint8)).astype(np.float32)
+    return cv2.GaussianBlur(mask, (0, 0), max(soften * size, 1.0))
+
+
 def floodlit_facade(
     out: np.ndarray,
     day: np.ndarray,
@@ -293,13 +305,7 @@ def floodlit_facade(
     h, w = out.shape[:2]
     if len(boxes) < 3:
         return out
-    size = float(np.median(np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])))
-    pts = boxes_to_quads(boxes).reshape(-1, 2)
-    mask = np.zeros((h, w), np.uint8)
-    cv2.fillConvexPoly(mask, cv2.convexHull(np.round(pts).astype(np.int32)), 1)
-    k = 2 * max(int(0.4 * size), 1) + 1
-    mask = cv2.dilate(mask, np.ones((k, k), np.uint8)).astype(np.float32)
-    mask = cv2.GaussianBlur(mask, (0, 0), max(0.15 * size, 1.0))
+    mask = soft_hull(boxes, (h, w), 0.4, 0.15)
     rows = np.nonzero(mask.max(1) > 0.5)[0]
     top, bottom = (rows.min(), rows.max()) if len(rows) else (0, h - 1)
     t = np.clip((np.arange(h, dtype=np.float32) - top) / max(bottom - top, 1), 0, 1)
@@ -323,16 +329,7 @@ def projection_mapping(
     as a change of albedo under patterns whose edges are stronger than theirs."""
     h, w = out.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
-    if len(boxes) >= 3:
-        size = float(np.median(np.maximum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])))
-        mask = np.zeros((h, w), np.uint8)
-        pts = np.round(boxes_to_quads(boxes).reshape(-1, 2)).astype(np.int32)
-        cv2.fillConvexPoly(mask, cv2.convexHull(pts), 1)
-        k = 2 * max(int(0.6 * size), 1) + 1
-        mask = cv2.dilate(mask, np.ones((k, k), np.uint8)).astype(np.float32)
-        mask = cv2.GaussianBlur(mask, (0, 0), max(0.2 * size, 1.0))
-    else:
-        mask = np.ones((h, w), np.float32)
+    mask = soft_hull(boxes, (h, w), 0.6, 0.2) if len(boxes) >= 3 else np.ones((h, w), np.float32)
     scale = max(h, w)
     pattern = np.zeros((h, w, 3), np.float32)
     for _ in range(int(rng.integers(2, 5))):

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
-from .nn_kernels import column_state, top2_pass, top2_rows_cols
+from .nn_kernels import top2_of_blocks
 
 
 def find_nn(sim: torch.Tensor, ratio_thresh: float | None, distance_thresh: float | None):
@@ -33,16 +32,11 @@ def mutual_check(m0: torch.Tensor, m1: torch.Tensor) -> torch.Tensor:
     return torch.where(valid & (back == inds0), m0, torch.full_like(m0, -1))
 
 
-def _compiled(sim: torch.Tensor, k: int) -> bool:
-    """Whether the compiled single-pass top-2 takes this matrix (CPU, float32, k = 2, at least
-    2 x 2); otherwise torch's top-k does."""
-    return (
-        k == 2
-        and sim.device.type == "cpu"
-        and sim.dtype == torch.float32
-        and min(sim.shape) >= 2
-        and not sim.requires_grad
-    )
+def _compiled(device: torch.device, dtype: torch.dtype, shape, grad: bool, k: int = 2) -> bool:
+    """Whether the compiled single-pass top-2 takes a similarity matrix of this device, dtype
+    and shape (CPU, float32, k = 2, at least 2 x 2, no autograd); otherwise torch's top-k does."""
+    cpu32 = device.type == "cpu" and dtype == torch.float32
+    return k == 2 and cpu32 and min(shape) >= 2 and not grad
 
 
 def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
@@ -53,16 +47,11 @@ def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
     if n0 <= block:
         return top2(d0.t() @ d1)
     dev = d0.device
-    if dev.type == "cpu" and k == kc == 2 and not (d0.requires_grad or d1.requires_grad):
+    dtype = torch.promote_types(d0.dtype, d1.dtype)
+    if _compiled(dev, dtype, (n0, n1), d0.requires_grad or d1.requires_grad):
         # one compiled pass per block, the columns folded in
-        row_s, row_i = np.empty((n0, 2), np.float32), np.empty((n0, 2), np.int64)
-        col_s, col_i = column_state(n1)
-        for start in range(0, n0, block):
-            sim = (d0[:, start : start + block].t() @ d1).numpy()
-            end = start + len(sim)
-            top2_pass(sim, row_s[start:end], row_i[start:end], col_s, col_i, start)
-        out = (row_s, row_i, col_s.T.copy(), col_i.T.copy())
-        return tuple(torch.from_numpy(a) for a in out)
+        blocks = ((d0[:, s : s + block].t() @ d1).numpy() for s in range(0, n0, block))
+        return tuple(torch.from_numpy(a) for a in top2_of_blocks(blocks, n0, n1))
     row_s = torch.empty(n0, k, device=dev)
     row_i = torch.empty(n0, k, dtype=torch.long, device=dev)
     col_s = torch.full((kc, n1), -float("inf"), device=dev)
@@ -92,8 +81,8 @@ def topk_rows_cols(sim: torch.Tensor, k: int):
     dim 0 of a row-major matrix is 2-2.5x slower than along dim 1 of its transpose.
     """
     n0, n1 = sim.shape
-    if _compiled(sim, k):
-        return tuple(torch.from_numpy(a) for a in top2_rows_cols(sim.contiguous().numpy()))
+    if _compiled(sim.device, sim.dtype, sim.shape, sim.requires_grad, k):
+        return tuple(torch.from_numpy(a) for a in top2_of_blocks([sim.numpy()], n0, n1))
     row_s, row_i = sim.topk(min(k, n1), dim=1)
     col_s, col_i = sim.t().contiguous().topk(min(k, n0), dim=1)
     return row_s, row_i, col_s, col_i

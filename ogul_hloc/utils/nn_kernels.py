@@ -11,6 +11,7 @@ leaves exact ties in an unspecified order). The matrix must hold no NaN (the sim
 from __future__ import annotations
 
 import time
+from collections.abc import Iterable
 
 import numba
 import numpy as np
@@ -53,20 +54,23 @@ def top2_pass(
                     c2[j], k2[j] = v, r
 
 
-def column_state(n1: int) -> tuple[np.ndarray, np.ndarray]:
-    """An empty running column top-2 (values, indices), each (2, n1), for ``top2_pass``."""
-    return np.full((2, n1), -np.inf, np.float32), np.full((2, n1), -1, np.int64)
+def top2_of_blocks(blocks: Iterable[np.ndarray], n0: int, n1: int) -> tuple[np.ndarray, ...]:
+    """(row_s, row_i) (N0, 2) and (col_s, col_i) (N1, 2), each sorted best first, of the
+    float32 (N0, N1) matrix given as consecutive row blocks (N0, N1 at least 2)."""
+    row_s, row_i = np.empty((n0, 2), np.float32), np.empty((n0, 2), np.int64)
+    col_s, col_i = np.full((2, n1), -np.inf, np.float32), np.full((2, n1), -1, np.int64)
+    start = 0
+    for sim in blocks:
+        sim = np.ascontiguousarray(sim, np.float32)
+        end = start + len(sim)
+        top2_pass(sim, row_s[start:end], row_i[start:end], col_s, col_i, start)
+        start = end
+    return row_s, row_i, col_s.T.copy(), col_i.T.copy()
 
 
 def top2_rows_cols(sim: np.ndarray) -> tuple[np.ndarray, ...]:
-    """(row_s, row_i) (N0, 2) and (col_s, col_i) (N1, 2) of a float32 (N0, N1) matrix, N0, N1
-    at least 2, each sorted best first."""
-    sim = np.ascontiguousarray(sim, np.float32)
-    n0, n1 = sim.shape
-    row_s, row_i = np.empty((n0, 2), np.float32), np.empty((n0, 2), np.int64)
-    col_s, col_i = column_state(n1)
-    top2_pass(sim, row_s, row_i, col_s, col_i, 0)
-    return row_s, row_i, col_s.T.copy(), col_i.T.copy()
+    """``top2_of_blocks`` of one float32 (N0, N1) matrix."""
+    return top2_of_blocks([sim], *sim.shape)
 
 
 def warm_up() -> float:
