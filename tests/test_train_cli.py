@@ -53,8 +53,9 @@ def test_trains_three_classes_on_spb_and_resumes(tmp_path, shared):
 
 
 def test_bad_input_is_one_line_naming_it_with_status_2(tmp_path):
-    """A missing data folder and a class list that is not a prefix of the classes: one line
-    on stderr naming the flag, exit status 2, nothing written."""
+    """A missing data folder, a class list that is not a prefix of the classes, a missing
+    teacher and a night sub-rendering without the extended one: one line on stderr naming the
+    flag, exit status 2, nothing written."""
     missing = tmp_path / "no-such-folder"
     r = _train("--spb", missing, "--steps", 1, "--out", tmp_path / "y.pt", cwd=tmp_path)
     assert r.returncode == 2
@@ -67,6 +68,10 @@ def test_bad_input_is_one_line_naming_it_with_status_2(tmp_path):
     assert r.returncode == 2
     assert len(r.stderr.strip().splitlines()) == 1 and "--pseudo-teacher" in r.stderr
     assert str(teacher) in r.stderr
+    r = _train("--projection", "--steps", 1, "--out", tmp_path / "y.pt", cwd=tmp_path)
+    assert r.returncode == 2  # a night sub-rendering without --extended-night
+    assert len(r.stderr.strip().splitlines()) == 1 and "--projection" in r.stderr
+    assert "--extended-night" in r.stderr
     assert not list(tmp_path.glob("y*"))
 
 
