@@ -45,6 +45,10 @@ ABLATIONS = {
     "guided-mutual": {"guided_mutual": True, "guided_ratio_threshold": 0.9},
 }
 QUICK = ("default", "aliked", "paper", "s5", "rank")
+# defaults changed since the frozen checkout, pinned to their value there in every case that
+# does not set them, so that both checkouts run the same conf (guided_mutual: on since
+# 2026-12-25; the "guided-mutual" case runs it)
+PINNED = {"guided_mutual": False}
 
 
 def draw_images(pair: dict, root: Path, names: tuple[str, str]) -> None:
@@ -93,7 +97,7 @@ def synthetic(full: bool, images: Path) -> dict:
     out: dict = {}
     for ab in ABLATIONS if full else QUICK:
         for with_images in (True, False) if full else (ab != "aliked",):
-            conf = {"name": "ogul", **ABLATIONS[ab]}
+            conf = {"name": "ogul", **PINNED, **ABLATIONS[ab]}
             if with_images:
                 conf["images"] = str(images)
             model = build_matcher({"model": conf})

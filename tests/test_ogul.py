@@ -458,6 +458,24 @@ def test_guided_mutual_check_raises_precision(night_pair):
     assert res[True][0] > 0.7
 
 
+def test_sift_default_guides_mutually_and_the_aliked_preset_one_way(night_pair):
+    """``matcher: ogul`` runs the mutual guided check (its matches are those of
+    ``guided_mutual: true``, and fewer than one-way search gives); ``ogul-aliked`` does not."""
+    from ogul_hloc.match_features import build_matcher, confs
+
+    data = _data(night_pair)
+    m0 = {k: OGuL({"guided_mutual": k})(data)["matches0"][0].numpy() for k in (False, True)}
+    default = OGuL({})(data)["matches0"][0].numpy()
+    np.testing.assert_array_equal(default, m0[True])
+    assert (m0[True] >= 0).sum() < (m0[False] >= 0).sum()
+    aliked = {**confs["ogul-aliked"]["model"]}
+    one_way = OGuL({**aliked, "guided_mutual": False})(data)["matches0"][0].numpy()
+    preset = build_matcher(confs["ogul-aliked"])(data)["matches0"][0].numpy()
+    np.testing.assert_array_equal(preset, one_way)
+    mutual = OGuL({**aliked, "guided_mutual": True})(data)["matches0"][0].numpy()
+    assert not np.array_equal(preset, mutual)
+
+
 def test_quad_iou_modes():
     """valid_only zeroes invalid quads only; min_iou skips pairs that cannot reach it."""
     rng = np.random.default_rng(3)

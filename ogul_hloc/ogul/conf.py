@@ -71,7 +71,9 @@ default_conf: dict[str, Any] = {
         "r_search": 10.0,  # search radius (px) around a feature's projection
         "r_search_refined": 5.0,  # the radius around a refined homography's projection
         "guided_ratio_threshold": None,  # ratio test among the in-radius candidates (None: off)
-        "guided_mutual": False,  # the match, projected back by H^-1, must find the same feature
+        # the match, projected back by H^-1, must find the same feature among the support's
+        # (on since 2026-12-25: near misses of a right homography mostly fail it)
+        "guided_mutual": True,
         "guided_distance_weight": 0.0,  # rank by similarity - w (d / r_search)^2 (0: the paper)
         "max_candidates": 32,  # most candidates per feature (nearest first)
         "support_margin": 0.25,  # support: box hull dilated by this x sqrt(hull area) ...

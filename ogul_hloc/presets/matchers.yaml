@@ -25,9 +25,12 @@ ogul:
 ogul-aliked:
   base: ogul
   output: matches-ogul-aliked
-  # its fallback is every mutual NN match already: no epipolar fallback to add to it
+  # its fallback is every mutual NN match already: no epipolar fallback to add to it; its
+  # guided matches only fill in beside the mutual NN ones, and the mutual guided check wins
+  # as many pairs and queries as it loses there, so ALIKED keeps the one-way search
   model:
     keep_mutual_nn: true
+    guided_mutual: false
     unverified: drop
     fallback_ratio_threshold: null
     fallback_epipolar_px: null

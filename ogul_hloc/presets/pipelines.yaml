@@ -292,6 +292,15 @@ aliked+ogul-zmoff:
     preset: ogul-aliked
     output: matches-ogul-aliked-zmoff
     model: {verify_min_score_minimal: null}
+# issue 24, session 2026-12-25d: the mutual guided check (guided_mutual), the SIFT default
+# since then; gmoff: one-way guided search (the default before); aliked+ogul-gm: the check
+# for ALIKED, measured and not kept
+sift+ogul-gmoff:
+  base: sift+ogul
+  matcher: {preset: ogul, output: matches-ogul-gmoff, model: {guided_mutual: false}}
+aliked+ogul-gm:
+  base: aliked+ogul
+  matcher: {preset: ogul-aliked, output: matches-ogul-aliked-gm, model: {guided_mutual: true}}
 # issue 24/25, session 2026-12-24h: the appearance veto inside box matching (vg): a vetoed
 # homography frees its boxes, so a right one that shared them (a tie on a window grid) can win
 # the next round
