@@ -867,10 +867,7 @@ def train(
             ),
             "classes": classes,
             "extended_night": night.extended,
-            "shop_fronts": night.shop_fronts,
-            "low_light": night.low_light,
-            "floodlit": night.floodlit,
-            "projection": night.projection,
+            **{f: getattr(night, f) for f in NIGHT_SUBOPTIONS},
             "p_night": night.p_night,
             "pseudo": pseudo_state,
             **meta_extra,
@@ -1182,9 +1179,7 @@ def night_from_args(args: argparse.Namespace) -> NightRendering | None:
     """The night options the flags ask for (on ``--resume``: None or the stored ones)."""
     # absent flags are None: the defaults, or on --resume the stored options (flags that
     # differ from those are refused); a state that stores none takes the flags, as before
-    values = {"p_night": args.p_night, "extended": args.extended_night,
-              "shop_fronts": args.shop_fronts, "low_light": args.low_light,
-              "floodlit": args.floodlit, "projection": args.projection}  # fmt: skip
+    values = {f: getattr(args, flag[2:].replace("-", "_")) for f, flag in NIGHT_FLAGS.items()}
     given = {k: v for k, v in values.items() if v is not None}
     if args.resume is None:
         return NightRendering(**given)
