@@ -194,17 +194,31 @@ def test_gather_entries_is_the_indexed_sub_matrix():
     assert t.dtype == torch.float32 and np.array_equal(t.numpy(), sim[rows][:, cols])
 
 
-def test_candidate_similarity_is_the_masked_gather():
-    from ogul_hloc.ogul.guided_kernels import candidate_similarity
+def test_best_two_candidates_ranks_like_a_sort_and_the_nearest_wins_a_tie():
+    from ogul_hloc.ogul.guided_kernels import best_two_candidates
 
     rng = np.random.default_rng(7)
-    sim = rng.standard_normal((30, 40)).astype(np.float32)
-    rows, cand = rng.integers(0, 30, 12), rng.integers(0, 40, (12, 8))
-    valid = rng.uniform(size=(12, 8)) < 0.6
-    ref = np.where(valid, sim[rows[:, None], cand], -np.inf)
-    out = candidate_similarity(sim, rows, cand, valid)
-    assert out.dtype == np.float32 and np.array_equal(out, ref)
-    # on the transpose it reads sim[cand, rows] (guided matching's mutual check)
+    sim = rng.integers(0, 6, (30, 40)).astype(np.float32) / 5  # many exact ties
+    n_p, k = 200, 8
+    rows, cand = rng.integers(0, 30, n_p), rng.integers(0, 41, (n_p, k))  # 40: no neighbour
+    dist = np.sort(rng.uniform(0, 10, (n_p, k)), 1)
+    allowed = rng.uniform(size=40) < 0.7
+    cols = rng.permutation(40)
+    for w in (0.0, 0.3):
+        j, best, second = best_two_candidates(sim, rows, cols, cand, dist, allowed, 10.0, w)
+        assert best.dtype == np.float32
+        for p in range(n_p):
+            ok = [c for c in range(k) if cand[p, c] < 40 and allowed[cand[p, c]]]
+            s = [float(sim[rows[p], cols[cand[p, c]]]) for c in ok]
+            r = [v - w * (dist[p, c] / 10) ** 2 for v, c in zip(s, ok)]
+            if not ok:
+                assert j[p] == 0 and best[p] == second[p] == -np.inf
+                continue
+            order = sorted(range(len(ok)), key=lambda a: (-r[a], a))  # stable: nearest first
+            assert j[p] == cand[p, ok[order[0]]] and best[p] == np.float32(s[order[0]])
+            assert second[p] == (np.float32(s[order[1]]) if len(ok) > 1 else -np.inf)
+    # on the transpose it reads sim[cols[q], rows[p]] (guided matching's mutual check)
     r, c = rows % 30, cand % 30
-    ref_t = np.where(valid, sim[c, r[:, None]], -np.inf)
-    assert np.array_equal(candidate_similarity(sim.T, r, c, valid), ref_t)
+    j, best, _ = best_two_candidates(sim.T, r, np.arange(30), c, dist, np.ones(30, bool), 10, 0)
+    assert np.array_equal(best, sim[c, r[:, None]].max(1))
+    assert np.array_equal(j, c[np.arange(n_p), sim[c, r[:, None]].argmax(1)])

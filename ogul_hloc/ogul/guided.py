@@ -14,7 +14,7 @@ from ..geometry.quads import polygon_area
 from ..utils.device import resolve_device
 from ..utils.nn import normalize_descriptors, select_matches, topk_rows_cols
 from .conf import stage_defaults
-from .guided_kernels import candidate_similarity, gather_entries, inside_dilated
+from .guided_kernels import best_two_candidates, gather_entries, inside_dilated
 from .homography import homography_ok, project
 
 # guided matching's defaults (keys documented in ``ogul.conf.default_conf``)
@@ -85,43 +85,27 @@ def in_support(points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_p
 def _best_in_radius(
     proj: np.ndarray,
     tree: cKDTree,
-    n: int,
-    sim_of: Callable[[np.ndarray, np.ndarray], np.ndarray],
+    sim: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
     allowed: np.ndarray,
     r_search: float,
     max_candidates: int,
     distance_weight: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each projected point, the most similar allowed tree point within r (dense, padded;
-    ``sim_of(cand, valid)``: the (P, k) similarities of the candidates, -inf where not valid).
+    """For each projected point p, the most similar allowed tree point q within r among its
+    ``max_candidates`` nearest: similarity sim[rows[p], cols[q]] (the nearest wins a tie).
 
     With ``distance_weight`` w the candidates are ranked by similarity - w·(d / r)², d the
-    distance to the projection. Returns (index (P,), similarity of the best (P,) or -inf,
+    distance to the projection. Returns (tree index (P,), similarity of the best (P,) or -inf,
     similarity of the second best (P,) or -inf).
     """
-    k = int(min(max_candidates, n))
+    k = int(min(max_candidates, len(allowed)))
     dist, cand = tree.query(proj, k=k, distance_upper_bound=r_search)
     cand, dist = cand.reshape(len(proj), k), dist.reshape(len(proj), k)
-    valid = cand < n
-    cand = np.where(valid, cand, 0)
-    valid &= allowed[cand]
-    s = sim_of(cand, valid)
-    rank = s
-    if distance_weight:
-        rank = s - distance_weight * (np.where(valid, dist, 0.0) / r_search) ** 2
-    if k >= 2:
-        top2 = np.argpartition(-rank, 1, axis=1)[:, :2]
-        r2 = np.take_along_axis(rank, top2, 1)
-        swap = r2[:, 1] > r2[:, 0]
-        first = np.where(swap, top2[:, 1], top2[:, 0])
-        other = np.where(swap, top2[:, 0], top2[:, 1])
-        second = np.take_along_axis(s, other[:, None], 1)[:, 0]
-    else:
-        first = np.zeros(len(proj), np.int64)
-        second = np.full(len(proj), -np.inf)
-    best = np.take_along_axis(s, first[:, None], 1)[:, 0]
-    j = np.take_along_axis(cand, first[:, None], 1)[:, 0]
-    return j, best, second
+    return best_two_candidates(
+        sim, rows, cols, cand, dist, allowed, float(r_search), float(distance_weight)
+    )
 
 
 def guided_pass(
@@ -153,15 +137,9 @@ def guided_pass(
     idx0, proj = idx0[good], proj[good]
     if len(idx0) == 0:
         return empty
+    cols1 = np.arange(n1)
     j, best, second = _best_in_radius(
-        proj,
-        tree1,
-        n1,
-        lambda c, v: candidate_similarity(sim, idx0, c, v),
-        ~used1,
-        r_search,
-        max_candidates,
-        distance_weight,
+        proj, tree1, sim, idx0, cols1, ~used1, r_search, max_candidates, distance_weight
     )
     ok = np.isfinite(best)
     if ratio is not None:
@@ -174,8 +152,9 @@ def guided_pass(
         k0, b0, _ = _best_in_radius(
             np.nan_to_num(back),
             cKDTree(kp0[idx0]),
-            len(idx0),
-            lambda c, v: candidate_similarity(sim.T, j, idx0[c], v),
+            sim.T,
+            j,
+            idx0,
             np.ones(len(idx0), bool),
             r_search,
             max_candidates,

@@ -4,7 +4,8 @@ and the sub-matrix of the similarity that the NN pass searches again.
 ``inside_dilated`` is ``guided.in_support``'s test in one pass over (point, edge) without the
 (N, V) temporaries, with numpy's float64 operations in numpy's order (the same booleans).
 ``gather_entries`` copies sim[rows][:, cols] without the (R·C) index array of a torch gather;
-``candidate_similarity`` reads the similarity of each point's KD-tree candidates.
+``best_two_candidates`` ranks each point's KD-tree candidates in one pass, without the (P, k)
+similarity array and its partition.
 Compiled once per environment (``cache=True``); ``verify_kernels.warm_up`` loads them.
 """
 
@@ -49,13 +50,41 @@ def gather_entries(sim: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.nd
 
 
 @numba.njit(cache=True)
-def candidate_similarity(
-    sim: np.ndarray, rows: np.ndarray, cand: np.ndarray, valid: np.ndarray
-) -> np.ndarray:
-    """(P, k) sim[rows[p], cand[p, c]] where valid[p, c], else -inf (sim's dtype)."""
+def best_two_candidates(
+    sim: np.ndarray,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    cand: np.ndarray,
+    dist: np.ndarray,
+    allowed: np.ndarray,
+    r_search: float,
+    distance_weight: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """For each point p, its best two KD-tree candidates c (cand[p, c] < len(allowed) and
+    allowed there), ranked by sim[rows[p], cols[cand[p, c]]] - w (dist[p, c] / r)²; the
+    nearest wins a tie. Returns (candidate (P,), 0 where none, similarity of the best (P,),
+    of the second (P,), -inf where none)."""
     n_p, k = cand.shape
-    out = np.empty((n_p, k), sim.dtype)
+    n = len(allowed)
+    j = np.zeros(n_p, np.int64)
+    best = np.full(n_p, -np.inf, sim.dtype)
+    second = np.full(n_p, -np.inf, sim.dtype)
     for p in range(n_p):
+        row = sim[rows[p]]
+        r1 = -np.inf
+        r2 = -np.inf
         for c in range(k):
-            out[p, c] = sim[rows[p], cand[p, c]] if valid[p, c] else -np.inf
-    return out
+            q = cand[p, c]
+            if q >= n or not allowed[q]:
+                continue
+            s = row[cols[q]]
+            r = s
+            if distance_weight != 0.0:
+                d = dist[p, c] / r_search
+                r = s - distance_weight * d * d
+            if r > r1:
+                r2, second[p] = r1, best[p]
+                r1, best[p], j[p] = r, s, q
+            elif r > r2:
+                r2, second[p] = r, s
+    return j, best, second

@@ -19,7 +19,7 @@ import numpy as np
 from numba.core import types
 from numba.extending import intrinsic
 
-from .guided_kernels import candidate_similarity, gather_entries, inside_dilated
+from .guided_kernels import best_two_candidates, gather_entries, inside_dilated
 
 _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile or load)
 
@@ -294,7 +294,8 @@ def warm_up() -> float:
         inside_dilated(np.zeros((1, 2)), np.array([[0.0, 0], [1, 0], [0, 1]]), 1.0)
         one, i1 = np.ones((2, 2), np.float32), np.ones(1, np.int64)
         gather_entries(one, i1 - 1, i1)
-        candidate_similarity(one, i1, i1[:, None], np.ones((1, 1), np.bool_))
+        for s in (one, one.T):  # guided matching reads the similarity and its transpose
+            best_two_candidates(s, i1, i1, i1[:, None], np.ones((1, 1)), i1 > 0, 1.0, 0.0)
         best_similarity(
             np.ones((2, 2), np.float32), np.zeros(1, np.int64), np.zeros((1, 2), np.int64), 2
         )
