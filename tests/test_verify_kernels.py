@@ -219,6 +219,6 @@ def test_best_two_candidates_ranks_like_a_sort_and_the_nearest_wins_a_tie():
             assert second[p] == (np.float32(s[order[1]]) if len(ok) > 1 else -np.inf)
     # on the transpose it reads sim[cols[q], rows[p]] (guided matching's mutual check)
     r, c = rows % 30, cand % 30
-    j, best, _ = best_two_candidates(sim.T, r, np.arange(30), c, dist, np.ones(30, bool), 10, 0)
+    j, best, _ = best_two_candidates(sim.T, r, np.arange(30), c, dist, np.ones(30, bool), 10.0, 0.0)
     assert np.array_equal(best, sim[c, r[:, None]].max(1))
     assert np.array_equal(j, c[np.arange(n_p), sim[c, r[:, None]].argmax(1)])
