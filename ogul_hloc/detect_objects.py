@@ -15,9 +15,9 @@ import copy
 import functools
 import hashlib
 import json
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -35,6 +35,9 @@ from .utils import io
 from .utils.classes import WINDOW, class_index
 from .utils.io import list_images
 from .utils.weights import add_weights_option
+
+if TYPE_CHECKING:
+    from .geometry.types import SceneGeometry
 
 # one box source: quads (M,4,2), scores (M,), source ids (M,), box VPs (M,2), planes (M,),
 # classes (M,) (indices into utils.classes.BOX_CLASSES)
@@ -94,7 +97,7 @@ def fuse_boxes(
 # --------------------------------------------------------------------------------------------
 
 
-def _backbone(desc_conf: Mapping[str, Any], device) -> DenseBackbone:
+def _backbone(desc_conf: Mapping[str, Any], device: str | None) -> DenseBackbone:
     """The (cached) dense backbone of a descriptor conf (defaults merged)."""
     d = desc_conf
     kwargs = {k: d[k] for k in ("resize_max", "model_name", "n_bins", "sigmas") if k in d}
@@ -188,7 +191,9 @@ class ObjectPipeline:
         keys = ("score_threshold", "base_size", "flip_scales")
         return {k: getattr(self.detector, k) for k in keys if hasattr(self.detector, k)}
 
-    def _detect(self, image: np.ndarray, scales=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _detect(
+        self, image: np.ndarray, scales: Sequence[float] | None = None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Detector boxes (M,4), scores (M,) and classes (M,) at the conf's scales (or the
         given ones)."""
         kwargs = {k: v for k, v in self.det_conf.items() if k in _DETECT_OPTIONS}
@@ -275,7 +280,9 @@ class ObjectPipeline:
         keep = ok | ("O" not in sources)
         return _nonempty([(q[keep], scores[keep], src[keep], v[keep], v[keep, 1], classes[keep])])
 
-    def _sources_r(self, image: np.ndarray, geom: Any, name: str, sources: list[str]):
+    def _sources_r(
+        self, image: np.ndarray, geom: Any, name: str, sources: list[str]
+    ) -> list[_Part]:
         """R: boxes detected on the rectified planes, mapped back; RA: those adjusted again.
 
         RA boxes that could not be adjusted stay R unless R is also kept.
@@ -342,7 +349,9 @@ class ObjectPipeline:
         }
 
     @staticmethod
-    def _align(boxes: np.ndarray, geom) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def _align(
+        boxes: np.ndarray, geom: SceneGeometry | None
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """VP-adjusted quads, their [vertical, horizontal] VP ids and an ok mask (else as-is)."""
         q0 = boxes_to_quads(boxes)
         if geom is None or len(boxes) == 0:
@@ -355,7 +364,9 @@ class ObjectPipeline:
         v = np.where(ok[:, None], v, -1).astype(np.int16)
         return q, v, ok
 
-    def _rectified(self, image: np.ndarray, geom, name: str):
+    def _rectified(
+        self, image: np.ndarray, geom: SceneGeometry, name: str
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Quads, scores, plane VP ids and classes of the boxes detected on each rectified
         plane."""
         try:
@@ -526,7 +537,7 @@ class DetectWorker:
     """A Ray worker's payload: the object pipeline (detector, geometry, box descriptors),
     built once on ``device`` (unless the conf names one); image names → store items."""
 
-    def __init__(self, conf: dict, attrs: dict, image_dir: Path, device):
+    def __init__(self, conf: dict, attrs: dict, image_dir: Path, device: str):
         conf = copy.deepcopy(conf)
         if conf.get("device") is None:
             conf["device"] = device
@@ -546,7 +557,14 @@ class DetectWorker:
         return {"items": items, "bad": bad}
 
 
-def _detect_parallel(conf, attrs, image_dir, todo, writer, opts) -> list[str]:
+def _detect_parallel(
+    conf: Mapping[str, Any],
+    attrs: dict[str, str],
+    image_dir: Path,
+    todo: list[str],
+    writer: io.StoreWriter,
+    opts: parallel.RayOptions,
+) -> list[str]:
     """Detect on Ray workers; this process writes each chunk's items. The unreadable images."""
     factory = functools.partial(DetectWorker, conf, attrs, image_dir)
     return parallel.run_image_chunks(factory, todo, opts, writer, DEFAULT_CHUNK_IMAGES, "objects")

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +33,10 @@ def pose_errors(results: str | Path, gt: str | Path) -> dict[str, tuple[float, f
     return errors
 
 
-def summarize(errors: dict[str, tuple[float, float]], thresholds=THRESHOLDS) -> dict:
+def summarize(
+    errors: dict[str, tuple[float, float]],
+    thresholds: Sequence[tuple[float, float]] = THRESHOLDS,
+) -> dict:
     """Recall at each (m, deg) threshold and median errors of a set of queries."""
     if not errors:
         return {"num": 0, "recall": [0.0] * len(thresholds), "median_t": None, "median_R": None}
@@ -45,7 +50,7 @@ def summarize(errors: dict[str, tuple[float, float]], thresholds=THRESHOLDS) -> 
     }
 
 
-def split_day_night(names, night_key: str = "night") -> dict[str, list[str]]:
+def split_day_night(names: Iterable[str], night_key: str = "night") -> dict[str, list[str]]:
     """Split query names into day and night by a substring of the name."""
     names = list(names)
     return {
@@ -54,7 +59,9 @@ def split_day_night(names, night_key: str = "night") -> dict[str, list[str]]:
     }
 
 
-def main(results: str | Path, gt: str | Path, night_key: str = "night", out: Path | None = None):
+def main(
+    results: str | Path, gt: str | Path, night_key: str = "night", out: Path | None = None
+) -> dict[str, Any]:
     """Recall at (0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°) and median errors, day and night."""
     errors = pose_errors(results, gt)
     summary = {"all": summarize(errors)}
@@ -81,7 +88,7 @@ def summarize_states(
     errors: list[dict[str, tuple[float, float]]],
     seeds: list[int],
     night_key: str = "night",
-    thresholds=THRESHOLDS,
+    thresholds: Sequence[tuple[float, float]] = THRESHOLDS,
 ) -> dict:
     """The queries localized at several RANSAC states (one ``pose_errors`` per seed).
 
@@ -118,7 +125,9 @@ def summarize_states(
     return out
 
 
-def format_table(rows: dict[str, dict], thresholds=THRESHOLDS) -> str:
+def format_table(
+    rows: dict[str, dict], thresholds: Sequence[tuple[float, float]] = THRESHOLDS
+) -> str:
     """A text table of method -> {day, night} recall summaries."""
     head = " / ".join(f"{t}m,{r}°" for t, r in thresholds)
     lines = [f"{'method':<24} {'condition':<6} recall ({head})   median t / R"]

@@ -6,6 +6,7 @@ import argparse
 import copy
 import functools
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -27,11 +28,16 @@ from .utils.io import (
 )
 from .utils.weights import add_weights_option
 
+if TYPE_CHECKING:
+    from .utils.base_model import BaseModel
+
 # presets: the features of the one preset table (ogul_hloc/presets/features.yaml)
 confs: dict[str, dict] = presets("features")
 
 
-def load_image_tensor(path: Path, grayscale: bool, resize_max: int | None):
+def load_image_tensor(
+    path: Path, grayscale: bool, resize_max: int | None
+) -> tuple[torch.Tensor, np.ndarray, np.ndarray]:
     """Read and resize an image; returns (tensor 1×C×H×W in [0,1], original size W,H, scale)."""
     image = read_image(path, grayscale=grayscale)
     h, w = image.shape[:2]
@@ -46,7 +52,7 @@ def load_image_tensor(path: Path, grayscale: bool, resize_max: int | None):
     return tensor, np.array([w, h]), size_scale
 
 
-def build_extractor(conf: dict):
+def build_extractor(conf: dict) -> BaseModel:
     """Instantiate the extractor of a conf."""
     model_conf = dict(conf["model"])
     name = model_conf.pop("name")
@@ -89,7 +95,9 @@ def features_fingerprint(conf: dict, as_half: bool) -> dict:
     }
 
 
-def finish_prediction(name: str, pred: dict, size: np.ndarray, scale: np.ndarray, as_half: bool):
+def finish_prediction(
+    name: str, pred: dict, size: np.ndarray, scale: np.ndarray, as_half: bool
+) -> dict[str, np.ndarray]:
     """Rescale to the original image, drop NaN/Inf keypoints (counted), cast to store dtypes."""
     pred = {k: v[0].cpu().numpy() for k, v in pred.items()}
     check_features(name, pred, "the extractor's output")
@@ -116,7 +124,7 @@ def finish_prediction(name: str, pred: dict, size: np.ndarray, scale: np.ndarray
     return pred
 
 
-def extract_image(model, image_dir: Path, name: str, pre: dict, as_half: bool) -> dict:
+def extract_image(model: BaseModel, image_dir: Path, name: str, pre: dict, as_half: bool) -> dict:
     """One image's store-ready features (``InputError`` when it cannot be read)."""
     image, size, scale = load_image_tensor(image_dir / name, pre["grayscale"], pre["resize_max"])
     return finish_prediction(name, model({"image": image}), size, scale, as_half)
@@ -197,7 +205,7 @@ class ExtractWorker:
     """A Ray worker's payload: the extractor, built once on ``device`` (unless the conf names
     one); a chunk of image names → their store items, and the unreadable images."""
 
-    def __init__(self, conf: dict, image_dir: Path, as_half: bool, verbose: bool, device):
+    def __init__(self, conf: dict, image_dir: Path, as_half: bool, verbose: bool, device: str):
         conf = copy.deepcopy(conf)
         if conf["model"].get("device") is None:
             conf["model"]["device"] = device
@@ -218,13 +226,21 @@ class ExtractWorker:
         return {"items": items, "bad": bad}
 
 
-def _extract_parallel(conf, image_dir, todo, as_half, verbose, store, opts) -> list[str]:
+def _extract_parallel(
+    conf: dict,
+    image_dir: Path,
+    todo: list[str],
+    as_half: bool,
+    verbose: bool,
+    store: StoreWriter,
+    opts: parallel.RayOptions,
+) -> list[str]:
     """Extract on Ray workers; this process writes each chunk's items. The unreadable images."""
     factory = functools.partial(ExtractWorker, conf, image_dir, as_half, verbose)
     return parallel.run_image_chunks(factory, todo, opts, store, DEFAULT_CHUNK_IMAGES, "extract")
 
 
-def _as_path(value) -> Path | None:
+def _as_path(value: str | Path | list[str] | None) -> Path | None:
     return Path(value) if isinstance(value, (str, Path)) else None
 
 

@@ -52,8 +52,14 @@ class QueryLocalizer:
         return self._p3d[image_id]
 
     def correspondences(
-        self, qname, db_names, features, matches, features_ref=None, return_db: bool = False
-    ):
+        self,
+        qname: str,
+        db_names: list[str],
+        features: str | Path,
+        matches: str | Path,
+        features_ref: str | Path | None = None,
+        return_db: bool = False,
+    ) -> tuple[np.ndarray, ...]:
         """2D keypoint indices of the query, 3D point ids and positions matched to them.
 
         With ``return_db`` also, per correspondence, the index in db_names of the database
@@ -89,7 +95,9 @@ class QueryLocalizer:
             return (*out, np.concatenate(db_idx), np.concatenate(db_kp))
         return out
 
-    def estimate(self, camera, kpq, q_idx, pts3d) -> dict | None:
+    def estimate(
+        self, camera: pycolmap.Camera, kpq: np.ndarray, q_idx: np.ndarray, pts3d: np.ndarray
+    ) -> dict | None:
         """pycolmap's PnP (LO-RANSAC + refinement) on the correspondences; None if it fails."""
         if len(q_idx) < 3:
             return None
@@ -106,7 +114,14 @@ class QueryLocalizer:
         with colmap_output(self.conf.get("verbose", False)):
             return pycolmap.estimate_and_refine_absolute_pose(pts2d, pts3d, camera, est, ref)
 
-    def inliers_of(self, pose, camera, kpq, q_idx, pts3d) -> np.ndarray:
+    def inliers_of(
+        self,
+        pose: pycolmap.Rigid3d,
+        camera: pycolmap.Camera,
+        kpq: np.ndarray,
+        q_idx: np.ndarray,
+        pts3d: np.ndarray,
+    ) -> np.ndarray:
         """Which correspondences ``pose`` reprojects within the RANSAC threshold (in front)."""
         x = pts3d @ pose.rotation.matrix().T + pose.translation
         front = x[:, 2] > 1e-6
@@ -116,7 +131,15 @@ class QueryLocalizer:
             err[front] = np.linalg.norm(uv - (kpq[q_idx[front]] + 0.5), axis=1)
         return err < float(self.conf["ransac"]["max_error"])
 
-    def estimate_consensus(self, camera, kpq, q_idx, pts3d, db_idx, num_db) -> dict | None:
+    def estimate_consensus(
+        self,
+        camera: pycolmap.Camera,
+        kpq: np.ndarray,
+        q_idx: np.ndarray,
+        pts3d: np.ndarray,
+        db_idx: np.ndarray,
+        num_db: int,
+    ) -> dict | None:
         """PnP whose pose most retrieved images agree on; None if every PnP fails.
 
         Candidates: the pose of all correspondences pooled (hloc's) and the pose of each
@@ -131,7 +154,9 @@ class QueryLocalizer:
         """
         need = int(self.conf["min_inliers"])
 
-        def pnp(sel):  # on a copy: a refinement of the intrinsics changes the camera in place
+        def pnp(  # on a copy: a refinement of the intrinsics changes the camera in place
+            sel: slice | np.ndarray,
+        ) -> dict | None:
             cam = copy.deepcopy(camera)
             ret = self.estimate(cam, kpq, q_idx[sel], pts3d[sel])
             return None if ret is None else dict(ret, camera=cam)
@@ -168,7 +193,14 @@ class QueryLocalizer:
         final["consensus"] = {"support": support, "candidate": j, "num_candidates": len(cands)}
         return final
 
-    def localize(self, camera, kpq, q_idx, p_ids, pts3d) -> dict | None:
+    def localize(
+        self,
+        camera: pycolmap.Camera,
+        kpq: np.ndarray,
+        q_idx: np.ndarray,
+        p_ids: np.ndarray,
+        pts3d: np.ndarray,
+    ) -> dict | None:
         """PnP on the gathered 2D-3D correspondences; None below ``min_inliers``."""
         if len(q_idx) < self.conf["min_inliers"]:
             return None

@@ -6,7 +6,9 @@ import argparse
 import copy
 import functools
 import json
+from collections.abc import Mapping
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -31,6 +33,9 @@ from .utils.io import (
 )
 from .utils.lru import ByteLRU
 from .utils.parsers import parse_pairs
+
+if TYPE_CHECKING:
+    from .utils.base_model import BaseModel
 
 # presets: the matchers of the one preset table (ogul_hloc/presets/matchers.yaml)
 confs: dict[str, dict] = presets("matchers")
@@ -108,7 +113,15 @@ def _subset(feats: dict, ok: np.ndarray) -> dict:
     return out
 
 
-def _to_store_indices(m0, s0, diag, idx0, idx1, n0, fills):
+def _to_store_indices(
+    m0: np.ndarray,
+    s0: np.ndarray,
+    diag: dict[str, np.ndarray],
+    idx0: np.ndarray | None,
+    idx1: np.ndarray | None,
+    n0: int,
+    fills: Mapping[str, float],
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """matches0 / scores / per-keypoint diagnostics of subsets mapped back to store indices."""
     if idx1 is not None and len(idx1) == 0:
         m0 = np.full_like(m0, -1)
@@ -133,7 +146,7 @@ def matcher_class(conf: dict) -> type:
     return dynamic_load("ogul_hloc.matchers", conf["model"]["name"])
 
 
-def build_matcher(conf: dict):
+def build_matcher(conf: dict) -> BaseModel:
     """Instantiate the matcher of a conf (selected by conf['model']['name'])."""
     model_conf = dict(conf["model"])
     model_conf.pop("name")
@@ -224,7 +237,9 @@ def find_unique_new_pairs(
     return out
 
 
-def _check_inputs(pairs: Path, pair_list, features_q: Path, features_r: Path) -> None:
+def _check_inputs(
+    pairs: Path, pair_list: list[tuple[str, str]], features_q: Path, features_r: Path
+) -> None:
     """Every image of every pair is in its features file (errors give the line)."""
     names_q = names_in_store(features_q)
     if not features_q.exists():
@@ -245,7 +260,9 @@ def _check_inputs(pairs: Path, pair_list, features_q: Path, features_r: Path) ->
                 )
 
 
-def match_pair(model, cache: FeatureCache, fq: Path, fr: Path, a: str, b: str):
+def match_pair(
+    model: BaseModel, cache: FeatureCache, fq: Path, fr: Path, a: str, b: str
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """matches0, scores0 and diagnostics of one pair, in the stores' keypoint indices."""
     f0, idx0, n0 = cache.get_finite(fq, a)
     f1, idx1, _ = cache.get_finite(fr, b)
@@ -345,7 +362,9 @@ class MatchWorker:
     """A Ray worker's payload: the matcher, built once on ``device`` (unless the conf names
     one), and a feature cache bounded in bytes; a chunk of pairs → their store items."""
 
-    def __init__(self, conf: dict, features_q: Path, features_r: Path, cache_bytes: int, device):
+    def __init__(
+        self, conf: dict, features_q: Path, features_r: Path, cache_bytes: int, device: str
+    ):
         conf = copy.deepcopy(conf)
         if conf["model"].get("device") is None:
             conf["model"]["device"] = device
@@ -374,7 +393,14 @@ def schedule_pairs(pairs: list[tuple[str, str]]) -> list[tuple[str, str]]:
     return sorted(pairs, key=lambda p: first[p[0]])
 
 
-def _match_parallel(conf, todo, features_q, features_r, store, opts) -> dict:
+def _match_parallel(
+    conf: dict,
+    todo: list[tuple[str, str]],
+    features_q: Path,
+    features_r: Path,
+    store: StoreWriter,
+    opts: parallel.RayOptions,
+) -> dict:
     """Match the pairs on Ray workers; this process writes each chunk's items."""
     factory = functools.partial(
         MatchWorker, conf, features_q, features_r, int(opts.cache_mb * (1 << 20))

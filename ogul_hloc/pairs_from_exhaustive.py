@@ -10,7 +10,9 @@ from . import logger
 from .utils.parsers import parse_image_list, write_pairs
 
 
-def _names(image_list, features=None) -> list[str]:
+def _names(
+    image_list: str | Path | list[str] | None, features: str | Path | None = None
+) -> list[str]:
     if image_list is None and features is not None:
         from .utils.io import list_h5_names
 
@@ -20,7 +22,7 @@ def _names(image_list, features=None) -> list[str]:
     return list(image_list or [])
 
 
-def _path(value) -> Path | None:
+def _path(value: str | Path | list[str] | None) -> Path | None:
     return Path(value) if isinstance(value, (str, Path)) else None
 
 

@@ -30,11 +30,15 @@ import time
 from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 from tqdm import tqdm
 
 from . import logger
+
+if TYPE_CHECKING:
+    from ray.actor import ActorHandle
 
 # Ray releases that this code was written and tested against (pyproject pins the same range)
 RAY_REQUIREMENT = "ray>=2.61,<3"
@@ -111,7 +115,7 @@ def code_id() -> str:
     return h.hexdigest()[:16]
 
 
-def _import_ray():
+def _import_ray() -> ModuleType:
     try:
         import ray
     except ImportError as e:
@@ -403,7 +407,15 @@ def run_image_chunks(
     return bad
 
 
-def _drive(ray, actors, sched: ChunkScheduler, opts: RayOptions, write, desc, unit) -> dict:
+def _drive(
+    ray: ModuleType,
+    actors: list[ActorHandle],
+    sched: ChunkScheduler,
+    opts: RayOptions,
+    write: Callable[[dict], None],
+    desc: str,
+    unit: str,
+) -> dict:
     """The driver loop: keep ``in_flight`` chunks per live worker, write results as they come."""
     pending: dict[Any, tuple[int, list]] = {}
     live = set(range(len(actors)))
@@ -442,7 +454,9 @@ def _drive(ray, actors, sched: ChunkScheduler, opts: RayOptions, write, desc, un
     return stats
 
 
-def _worker_gone(w: int, chunk: list, live: set, sched: ChunkScheduler, stats: dict, e) -> None:
+def _worker_gone(
+    w: int, chunk: list, live: set, sched: ChunkScheduler, stats: dict, e: Exception
+) -> None:
     """Worker w died for good (its restarts are spent): its chunk goes to another worker."""
     if w in live:
         live.discard(w)

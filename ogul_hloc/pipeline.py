@@ -38,7 +38,7 @@ from .utils.parsers import (
 default_pipeline_conf: dict[str, Any] = presets("pipelines")["default"]
 
 
-def apply_weights_dir(features: dict, objects: dict | None, weights_dir) -> None:
+def apply_weights_dir(features: dict, objects: dict | None, weights_dir: str | Path | None) -> None:
     """Point the features' and the box descriptors' weights into weights_dir, as each model's
     class resolves them (``resolve_weights``); a conf's own weights path is kept.
 
@@ -90,7 +90,9 @@ def stages(
     )
 
 
-def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Path, Path, bool]:
+def _pose_pairs(
+    conf: dict, reference: pycolmap.Reconstruction, dataset: Path, outputs: Path
+) -> tuple[Path, Path, bool]:
     """Database pairs from the reference poses; query pairs from the dataset's retrieval file
     (``pairs_query.txt``) or else from the ground-truth poses; whether they were retrieved."""
     pc = conf["pairs"]
@@ -119,7 +121,12 @@ def _pose_pairs(conf: dict, reference, dataset: Path, outputs: Path) -> tuple[Pa
 
 
 def _retrieval_pairs(
-    conf: dict, reference, images: Path, queries: list[str], features: Path, outputs: Path
+    conf: dict,
+    reference: pycolmap.Reconstruction,
+    images: Path,
+    queries: list[str],
+    features: Path,
+    outputs: Path,
 ) -> tuple[Path, Path]:
     """Query pairs from a vocabulary tree over the database's features of the retrieval preset
     (``pairs.retrieval_features``, default ``pairs_from_retrieval.TREE_FEATURES``; the run's
@@ -162,7 +169,12 @@ def _consensus(conf: dict, retrieved: bool) -> bool:
 
 
 def _query_pairs(
-    conf: dict, reference, dataset: Path, queries: list[str], features: Path, outputs: Path
+    conf: dict,
+    reference: pycolmap.Reconstruction,
+    dataset: Path,
+    queries: list[str],
+    features: Path,
+    outputs: Path,
 ) -> tuple[Path, Path, dict | None, bool]:
     """Database pairs, query pairs (pairs.query: poses or retrieval), for retrieval its
     recall against the pose-based pairs, and whether the query pairs were retrieved."""
@@ -343,7 +355,14 @@ def run_photos(
 
 
 def _run_photos(
-    conf, images, queries, outputs, num_sfm_matched, num_loc_matched, exhaustive_below, verbose
+    conf: dict,
+    images: str | Path,
+    queries: str | Path,
+    outputs: str | Path,
+    num_sfm_matched: int,
+    num_loc_matched: int,
+    exhaustive_below: int,
+    verbose: bool,
 ) -> dict[str, dict]:
     """``run_photos`` on a resolved config (inside the run's Ray session when it has workers)."""
     from . import pairs_from_retrieval, reconstruction

@@ -125,7 +125,9 @@ def known_pose_verifier(
             kp_cache[name] = get_keypoints(features, name)
         return kp_cache[name]
 
-    def verify(name0: str, name1: str, matches: np.ndarray):
+    def verify(
+        name0: str, name1: str, matches: np.ndarray
+    ) -> tuple[np.ndarray, pycolmap.TwoViewGeometryConfiguration]:
         im0 = reconstruction.images[image_ids[name0]]
         im1 = reconstruction.images[image_ids[name1]]
         cam0 = reconstruction.cameras[im0.camera_id]

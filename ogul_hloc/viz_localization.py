@@ -5,7 +5,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from types import ModuleType
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pycolmap
@@ -14,8 +15,11 @@ from .localize_sfm import point3d_ids_of_image, read_logs
 from .utils.io import read_image
 from .utils.parsers import parse_poses, qt_to_rigid
 
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
-def _pyplot(saving: bool):
+
+def _pyplot(saving: bool) -> ModuleType:
     """pyplot (matplotlib picks a non-interactive backend by itself on a headless machine)."""
     import matplotlib.pyplot as plt
 
@@ -95,7 +99,7 @@ def plot_localized_query(
     top_k_db: int = 2,
     path: str | Path | None = None,
     max_lines: int = 2000,
-):
+) -> Figure:
     """A query beside its top_k_db database images (most PnP inliers) with the 2D-2D matches
     behind its 2D-3D correspondences: inliers green, outliers red. ``logs``: a results file
     (its ``_logs.pkl`` is read) or the loaded logs."""
@@ -188,7 +192,7 @@ def plot_model_with_queries(
     path: str | Path | None = None,
     success: Mapping[str, bool] | None = None,
     max_points: int = 20000,
-):
+) -> Figure:
     """Top-down and 3D scatter of the model's 3D points, database camera centres (blue) and
     query camera centres (orange; grey crosses where ``success`` marks them failed).
 

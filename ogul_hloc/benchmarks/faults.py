@@ -803,7 +803,7 @@ def _box_case(d: Path, mutate: Callable[[Any], None], expect: Any) -> dict:
 
 
 def _set_dataset(name: str, key: str, fn: Callable[[np.ndarray], np.ndarray]) -> Callable:
-    def mutate(f):
+    def mutate(f: h5py.File) -> None:
         value = fn(f[name][key][()])
         del f[name][key]
         f[name].create_dataset(key, data=value)
@@ -1040,7 +1040,15 @@ def _names(path: Path) -> set[str]:
     return names_in_store(path)
 
 
-def _match_case(d, feats, pairs, expect, conf="NN-mutual", objects=None, check=None) -> dict:
+def _match_case(
+    d: Path,
+    feats: Path,
+    pairs: list[tuple[str, str]],
+    expect: str | list[str],
+    conf: str = "NN-mutual",
+    objects: Path | None = None,
+    check: Callable[[], bool] | None = None,
+) -> dict:
     argv = ["match", "--pairs", str(_pairs(d / "pairs.txt", pairs)), "--features", str(feats)]
     argv += ["--out", str(d / "m.h5"), "--conf", conf]
     if objects is not None:

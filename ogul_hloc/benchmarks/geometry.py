@@ -189,7 +189,7 @@ def eval_synthetic(
         for key, v in _box_ious(it["windows"], g, jitter, rng).items():
             ious[key] += v
 
-    def stats(x):
+    def stats(x: list[float]) -> dict[str, float | None]:
         x = np.asarray(x, float)
         return {
             "n": int(len(x)),
@@ -369,7 +369,7 @@ def summary(results: dict) -> str:
             continue
         v, h = r["vertical_error_deg"], r["horizontal_error_deg"]
 
-        def f(x):
+        def f(x: float | None) -> str:
             return "  -  " if x is None else f"{x:5.2f}"
 
         lines.append(

@@ -73,7 +73,9 @@ def _sift(path: Path, n: int = 4000) -> tuple[np.ndarray, np.ndarray]:
     return xy, desc.T.astype(np.float32)
 
 
-def _epi_recall(m0: np.ndarray, kp0, kp1, gt: np.ndarray, thresh: int = 10) -> float:
+def _epi_recall(
+    m0: np.ndarray, kp0: np.ndarray, kp1: np.ndarray, gt: np.ndarray, thresh: int = 10
+) -> float:
     """WxBS protocol (``benchmarks.wxbs``): MAGSAC F from the matches, recall at thresh px."""
     sel = m0 >= 0
     F = estimate_f(kp0[sel], kp1[m0[sel]])

@@ -35,6 +35,7 @@ import argparse
 import hashlib
 import json
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -97,7 +98,7 @@ def source_images(root: str | Path) -> list[str]:
     seen_lmf = {Path(n).stem for n in seen.get("train", [])}
     out: list[str] = []
 
-    def add(folder: Path, stems: set[str] | None, exclude: set[str] = frozenset()):
+    def add(folder: Path, stems: set[str] | None, exclude: set[str] = frozenset()) -> None:
         if not folder.is_dir():
             logger.warning("Homography set: %s is absent, skipped", folder)
             return
@@ -186,7 +187,9 @@ def overlap(H: np.ndarray, w: int, h: int, n: int = 24) -> tuple[float, float]:
     return float(np.mean(inside(q0))), float(np.mean(inside(q1) & (w1 > 0)))
 
 
-def sample_homography(rng: np.random.Generator, w: int, h: int, tries: int = 200):
+def sample_homography(
+    rng: np.random.Generator, w: int, h: int, tries: int = 200
+) -> tuple[np.ndarray, dict[str, float]]:
     """A random realistic H for a w×h image and its parameters (module docstring ranges);
     drawn again until ``MIN_OVERLAP`` of both sides overlap."""
     for _ in range(tries):
@@ -575,7 +578,7 @@ def run(
 # ----------------------------------------------------------------------------- tables
 
 
-def _mean(x) -> float:
+def _mean(x: Iterable[float]) -> float:
     x = list(x)
     return float(np.mean(x)) if x else float("nan")
 

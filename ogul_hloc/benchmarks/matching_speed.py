@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 
 import torch
 
 from ..utils.nn import nn_match
 
 
-def _time(fn, repeats: int) -> float:
+def _time(fn: Callable[[], tuple[torch.Tensor, torch.Tensor]], repeats: int) -> float:
     fn()  # warm-up
     t = time.perf_counter()
     for _ in range(repeats):
@@ -18,7 +19,9 @@ def _time(fn, repeats: int) -> float:
     return (time.perf_counter() - t) / repeats
 
 
-def run(sizes=(2048, 4096, 8192), dim: int = 128, repeats: int = 3, threads: int = 1) -> list[dict]:
+def run(
+    sizes: tuple[int, ...] = (2048, 4096, 8192), dim: int = 128, repeats: int = 3, threads: int = 1
+) -> list[dict]:
     """Time ours (mutual + ratio 0.8) against kornia.feature.match_smnn (th 0.8) per size."""
     from kornia.feature import match_smnn
 

@@ -17,6 +17,7 @@ import json
 import os
 import shutil
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -114,7 +115,7 @@ def run_stage(stage: str, w: dict, out: Path, workers: int = 0, ray: dict | None
 # --------------------------------------------------------------------------------------------
 
 
-def _timed(fn, *args, **kwargs) -> tuple[Any, float]:
+def _timed(fn: Callable[..., Any], *args, **kwargs) -> tuple[Any, float]:
     t = time.perf_counter()
     out = fn(*args, **kwargs)
     return out, time.perf_counter() - t
@@ -207,7 +208,9 @@ def _ingest_names(kind: str, n: int) -> list[str]:
     return [f"ingest/{i:07d}.png" for i in range(n)]
 
 
-def measure_ingest(kind: str, template: Path, n: int, opts, out: Path) -> float:
+def measure_ingest(
+    kind: str, template: Path, n: int, opts: parallel.RayOptions, out: Path
+) -> float:
     """Items per second the driver writes into one store (journal + commits, all of them
     included) when its workers return a copy of a real item instantly."""
     import functools

@@ -12,6 +12,7 @@ import argparse
 import tempfile
 import time
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -24,6 +25,9 @@ from ..utils.nn_kernels import warm_up as warm_up_top2
 from ..utils.threads import set_threads
 from ..utils.weights import add_weights_option
 from . import wxbs
+
+if TYPE_CHECKING:
+    from ..utils.base_model import BaseModel
 
 # OGuL's stages in the order they run (``match_ogul``'s timings), as the breakdown prints them
 STAGES = (
@@ -68,7 +72,7 @@ def synthetic_pair(num_kp: int, num_boxes: int, seed: int = 0) -> dict:
     return matcher_data(pair)
 
 
-def _cold(model) -> None:
+def _cold(model: BaseModel) -> None:
     """Forget the images and objects a matcher has cached (its next call reads them again)."""
     for name in ("evidence_cache", "object_cache"):
         cache = getattr(model, name, None)
@@ -99,7 +103,12 @@ def _time_pair(
     return best, stages
 
 
-def run(kps=(2048, 4096, 8192), boxes=(10, 50, 200), repeats: int = 5, threads: int = 1):
+def run(
+    kps: tuple[int, ...] = (2048, 4096, 8192),
+    boxes: tuple[int, ...] = (10, 50, 200),
+    repeats: int = 5,
+    threads: int = 1,
+) -> list[dict]:
     """Rows of {keypoints, boxes, nn_s, ogul_s, ratio, stages} measured in one run (stages:
     OGuL's seconds per stage in its fastest run)."""
     set_threads(threads)

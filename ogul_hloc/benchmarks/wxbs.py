@@ -14,7 +14,7 @@ import argparse
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from ..utils.io import read_objects
 from ..utils.parsers import parse_image_list, write_pairs
 from ..utils.weights import add_weights_option
 from . import wxbs_diagnose
+
+if TYPE_CHECKING:
+    from ..utils.base_model import BaseModel
 
 THRESHOLDS = list(range(20))
 # the night-vs-day pairs of ../shared/data/wxbs (one CATEGORY/SCENE per line)
@@ -102,7 +105,11 @@ def estimate_f(p0: np.ndarray, p1: np.ndarray, state: int = 0) -> np.ndarray | N
 
 
 def state_recalls(
-    p0: np.ndarray, p1: np.ndarray, corrs: np.ndarray, states: int, thresholds=THRESHOLDS
+    p0: np.ndarray,
+    p1: np.ndarray,
+    corrs: np.ndarray,
+    states: int,
+    thresholds: list[int] = THRESHOLDS,
 ) -> np.ndarray:
     """(states, T) recall of the GT correspondences under F estimated at states 0…states-1."""
     return np.array(
@@ -110,7 +117,9 @@ def state_recalls(
     ).reshape(states, len(thresholds))
 
 
-def pair_recall(F: np.ndarray | None, corrs: np.ndarray, thresholds=THRESHOLDS) -> list[float]:
+def pair_recall(
+    F: np.ndarray | None, corrs: np.ndarray, thresholds: list[int] = THRESHOLDS
+) -> list[float]:
     """Recall of GT correspondences at each threshold (0 everywhere when F is None)."""
     if F is None:
         return [0.0] * len(thresholds)
@@ -130,7 +139,9 @@ def method_stage_confs(
     return out
 
 
-def match_pair(model, cache, feats: Path, a: str, b: str):
+def match_pair(
+    model: BaseModel, cache: match_features.FeatureCache, feats: Path, a: str, b: str
+) -> tuple[np.ndarray, np.ndarray, float, dict, dict]:
     """Matched keypoints (M,2) of both images of a pair, the matcher's time (s), diagnostics
     and the matcher's input (the data dict)."""
     f0, f1 = cache.get(feats, a), cache.get(feats, b)

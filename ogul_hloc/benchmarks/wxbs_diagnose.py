@@ -8,6 +8,7 @@ homography and of the final (refined) one, and correct = median error < r_search
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -74,7 +75,14 @@ def diagnose_pair(
     return out
 
 
-def _supported_sets(H, q0, q1, conf, chunk: int = 1000, classes=None):
+def _supported_sets(
+    H: np.ndarray,
+    q0: np.ndarray,
+    q1: np.ndarray,
+    conf: dict,
+    chunk: int = 1000,
+    classes: tuple[np.ndarray, np.ndarray] | None = None,
+) -> list[tuple[np.ndarray, np.ndarray, float]]:
     """One-to-one IoU support (box0 ids, box1 ids, summed IoU) of every homography H, in
     chunks of H (same-class box pairs only, with ``classes``)."""
     out = []
@@ -99,7 +107,11 @@ def _rank_of_best(key: np.ndarray, correct: np.ndarray) -> int | None:
 
 
 def hypothesis_census(
-    objects0: dict, objects1: dict, corrs: np.ndarray, conf: dict, rank=None
+    objects0: dict,
+    objects1: dict,
+    corrs: np.ndarray,
+    conf: dict,
+    rank: Callable[[list[np.ndarray], list[np.ndarray]], np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Every box-pair homography of a pair judged on the GT inside its support (module doc).
 
@@ -129,7 +141,7 @@ def hypothesis_census(
     margin = (conf["support_margin"], conf["support_margin_px"])
     r = float(conf["r_search"])
 
-    def judge(Hj, b0):
+    def judge(Hj: np.ndarray, b0: np.ndarray) -> float | None:
         inside = in_support(corrs[:, :2], convex_hull(q0[b0].reshape(-1, 2)), *margin)
         if not inside.any():
             return None

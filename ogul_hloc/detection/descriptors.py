@@ -174,6 +174,7 @@ class DenseBackbone:
         return {"backbone": self.name, "dim": self.dim, "resize_max": self.resize_max}
 
     def __call__(self, image: np.ndarray) -> torch.Tensor:
+        """Dense descriptor map (1, D, h, w) of an image resized to at most ``resize_max``."""
         image = resize_max(as_rgb(image, convert=True), self.resize_max)
         with torch.inference_mode():
             return self._dense(image)
@@ -258,6 +259,7 @@ class D2NetModel(nn.Module):
         self.dense_feature_extraction.model = _d2net_layers()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Dense 512-d feature map of a preprocessed image batch (N, 3, H, W), at 1/4 resolution."""
         return self.dense_feature_extraction.model(x)
 
 

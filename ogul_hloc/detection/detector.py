@@ -171,7 +171,7 @@ class WindowDetector:
 
 def detect(
     image_rgb_uint8: np.ndarray,
-    detector,
+    detector: WindowDetector | MserDetector | str,
     scales: tuple[float, ...] = (1.0, 2.0),
     score_threshold: float | None = None,
     nms_iou: float = 0.5,
@@ -235,7 +235,7 @@ def load_window_detector(
     base_size: int | None = 512,
     flip_scales: list[float] | tuple[float, ...] | None = None,
     device: str | torch.device | None = None,
-):
+) -> WindowDetector:
     """Load WindowNet (default: the committed `ogul_hloc/weights/windownet.pt`), cached.
 
     ``flip_scales``: scales at which the mirrored image is also run and the outputs averaged
@@ -252,7 +252,7 @@ def load_window_detector(
 DETECTORS = {"windownet": load_window_detector, "mser": MserDetector}
 
 
-def get_detector(name: str, **kwargs):
+def get_detector(name: str, **kwargs) -> WindowDetector | MserDetector:
     """Detector by registry name: 'windownet' (learned) or 'mser' (learning-free)."""
     if name not in DETECTORS:
         raise KeyError(f"unknown detector {name!r}; available: {sorted(DETECTORS)}")

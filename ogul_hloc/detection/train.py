@@ -425,7 +425,10 @@ def day_jitter(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def random_crop(
-    sample: Sample, crop: int, rng: np.random.Generator, scale_range=(0.55, 2.2)
+    sample: Sample,
+    crop: int,
+    rng: np.random.Generator,
+    scale_range: tuple[float, float] = (0.55, 2.2),
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Random scaled crop (crop x crop) with flip; float image [0,1], boxes and their classes."""
     img, boxes = sample.image, sample.boxes

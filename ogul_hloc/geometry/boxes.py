@@ -30,7 +30,9 @@ def default_align_conf() -> dict:
     }
 
 
-def box_vp_votes(boxes_xyxy: np.ndarray, geom: SceneGeometry, conf: dict | None = None):
+def box_vp_votes(
+    boxes_xyxy: np.ndarray, geom: SceneGeometry, conf: dict | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Length-weighted and raw VP votes (M, K) of the segments around each box."""
     cfg = {**default_align_conf(), **(conf or {})}
     b = np.asarray(boxes_xyxy, np.float64).reshape(-1, 4)
@@ -54,7 +56,16 @@ def box_vp_votes(boxes_xyxy: np.ndarray, geom: SceneGeometry, conf: dict | None 
     return (inside * ln[None]) @ onehot, (inside.astype(np.int64) @ onehot.astype(np.int64))
 
 
-def _vp_quads(cx, cy, yt, yb, xl, xr, V, Hh):
+def _vp_quads(
+    cx: np.ndarray,
+    cy: np.ndarray,
+    yt: np.ndarray,
+    yb: np.ndarray,
+    xl: np.ndarray,
+    xr: np.ndarray,
+    V: np.ndarray,
+    Hh: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
     """Quads: top/bottom lines through (cx, yt|yb) and Hh, left/right via (xl|xr, cy) and V."""
     one = np.ones(len(cx))
     top, bot = np.cross(np.c_[cx, yt, one], Hh), np.cross(np.c_[cx, yb, one], Hh)

@@ -47,7 +47,9 @@ def apply_homography(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     return q[..., :2] / np.where(np.abs(w) > 1e-15, w, 1e-15)
 
 
-def column_votes(geom: SceneGeometry, image_size: tuple[int, int], conf: dict | None = None):
+def column_votes(
+    geom: SceneGeometry, image_size: tuple[int, int], conf: dict | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Votes (Kh, W) of horizontal segments per column and the horizontal VP indices (Kh,)."""
     cfg = {**default_plane_conf(), **(conf or {})}
     w = int(image_size[0])
@@ -233,7 +235,15 @@ def _drop_short_runs(mask: np.ndarray, min_len: float) -> np.ndarray:
     return np.cumsum(keep)[:-1] > 0
 
 
-def _rectify_one(img, geom, vert, h, cols, max_size, cfg) -> RectifiedPlane | None:
+def _rectify_one(
+    img: np.ndarray,
+    geom: SceneGeometry,
+    vert: int,
+    h: int,
+    cols: np.ndarray,
+    max_size: int,
+    cfg: dict,
+) -> RectifiedPlane | None:
     w_img, h_img = geom.image_size
     where = np.flatnonzero(cols)
     c0, c1 = int(where[0]), int(where[-1])

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .planes import RectifiedPlane, rectify_planes
 from .types import SceneGeometry
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 __all__ = ["plot_geometry"]
 
@@ -18,7 +22,7 @@ def plot_geometry(
     path: str | Path | None = None,
     planes: list[RectifiedPlane] | None = None,
     rgb: bool = False,
-):
+) -> Figure:
     """Figure: segments coloured by VP (grey: none), column plane labels, rectified planes.
 
     Colour images are taken as BGR (cv2.imread) unless ``rgb``; planes default to

@@ -115,7 +115,11 @@ def quad_iou_pairs(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def candidate_pairs(
-    a: np.ndarray, b: np.ndarray, min_iou: float = 0.0, valid_a=None, valid_b=None
+    a: np.ndarray,
+    b: np.ndarray,
+    min_iou: float = 0.0,
+    valid_a: np.ndarray | None = None,
+    valid_b: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (i, j) whose IoU may exceed min_iou, by an axis-aligned-box bound."""
     ba, bb = quads_to_boxes(a), quads_to_boxes(b)

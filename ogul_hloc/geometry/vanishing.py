@@ -90,7 +90,7 @@ def _sin_residuals(
     return np.where(nd > eps, cr / np.maximum(nd, eps), 1.0)
 
 
-def _inlier_mask(hyp: np.ndarray, lines: np.ndarray, mid: np.ndarray, sin_thr: float):
+def _inlier_mask(hyp: np.ndarray, lines: np.ndarray, mid: np.ndarray, sin_thr: float) -> np.ndarray:
     """(H, N) |sin(angle)| < sin_thr for VP hypotheses vs unit-normal segment lines.
 
     With l the segment's line (unit normal) and d the midpoint->VP direction,

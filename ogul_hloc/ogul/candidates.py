@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -74,11 +75,11 @@ def verify(
     cand: BoxMatches,
     hulls: list,
     obj1: dict,
-    kp0,
-    kp1,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
     sim: torch.Tensor,
     conf: dict,
-    ev,
+    ev: PairEvidence,
     skip: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
     """Evidence scores of every box homography but the ``skip`` ones (vetoed: NaN, and no
@@ -97,7 +98,16 @@ def verify(
 
 
 def check_candidates(
-    cand: BoxMatches, obj0: dict, obj1: dict, kp0, kp1, sim, conf: dict, ev, lap, full_top=None
+    cand: BoxMatches,
+    obj0: dict,
+    obj1: dict,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    sim: torch.Tensor,
+    conf: dict,
+    ev: PairEvidence,
+    lap: Callable[[str], None],
+    full_top: Callable[[], tuple[torch.Tensor, ...]] | None = None,
 ) -> Candidates:
     """Verify, veto and drop the candidate homographies (``lap(name)``: the call's clock, for
     the verification and top-k stages; ``full_top()``: the matrix's top-2 lists, made where
@@ -190,7 +200,7 @@ def subset_boxes(boxes: BoxMatches, keep: np.ndarray) -> BoxMatches:
 
 
 def refine_kept(
-    Hs, hulls: list, trusted: np.ndarray, conf: dict, ev
+    Hs: np.ndarray, hulls: list, trusted: np.ndarray, conf: dict, ev: PairEvidence
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Verified homographies refined on the images (``refine``): (H, radius, refined)."""
     Hs = np.array(Hs, np.float64).reshape(-1, 3, 3)

@@ -69,7 +69,9 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
     return hull if polygon_area(hull) >= 0 else hull[::-1]
 
 
-def in_support(points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_px: float):
+def in_support(
+    points: np.ndarray, hull: np.ndarray, margin_rel: float, margin_px: float
+) -> np.ndarray:
     """(N,) True for points inside the hull dilated by margin_rel·sqrt(area) + margin_px."""
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     if len(pts) == 0 or len(hull) == 0:

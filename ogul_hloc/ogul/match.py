@@ -19,6 +19,7 @@ flat keys).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -80,7 +81,16 @@ def match_ogul(
         )
 
 
-def _match_ogul(features0, features1, objects0, objects1, images, c: dict, names, clock) -> dict:
+def _match_ogul(
+    features0: dict,
+    features1: dict,
+    objects0: dict,
+    objects1: dict,
+    images: Any,
+    c: dict,
+    names: tuple[str, str] | None,
+    clock: _Clock,
+) -> dict:
     """``match_ogul`` with its flat conf, timed by ``clock``."""
     kp0, kp1, sim, full_top = _features(features0, features1, c)
     clock.lap("similarity")
@@ -139,7 +149,9 @@ def evidence_ranker(
     return _ranker(obj0, obj1, kp0, kp1, sim, c, PairEvidence(images, c["verify_image_scale"]))
 
 
-def _greedy_veto(obj0: dict, kp0, kp1, full_top: TopK, c: dict):
+def _greedy_veto(
+    obj0: dict, kp0: np.ndarray, kp1: np.ndarray, full_top: TopK, c: dict
+) -> Callable[[np.ndarray, np.ndarray], bool] | None:
     """The appearance veto of one fitted homography (H, its image-0 boxes) for box matching
     (``veto_in_greedy``), on the same NN matches as ``check_candidates``; None when off."""
     if not (c["nn_check"] and c["veto_in_greedy"] and len(kp0) and len(kp1)):
@@ -155,7 +167,15 @@ def _greedy_veto(obj0: dict, kp0, kp1, full_top: TopK, c: dict):
     return veto
 
 
-def _ranker(obj0, obj1, kp0, kp1, sim, c: dict, ev: PairEvidence) -> EvidenceRanker:
+def _ranker(
+    obj0: dict,
+    obj1: dict,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    sim: torch.Tensor,
+    c: dict,
+    ev: PairEvidence,
+) -> EvidenceRanker:
     """An ``EvidenceRanker`` of one pair's boxes, features and (with images) images."""
     ev0, ev1 = ev.get()
     return EvidenceRanker(obj0["boxes"], obj1["boxes"], kp0, kp1, sim.numpy(), c, ev0, ev1)
@@ -205,7 +225,7 @@ def numpy_objects(obj: dict) -> dict[str, np.ndarray]:
     return out
 
 
-def _checked_objects(obj0: dict, obj1: dict, names) -> tuple[dict, dict]:
+def _checked_objects(obj0: dict, obj1: dict, names: tuple[str, str] | None) -> tuple[dict, dict]:
     """Both images' objects as numpy; box descriptors of two dimensions are refused, naming
     the pair (NaN/Inf boxes are refused where a store is read, ``utils.io.read_objects``)."""
     obj0, obj1 = numpy_objects(obj0), numpy_objects(obj1)
@@ -222,7 +242,16 @@ def _checked_objects(obj0: dict, obj1: dict, names) -> tuple[dict, dict]:
     return obj0, obj1
 
 
-def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.ndarray:
+def _guided_pass(
+    st: _PairMatches,
+    chk: Candidates,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    sim: torch.Tensor,
+    c: dict,
+    ev: PairEvidence,
+    lap: Callable[[str], None],
+) -> np.ndarray:
     """Kept NN matches, then guided matches of the kept homographies; their radii
     (``lap``: the call's clock, for the refinement stage)."""
     boxes, hulls, trusted = chk.boxes, chk.hulls, chk.trusted
@@ -255,7 +284,17 @@ def _guided_pass(st, chk: Candidates, kp0, kp1, sim, c: dict, ev, lap) -> np.nda
     return radius
 
 
-def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1, trusted) -> None:
+def _nn_pass(
+    st: _PairMatches,
+    sim: torch.Tensor,
+    n1: int,
+    top: tuple[torch.Tensor, ...],
+    n_kept: int,
+    c: dict,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    trusted: np.ndarray,
+) -> None:
     """NN matches among the features that guided matching left unmatched (with
     ``additional_epipolar_px``, and a kept homography: only those consistent with the F of
     the kept NN and verified guided matches, ``trusted``: the kept homographies' verification;
@@ -298,7 +337,15 @@ def _nn_pass(st, sim: torch.Tensor, n1: int, top, n_kept: int, c: dict, kp0, kp1
     st.source[add.numpy()] = SOURCE_ADDITIONAL
 
 
-def _epipolar_pass(st, kp0, kp1, sim: torch.Tensor, top, c: dict, else_mutual=False) -> bool:
+def _epipolar_pass(
+    st: _PairMatches,
+    kp0: np.ndarray,
+    kp1: np.ndarray,
+    sim: torch.Tensor,
+    top: tuple[torch.Tensor, ...],
+    c: dict,
+    else_mutual: bool = False,
+) -> bool:
     """The epipolar-checked fallback (``ogul.epipolar``) of a pair without a kept homography,
     on the rows still unmatched (``top``: the similarity's top-2 lists, as the NN pass's); False
     when it is off or its F has too few inliers (then nothing is set, or with ``else_mutual``
@@ -362,7 +409,7 @@ class _PairMatches:
         )
 
 
-def _diagnostics(cand: BoxMatches, chk: Candidates, st: _PairMatches, r_cand) -> dict:
+def _diagnostics(cand: BoxMatches, chk: Candidates, st: _PairMatches, r_cand: np.ndarray) -> dict:
     """The diagnostics arrays of a pair (see ``match_ogul``)."""
     boxes, g = chk.boxes, st.g
     return {

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -162,7 +163,18 @@ class _LazyScores:
     ranked, a hypothesis is scored on the other boxes only.
     """
 
-    def __init__(self, H, pairs, q0, q1, valid0, valid1, conf, index1, classes=None):
+    def __init__(
+        self,
+        H: np.ndarray,
+        pairs: np.ndarray,
+        q0: np.ndarray,
+        q1: np.ndarray,
+        valid0: np.ndarray,
+        valid1: np.ndarray,
+        conf: dict,
+        index1: BoxIndex | None,
+        classes: tuple[np.ndarray, np.ndarray] | None = None,
+    ) -> None:
         self.H, self.gen = H, pairs
         self.args = (q0, q1, conf["iou_threshold"])
         self.valid0, self.valid1, self.index1 = valid0, valid1, index1
@@ -371,7 +383,14 @@ def _local_optimization(
 
 
 def plausible_hypotheses(
-    q0, q1, d0, d1, valid0, valid1, conf, classes=None
+    q0: np.ndarray,
+    q1: np.ndarray,
+    d0: np.ndarray,
+    d1: np.ndarray,
+    valid0: np.ndarray,
+    valid1: np.ndarray,
+    conf: dict,
+    classes: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Box-pair hypotheses of valid (same-class) boxes whose homography is plausible."""
     pairs, H, ok = box_hypotheses(q0, q1, d0, d1, conf["K"], classes)
@@ -400,7 +419,9 @@ def anchor_classes(
     return np.bincount(hc // (int(c.max()) + 1), minlength=n)
 
 
-def _round_candidates(lazy, alive_h, used0, used1, conf) -> tuple[np.ndarray, np.ndarray, tuple]:
+def _round_candidates(
+    lazy: _LazyScores, alive_h: np.ndarray, used0: np.ndarray, used1: np.ndarray, conf: dict
+) -> tuple[np.ndarray, np.ndarray, tuple]:
     """One greedy round: the top alive hypotheses by one-to-one support (then distinct anchor
     classes, then summed IoU), their kept IoU pairs.
 
@@ -426,7 +447,19 @@ def _round_candidates(lazy, alive_h, used0, used1, conf) -> tuple[np.ndarray, np
     return ranked, keep, (hyp, i0, i1, iou)
 
 
-def _best_of_round(ranked, keep, scored, q0, q1, free0, free1, conf, index1, rank, classes=None):
+def _best_of_round(
+    ranked: np.ndarray,
+    keep: np.ndarray,
+    scored: tuple[np.ndarray, ...],
+    q0: np.ndarray,
+    q1: np.ndarray,
+    free0: np.ndarray,
+    free1: np.ndarray,
+    conf: dict,
+    index1: BoxIndex | None,
+    rank: Callable[[list[np.ndarray], list[np.ndarray]], np.ndarray] | None,
+    classes: tuple[np.ndarray, np.ndarray] | None = None,
+) -> tuple[int, tuple[np.ndarray, np.ndarray]]:
     """The winning hypothesis of a greedy round and its box pairs after local optimisation.
 
     The top hypotheses are locally optimised; the largest refined support wins (a facade grid
@@ -479,7 +512,11 @@ def box_classes(objects0: dict, objects1: dict) -> tuple[np.ndarray, np.ndarray]
 
 
 def match_boxes(
-    objects0: dict, objects1: dict, conf: dict | None = None, rank=None, veto=None
+    objects0: dict,
+    objects1: dict,
+    conf: dict | None = None,
+    rank: Callable[[list[np.ndarray], list[np.ndarray]], np.ndarray] | None = None,
+    veto: Callable[[np.ndarray, np.ndarray], bool] | None = None,
 ) -> BoxMatches:
     """Greedy object matching of the paper (Sec. 3.2) with a VP-constrained refit per homography.
 

@@ -13,6 +13,7 @@ from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -33,6 +34,9 @@ from .verify_kernels import (
     shifted_sums,
 )
 
+if TYPE_CHECKING:
+    from .object_matching import BoxMatches
+
 # verification's defaults (keys documented in ``ogul.conf.default_conf``)
 VERIFY_DEFAULTS = stage_defaults("verification")
 
@@ -47,7 +51,7 @@ STATUS_NAMES = {
 
 
 def candidate_diagnostics(
-    cand,
+    cand: BoxMatches,
     status: np.ndarray,
     kept_ids: np.ndarray,
     guided: dict,
@@ -546,7 +550,17 @@ def guided_with_trust(
 class EvidenceRanker:
     """``rank`` callback of ``match_boxes``: the evidence score of locally optimised box sets."""
 
-    def __init__(self, q0, q1, kp0, kp1, sim, conf, ev0=None, ev1=None):
+    def __init__(
+        self,
+        q0: np.ndarray,
+        q1: np.ndarray,
+        kp0: np.ndarray,
+        kp1: np.ndarray,
+        sim: np.ndarray,
+        conf: dict,
+        ev0: ImageEvidence | None = None,
+        ev1: ImageEvidence | None = None,
+    ) -> None:
         self.q0 = np.asarray(q0, np.float64).reshape(-1, 4, 2)
         self.q1 = np.asarray(q1, np.float64).reshape(-1, 4, 2)
         self.args = (kp0, kp1, sim, conf, ev0, ev1)

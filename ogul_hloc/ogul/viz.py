@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import matplotlib.pyplot as plt
 import numpy as np
@@ -11,10 +12,15 @@ from matplotlib.figure import Figure
 
 from ..utils.image import as_rgb
 
+if TYPE_CHECKING:
+    from matplotlib.axes import Axes
+
 SOURCE_COLORS = {1: ("tab:green", "guided"), 2: ("tab:blue", "additional NN"), 0: ("0.5", "other")}
 
 
-def _pair_figure(img0: np.ndarray, img1: np.ndarray, dpi: int = 100, gap: int = 10):
+def _pair_figure(
+    img0: np.ndarray, img1: np.ndarray, dpi: int = 100, gap: int = 10
+) -> tuple[Figure, Axes, float]:
     """One axes with both images side by side; returns (fig, ax, x offset of image 1)."""
     a, b = as_rgb(img0, convert=True), as_rgb(img1, convert=True)
     h = max(a.shape[0], b.shape[0])

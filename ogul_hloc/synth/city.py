@@ -280,7 +280,7 @@ def render_image(
     kind: str,
     index: int,
     night: bool | None = None,
-):
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
     """Render one view -> (RGB uint8, depth, surface id, lit window ids, exposure info).
 
     `kind`/`index` seed the per-image randomness (lit windows, noise); `night` overrides the

@@ -7,6 +7,7 @@ World frame: X, Z horizontal, Y down (gravity). A box-shaped building with two v
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -119,7 +120,7 @@ def render_corner(
 def _draw_face(
     img: np.ndarray,
     plane_id: np.ndarray,
-    project,
+    project: Callable[[np.ndarray], np.ndarray],
     a: np.ndarray,
     fi: int,
     length_m: float,

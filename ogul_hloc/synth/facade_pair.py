@@ -11,7 +11,7 @@ def _unit(x: np.ndarray, axis: int = 0) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=axis, keepdims=True), 1e-12)
 
 
-def _facade_to_image(rng: np.random.Generator, size: tuple[int, int], jitter: float):
+def _facade_to_image(rng: np.random.Generator, size: tuple[int, int], jitter: float) -> np.ndarray:
     """A homography from facade coordinates [0,1]^2 onto most of a (W, H) image."""
     w, h = size
     base = np.array([[0.12, 0.1], [0.88, 0.1], [0.88, 0.9], [0.12, 0.9]]) * [w, h]

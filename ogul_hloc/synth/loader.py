@@ -14,7 +14,7 @@ from scipy.spatial import cKDTree
 from .scene import Plane
 
 
-def intrinsics_matrix(params, convention: str = "hloc") -> np.ndarray:
+def intrinsics_matrix(params: list[float], convention: str = "hloc") -> np.ndarray:
     """3×3 K of PINHOLE params (COLMAP principal point; hloc convention subtracts 0.5)."""
     fx, fy, cx, cy = params
     off = 0.5 if convention == "hloc" else 0.0

@@ -316,7 +316,7 @@ def render_view(
     dimg /= np.sqrt((dimg**2).sum(-1, keepdims=True))
     dflat = dimg.reshape(-1, 3)
 
-    def world_dirs(idx):
+    def world_dirs(idx: np.ndarray) -> np.ndarray:
         return dflat[idx]
 
     if len(sky):

@@ -122,7 +122,7 @@ def box_planes(
     tex: str,
     tpm: float,
     building: int = -1,
-    edges=None,
+    edges: list[int] | None = None,
 ) -> list[Plane]:
     """Vertical planes of an extruded CCW footprint between heights z0 and z1."""
     out = []
@@ -147,7 +147,15 @@ def box_planes(
     return out
 
 
-def _rect(p0, d, l, a, b, lat0, lat1):
+def _rect(
+    p0: np.ndarray,
+    d: np.ndarray,
+    l: np.ndarray,
+    a: float,
+    b: float,
+    lat0: float,
+    lat1: float,
+) -> np.ndarray:
     """CCW rectangle spanning [a, b] along d and [lat0, lat1] along l from p0."""
     pts = [
         p0 + a * d + lat0 * l,
@@ -177,7 +185,7 @@ def make_buildings(conf: dict, rng: np.random.Generator) -> list[Building]:
     blds: list[Building] = []
     segs = street_segments(conf)
 
-    def new_building(fp, front_edge):
+    def new_building(fp: np.ndarray, front_edge: int) -> None:
         nst = int(rng.integers(conf["storeys"][0], conf["storeys"][1] + 1))
         gf = rng.uniform(3.6, 4.4)
         up = rng.uniform(2.8, 3.4)
@@ -331,7 +339,7 @@ def look_rotation(forward: np.ndarray, roll: float = 0.0) -> np.ndarray:
     return Rz @ R
 
 
-def _path_point(segs, s):
+def _path_point(segs: list[tuple[np.ndarray, float, float]], s: float) -> tuple[np.ndarray, float]:
     for p0, th, length in segs:
         if s <= length:
             return p0 + s * np.array([np.cos(th), np.sin(th)]), th

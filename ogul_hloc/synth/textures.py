@@ -80,7 +80,9 @@ def _grid(h: int, w: int, tpm: float) -> tuple[np.ndarray, np.ndarray]:
     return um, vm
 
 
-def _rect_slices(u0, v0, u1, v1, tpm, h, w):
+def _rect_slices(
+    u0: float, v0: float, u1: float, v1: float, tpm: float, h: int, w: int
+) -> tuple[slice, slice]:
     """Texel slices covering a metric rectangle (texel centres inside)."""
     c0 = int(np.clip(np.ceil(u0 * tpm - 0.5), 0, w))
     c1 = int(np.clip(np.ceil(u1 * tpm - 0.5), 0, w))
@@ -99,7 +101,7 @@ def _bond(
     tpm: float,
     rng: np.random.Generator,
     sigma: float,
-):
+) -> tuple[np.ndarray, np.ndarray]:
     """Running-bond masonry: per-unit colour offsets (h, w) and joint coverage (h, w)."""
     row = np.floor(vm[:, 0] / course).astype(np.int64)  # (h,)
     odd = (row % 2).astype(bool)
@@ -117,7 +119,12 @@ def _bond(
 
 
 def wall_albedo(
-    material: str, colour, h: int, w: int, tpm: float, rng: np.random.Generator
+    material: str,
+    colour: tuple[int, int, int],
+    h: int,
+    w: int,
+    tpm: float,
+    rng: np.random.Generator,
 ) -> np.ndarray:
     """Wall albedo (float32 0..1 sRGB-encoded) for brick / plaster / stone."""
     um, vm = _grid(h, w, tpm)
@@ -168,10 +175,10 @@ def facade_texture(
     rng: np.random.Generator,
     storeys: list[float],
     material: str,
-    colour,
+    colour: tuple[int, int, int],
     with_ground_floor: bool = True,
     window_density: float = 1.0,
-):
+) -> tuple[np.ndarray, np.ndarray, list[WindowSpec]]:
     """Facade albedo/pattern/window-id textures and its window list.
 
     Returns (rgba uint8 (H,W,4): sRGB albedo + interior pattern, winid int16 (H,W) local window
@@ -188,7 +195,7 @@ def facade_texture(
     levels = np.cumsum([0.0] + list(storeys))  # heights of floor lines above ground
     top = height_m
 
-    def v_of(z):
+    def v_of(z: float) -> float:
         return top - z
 
     # cornices between storeys
@@ -206,7 +213,15 @@ def facade_texture(
     frame_t = rng.uniform(0.06, 0.1)
     muntin = rng.random() < 0.6
 
-    def draw_window(u0, v0, u1, v1, kind, sill=True, mullions=muntin):
+    def draw_window(
+        u0: float,
+        v0: float,
+        u1: float,
+        v1: float,
+        kind: str,
+        sill: bool = True,
+        mullions: bool = muntin,
+    ) -> None:
         wid = len(windows)
         windows.append(WindowSpec(u0, v0, u1, v1, frame_t, kind))
         rs, cs = _rect_slices(u0, v0, u1, v1, tpm, h, w)
@@ -312,7 +327,9 @@ def ground_tile(n: int, tpm: float, rng: np.random.Generator) -> np.ndarray:
     return (rgba * 255 + 0.5).astype(np.uint8)
 
 
-def metal_texture(h: int, w: int, rng: np.random.Generator, colour=(60, 65, 60)) -> np.ndarray:
+def metal_texture(
+    h: int, w: int, rng: np.random.Generator, colour: tuple[int, int, int] = (60, 65, 60)
+) -> np.ndarray:
     """Painted metal (poles, lamp heads), rgba uint8."""
     n = value_noise((h, w), rng, cell=8, octaves=3)
     alb = np.asarray(colour, np.float32)[None, None] / 255 * (1 + 0.15 * n[..., None])

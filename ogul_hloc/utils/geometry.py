@@ -22,7 +22,9 @@ def calibration_matrix(camera: pycolmap.Camera) -> np.ndarray:
     return K
 
 
-def relative_pose(cam0_from_world: pycolmap.Rigid3d, cam1_from_world: pycolmap.Rigid3d):
+def relative_pose(
+    cam0_from_world: pycolmap.Rigid3d, cam1_from_world: pycolmap.Rigid3d
+) -> tuple[np.ndarray, np.ndarray]:
     """(R, t) of camera 1 from camera 0."""
     T0 = np.eye(4)
     T0[:3] = cam0_from_world.matrix()
@@ -32,7 +34,9 @@ def relative_pose(cam0_from_world: pycolmap.Rigid3d, cam1_from_world: pycolmap.R
     return T[:3, :3], T[:3, 3]
 
 
-def fundamental_from_poses(K0, K1, R, t) -> np.ndarray:
+def fundamental_from_poses(
+    K0: np.ndarray, K1: np.ndarray, R: np.ndarray, t: np.ndarray
+) -> np.ndarray:
     """F with x1ᵀ F x0 = 0 for the relative pose (R, t) of camera 1 from camera 0."""
     E = skew(t) @ R
     return np.linalg.inv(K1).T @ E @ np.linalg.inv(K0)
@@ -52,7 +56,9 @@ def max_epipolar_distance(F: np.ndarray, p0: np.ndarray, p1: np.ndarray) -> np.n
     return np.maximum(d0, d1)
 
 
-def rotation_translation_error(R_est, t_est, R_gt, t_gt) -> tuple[float, float]:
+def rotation_translation_error(
+    R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray
+) -> tuple[float, float]:
     """Camera-centre distance (m) and rotation angle (deg) between two world-to-camera poses."""
     c_est = -R_est.T @ t_est
     c_gt = -R_gt.T @ t_gt

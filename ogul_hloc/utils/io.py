@@ -332,7 +332,9 @@ def _get_group(f: Any, name: str, what: str) -> Any:
     return f[name]
 
 
-def get_keypoints(path: str | Path, name: str, return_uncertainty: bool = False):
+def get_keypoints(
+    path: str | Path, name: str, return_uncertainty: bool = False
+) -> np.ndarray | tuple[np.ndarray, float | None]:
     """Keypoints (N×2, hloc convention) of one image."""
     with StoreReader(path) as f:
         grp = _get_group(f, name, "features")
@@ -447,7 +449,9 @@ def write_matches(
     write_group(path, key, data, {**names, **(attrs or {})})
 
 
-def matches_to_matches0(matches: np.ndarray, scores: np.ndarray, n0: int):
+def matches_to_matches0(
+    matches: np.ndarray, scores: np.ndarray, n0: int
+) -> tuple[np.ndarray, np.ndarray]:
     """Convert M×2 index pairs to hloc's matches0 (N0, -1 for unmatched) and scores."""
     matches0 = -np.ones(n0, np.int32)
     scores0 = np.zeros(n0, np.float32)
@@ -550,8 +554,17 @@ def json_attr(value: Any) -> str:
 
 
 def _finite_objects(
-    name, quads, scores, sources, descriptors, box_vps, box_plane, vps, kinds, box_class
-):
+    name: str,
+    quads: np.ndarray,
+    scores: np.ndarray,
+    sources: np.ndarray,
+    descriptors: np.ndarray,
+    box_vps: np.ndarray,
+    box_plane: np.ndarray,
+    vps: np.ndarray,
+    kinds: np.ndarray,
+    box_class: np.ndarray,
+) -> tuple[np.ndarray, ...]:
     """Drop boxes and VPs holding NaN/Inf (warnings count them; box VP ids follow the VPs)."""
     m = len(quads)
     ok = np.isfinite(quads).all((1, 2)) & np.isfinite(scores) & np.isfinite(descriptors).all(0)

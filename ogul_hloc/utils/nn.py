@@ -7,7 +7,9 @@ import torch
 from .nn_kernels import top2_of_blocks
 
 
-def find_nn(sim: torch.Tensor, ratio_thresh: float | None, distance_thresh: float | None):
+def find_nn(
+    sim: torch.Tensor, ratio_thresh: float | None, distance_thresh: float | None
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Best match per row of a similarity matrix, with optional ratio and distance tests."""
     n0, n1 = sim.shape
     if n0 == 0 or n1 == 0:
@@ -32,14 +34,18 @@ def mutual_check(m0: torch.Tensor, m1: torch.Tensor) -> torch.Tensor:
     return torch.where(valid & (back == inds0), m0, torch.full_like(m0, -1))
 
 
-def _compiled(device: torch.device, dtype: torch.dtype, shape, grad: bool, k: int = 2) -> bool:
+def _compiled(
+    device: torch.device, dtype: torch.dtype, shape: tuple[int, ...], grad: bool, k: int = 2
+) -> bool:
     """Whether the compiled single-pass top-2 takes a similarity matrix of this device, dtype
     and shape (CPU, float32, k = 2, at least 2 x 2, no autograd); otherwise torch's top-k does."""
     cpu32 = device.type == "cpu" and dtype == torch.float32
     return k == 2 and cpu32 and min(shape) >= 2 and not grad
 
 
-def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
+def _blockwise_top2(
+    d0: torch.Tensor, d1: torch.Tensor, block: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Top-2 similarities/indices per row and per column of d0ᵀd1, in row blocks."""
     n0, n1 = d0.shape[1], d1.shape[1]
     k = min(2, n1)
@@ -68,12 +74,14 @@ def _blockwise_top2(d0: torch.Tensor, d1: torch.Tensor, block: int):
     return row_s, row_i, col_s.t(), col_i.t()
 
 
-def top2(sim: torch.Tensor):
+def top2(sim: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Top-2 similarities/indices per row and per column of a precomputed similarity matrix."""
     return topk_rows_cols(sim, 2)
 
 
-def topk_rows_cols(sim: torch.Tensor, k: int):
+def topk_rows_cols(
+    sim: torch.Tensor, k: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Sorted top-k similarities/indices per row (N0, k) and per column (N1, k) of a matrix.
 
     On the CPU at k = 2 one compiled pass makes both (``nn_kernels``; exact ties: the lower
@@ -88,7 +96,12 @@ def topk_rows_cols(sim: torch.Tensor, k: int):
     return row_s, row_i, col_s, col_i
 
 
-def select_matches(sim_nn, ind_nn, ratio_thresh, distance_thresh):
+def select_matches(
+    sim_nn: torch.Tensor,
+    ind_nn: torch.Tensor,
+    ratio_thresh: float | None,
+    distance_thresh: float | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Matches and scores from each row's top-1/top-2 (N, k) similarities and indices."""
     n = sim_nn.shape[0]
     dist_nn = (2 * (1 - sim_nn)).clamp(min=0).sqrt()

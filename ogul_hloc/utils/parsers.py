@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 from collections import defaultdict
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +15,7 @@ class ParseError(ValueError):
     """A text input file is malformed; the message names the file and line."""
 
 
-def _lines(path: Path):
+def _lines(path: Path) -> Iterator[tuple[int, str]]:
     with open(path) as f:
         for lineno, raw in enumerate(f, start=1):
             line = raw.strip()
@@ -63,7 +64,9 @@ def write_pairs(path: str | Path, pairs: list[tuple[str, str]]) -> Path:
     return path
 
 
-def parse_image_list(path: str | Path, with_intrinsics: bool = False):
+def parse_image_list(
+    path: str | Path, with_intrinsics: bool = False
+) -> list[str] | list[tuple[str, pycolmap.Camera]]:
     """Read an image list; with intrinsics each line is 'name MODEL W H params...'."""
     path = Path(path)
     if not path.exists():
@@ -87,7 +90,9 @@ def parse_image_list(path: str | Path, with_intrinsics: bool = False):
     return images
 
 
-def write_queries_with_intrinsics(path: str | Path, queries: list[tuple[str, pycolmap.Camera]]):
+def write_queries_with_intrinsics(
+    path: str | Path, queries: list[tuple[str, pycolmap.Camera]]
+) -> Path:
     """Write 'name MODEL W H params...' lines."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -30,7 +30,7 @@ import struct
 import time
 import uuid
 import zlib
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, KeysView, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -310,7 +310,7 @@ class MemGroup:
     def __getitem__(self, key: str) -> np.ndarray:
         return self._datasets[key]
 
-    def keys(self):
+    def keys(self) -> KeysView[str]:
         """Dataset names."""
         return self._datasets.keys()
 
@@ -494,6 +494,7 @@ class StoreLock:
         self.path, self.store, self.wait_s, self.fd = lock_path(store), store, wait_s, None
 
     def acquire(self) -> None:
+        """Take the lock, waiting up to wait_s (then StoreLocked)."""
         deadline = time.monotonic() + max(self.wait_s, 0.0)
         while True:
             fd = os.open(str(self.path), os.O_RDWR | os.O_CREAT, 0o644)
@@ -528,6 +529,7 @@ class StoreLock:
         )
 
     def release(self) -> None:
+        """Remove the lock file and release the lock; no-op if not held."""
         if self.fd is None:
             return
         with contextlib.suppress(OSError):

@@ -15,6 +15,10 @@ import io
 import os
 import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from kornia.feature import ALIKED
 
 WEIGHTS_DIR_ENV = "OGUL_WEIGHTS_DIR"
 ALIKED_MODELS = ("aliked-t16", "aliked-n16", "aliked-n16rot", "aliked-n32")
@@ -56,7 +60,7 @@ def weights_file(kind: str, filename: str, weights: str | Path | None = None) ->
     return path
 
 
-def load_aliked(model_name: str, weights: str | Path | None = None, **kwargs):
+def load_aliked(model_name: str, weights: str | Path | None = None, **kwargs) -> ALIKED:
     """kornia's ALIKED in eval mode, from a local file when one is given or configured, else
     downloaded by kornia's pretrained loader."""
     import torch
