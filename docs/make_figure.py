@@ -25,6 +25,7 @@ import io as bytes_io
 import sys
 import tempfile
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import h5py
 import matplotlib
@@ -42,6 +43,9 @@ from ogul_hloc.benchmarks.wxbs import method_stage_confs  # noqa: E402
 from ogul_hloc.ogul.viz import plot_box_matches, plot_matches  # noqa: E402
 from ogul_hloc.utils.io import find_pair, get_keypoints, read_image, read_objects  # noqa: E402
 from ogul_hloc.utils.parsers import write_pairs  # noqa: E402
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
 
 DEFAULT_OUT = ROOT / "docs" / "images" / "ogul-night-day.jpg"
 
@@ -68,7 +72,7 @@ def match_pair(root: Path, a: str, b: str, weights_dir: Path | None, work: Path)
     }
 
 
-def figure_array(fig) -> np.ndarray:
+def figure_array(fig: Figure) -> np.ndarray:
     """A matplotlib figure rendered to an RGB array (then closed)."""
     buf = bytes_io.BytesIO()
     fig.savefig(buf, format="png", dpi=80, bbox_inches="tight")

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -62,7 +64,7 @@ class FrozenAlikedNet(nn.Module):
         return self.head(y)
 
 
-def time_it(fn, n: int = 3) -> float:
+def time_it(fn: Callable[[], Any], n: int = 3) -> float:
     """Median seconds of n calls (after one warm-up)."""
     fn()
     ts = []
@@ -100,7 +102,7 @@ def main() -> None:
         if name == "frozen-aliked":
             m.aliked.eval()
 
-        def step(m=m, opt=opt):
+        def step(m: nn.Module = m, opt: torch.optim.Optimizer = opt) -> None:
             loss = loss_fn(m(batch["image"]), batch)["total"]
             opt.zero_grad()
             loss.backward()

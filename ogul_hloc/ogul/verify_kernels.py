@@ -25,11 +25,11 @@ _FIRST_CALL_S: list[float] = []  # seconds of this process's first call (compile
 
 
 @intrinsic
-def fma32(typingctx, a, b, c):  # numba intrinsic: typing context and argument types
+def fma32(typingctx, a, b, c):  # noqa: ANN001, ANN201 (numba intrinsic: typing context, argument types)
     """a·b + c in float32 with one rounding (LLVM's fma)."""
     sig = types.float32(types.float32, types.float32, types.float32)
 
-    def codegen(context, builder, signature, args):
+    def codegen(context, builder, signature, args):  # noqa: ANN001, ANN202 (LLVM code generation)
         return builder.fma(*args)
 
     return sig, codegen
