@@ -636,3 +636,40 @@ def test_pseudo_labels_add_a_teachers_windows_to_incomplete_crops_only(tmp_path)
         res = resume_path(tmp_path / out)
         train([lmf], tmp_path / out, resume=res, batch=2, crop=96, teacher=tmp_path / "t.pt")
         assert torch.load(res, weights_only=False)["pseudo"] == want
+
+
+def test_frozen_aliked_trains_its_head_only_and_loads_as_a_detector(tmp_path, shared):
+    """A detector on ALIKED's frozen blocks: two training steps change its neck and head and
+    leave every backbone tensor (weights and batch-norm statistics) equal to ALIKED's file; its
+    checkpoint loads as a detector whose output map is the trained model's (fp16 weights)."""
+    from ogul_hloc.detection.model import FrozenAlikedNet
+
+    w = shared("weights", "aliked", "aliked-n16.pth")
+    cfg = {"arch": "aliked-frozen", "model_name": "aliked-n16", "neck": 16}
+    fresh, meta = initial_model(None, cfg, None, backbone_weights=w)
+    assert isinstance(fresh, FrozenAlikedNet) and meta["backbone_weights"] == str(w)
+    out = tmp_path / "fz.pt"
+    train(tiny_facades(), out, max_steps=2, batch=2, crop=96, config=cfg, backbone_weights=w)
+    state = torch.load(resume_path(out), weights_only=False)
+    ref = torch.load(w, weights_only=True)
+    blocks = {k: v for k, v in ref.items() if k.split(".")[0] in FrozenAlikedNet.BLOCKS}
+    assert blocks and all(
+        torch.equal(state["model"][f"backbone.{k}"], v) for k, v in blocks.items()
+    )
+    start = fresh.state_dict()
+    moved = [k for k in start if not k.startswith("backbone.") and start[k].is_floating_point()
+             and not torch.equal(start[k], state["model"][k])]  # fmt: skip
+    assert any(k.startswith("head.") for k in moved) and any(
+        k.startswith("lateral.") for k in moved
+    )
+    det = WindowDetector.from_file(out)
+    assert isinstance(det.model, FrozenAlikedNet) and not det.model.backbone.training
+    model = build_model(torch.load(out, weights_only=False)["config"])
+    sd = torch.load(out, weights_only=False)["state_dict"]
+    model.load_state_dict({k: v.float() for k, v in sd.items()})
+    x = torch.rand(1, 3, 96, 128)
+    with torch.no_grad():
+        torch.testing.assert_close(det.model(x), model.eval()(x), atol=1e-4, rtol=1e-4)
+    img, _ = render_facade(0, (160, 200), rows=2, cols=3)
+    boxes, scores = detect(img, det, scales=(1.0,), score_threshold=0.0)
+    assert len(boxes) == len(scores) > 0 and np.isfinite(np.asarray(boxes)).all()

@@ -85,3 +85,22 @@ def test_labelmefacades_terms_pass_to_weights_trained_on_it_or_from_it():
     assert "non-commercial" in from_lmf and "from weights trained on LabelMeFacade" in from_lmf
     spb = weights_licence(["spb"])
     assert "non-commercial" not in weights_licence(["spb"], spb)
+
+
+def test_frozen_aliked_trains_from_the_command_line_and_refuses_a_warm_start(tmp_path, shared):
+    """``--frozen-aliked W`` trains a fresh model on ALIKED's blocks (its config in the
+    checkpoint); with ``--init`` it is refused before any data are read (one line, status 2)."""
+    spb = shared("data", "spb-facades")
+    w = shared("weights", "aliked", "aliked-n16.pth")
+    common = ["--spb", spb, "--batch", 2, "--crop", 96, "--max-images", 2, "--no-calibrate"]
+    r = _train(*common, "--frozen-aliked", w, "--steps", 1, "--out", tmp_path / "f.pt",
+               cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    ckpt = torch.load(tmp_path / "f.pt", map_location="cpu", weights_only=False)
+    assert ckpt["config"] == {"arch": "aliked-frozen", "model_name": "aliked-n16", "neck": 64}
+    assert ckpt["meta"]["backbone_weights"] == str(w) and ckpt["meta"]["steps"] == 1
+    r = _train(*common, "--frozen-aliked", w, "--init", tmp_path / "f.pt", "--steps", 1,
+               "--out", tmp_path / "g.pt", cwd=tmp_path)  # fmt: skip
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert "--frozen-aliked" in r.stderr and "--init" in r.stderr
+    assert not list(tmp_path.glob("g*"))

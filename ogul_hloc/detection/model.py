@@ -7,6 +7,8 @@ the sub-cell centre offset (2 channels, in cells), shared by the classes.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -82,10 +84,75 @@ class WindowNet(nn.Module):
         return self.head(y)
 
 
-def build_model(config: dict | None = None) -> WindowNet:
-    """WindowNet from a config dict (as stored in checkpoints) or the default."""
+class FrozenAlikedNet(nn.Module):
+    """ALIKED's first four blocks, pretrained and frozen, under a small trained neck and head.
+
+    Block features at strides 2 (pooled to 4), 8 and 32 are projected to ``neck`` channels,
+    summed at stride 4 and decoded by WindowNet's head layout (C heat logits, log w, log h,
+    dx, dy). The backbone starts random: ``load_backbone`` reads ALIKED's weights, and a
+    checkpoint holds them with the rest.
+    """
+
+    BLOCKS = ("block1", "block2", "block3", "block4")
+
+    def __init__(self, model_name: str = "aliked-n16", neck: int = 64, n_classes: int = 1):
+        super().__init__()
+        import sys
+
+        import kornia.feature as KF
+
+        aliked = KF.ALIKED(model_name)
+        self.n_classes = int(n_classes)
+        self.config = {"arch": "aliked-frozen", "model_name": model_name, "neck": int(neck)}
+        if self.n_classes != 1:
+            self.config["n_classes"] = self.n_classes
+        self.backbone = nn.ModuleDict({b: getattr(aliked, b) for b in self.BLOCKS})
+        self.pool2, self.pool4 = aliked.pool2, aliked.pool4
+        self.backbone.requires_grad_(False)
+        _, c2, c3, c4 = sys.modules[KF.ALIKED.__module__]._ALIKED_CFGS[model_name][:4]
+        self.lateral = nn.ModuleList([nn.Conv2d(c, neck, 1) for c in (c2, c3, c4)])
+        self.head = nn.Sequential(
+            conv_bn(neck, neck), conv_bn(neck, neck), nn.Conv2d(neck, self.n_classes + 4, 1)
+        )
+        nn.init.constant_(self.head[-1].bias, 0.0)
+        with torch.no_grad():
+            self.head[-1].bias[: self.n_classes] = -4.6
+
+    def load_backbone(self, path: str | Path) -> None:
+        """ALIKED's pretrained weights (a kornia / ALIKED ``.pth``) into the four blocks."""
+        sd = torch.load(path, map_location="cpu", weights_only=True)
+        own = {k: v for k, v in sd.items() if k.split(".")[0] in self.BLOCKS}
+        self.backbone.load_state_dict(own)
+
+    def train(self, mode: bool = True) -> FrozenAlikedNet:
+        """Train the neck and head; the backbone's batch norms stay in eval mode."""
+        super().train(mode)
+        self.backbone.eval()
+        return self
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(B,3,H,W) in [0,1] -> (B,C+4,H/4,W/4): C heat logits, log w, log h, dx, dy."""
+        b = self.backbone
+        with torch.no_grad():
+            x2 = b["block2"](self.pool2(b["block1"](x)))
+            x3 = b["block3"](self.pool4(x2))
+            x4 = b["block4"](self.pool4(x3))
+        size = (x.shape[-2] // STRIDE, x.shape[-1] // STRIDE)
+        y = F.avg_pool2d(self.lateral[0](x2), 2)[..., : size[0], : size[1]]
+        for lat, f in zip(self.lateral[1:], (x3, x4)):
+            y = y + F.interpolate(lat(f), size=y.shape[-2:], mode="bilinear", align_corners=False)
+        return self.head(y)
+
+
+def build_model(config: dict | None = None) -> nn.Module:
+    """WindowNet (or, with ``arch: aliked-frozen``, a ``FrozenAlikedNet``) from a config dict
+    (as stored in checkpoints) or the default."""
     if not config:
         return WindowNet()
+    if config.get("arch") == "aliked-frozen":
+        return FrozenAlikedNet(
+            config["model_name"], int(config["neck"]), int(config.get("n_classes", 1))
+        )
     return WindowNet(
         tuple(config["widths"]),
         tuple(config["blocks"]),

@@ -707,17 +707,26 @@ def weights_licence(train_sets: list[str], init_licence: str | None = None) -> s
 
 
 def initial_model(
-    init: Path | None, config: dict | None, meta_extra: dict | None, n_classes: int = 1
+    init: Path | None,
+    config: dict | None,
+    meta_extra: dict | None,
+    n_classes: int = 1,
+    backbone_weights: Path | None = None,
 ) -> tuple[torch.nn.Module, dict]:
     """A fresh WindowNet, or the weights of an earlier checkpoint (recorded in the meta).
 
     A single-class (window) checkpoint warm-starts a multi-class one: the window heatmap and
-    box channels are copied, the other class channels start fresh."""
+    box channels are copied, the other class channels start fresh. A fresh model with a
+    pretrained backbone (``arch: aliked-frozen``) reads it from ``backbone_weights``."""
     if init is None:
         cfg = dict(config or DEFAULT_CONFIG)
         if n_classes != 1:
             cfg["n_classes"] = n_classes
-        return build_model(cfg), dict(meta_extra or {})
+        model = build_model(cfg)
+        if backbone_weights is not None:
+            model.load_backbone(backbone_weights)
+            meta_extra = {**(meta_extra or {}), "backbone_weights": str(backbone_weights)}
+        return model, dict(meta_extra or {})
     ckpt = torch.load(init, map_location="cpu", weights_only=False)
     cfg = dict(ckpt.get("config") or DEFAULT_CONFIG)
     old_nc = int(cfg.get("n_classes", 1))
@@ -728,7 +737,8 @@ def initial_model(
     sd = {k: v.float() for k, v in ckpt["state_dict"].items()}
     if old_nc != n_classes:
         fresh = model.state_dict()
-        for key in ("head.1.weight", "head.1.bias"):
+        last = f"head.{len(model.head) - 1}"
+        for key in (f"{last}.weight", f"{last}.bias"):
             old, new = sd[key], fresh[key].clone()
             k = min(old_nc, n_classes)
             new[:k] = old[:k]
@@ -788,6 +798,7 @@ def train(
     sample_p: np.ndarray | None = None,
     teacher: Path | None = None,
     pseudo_threshold: float | None = None,
+    backbone_weights: Path | None = None,
 ) -> dict:
     """Train for `minutes` wall clock (or `max_steps`), checkpointing EMA weights to `out`.
 
@@ -803,6 +814,8 @@ def train(
     one (``resumed_night``: given options that differ are refused, InputError). ``teacher``
     (a checkpoint) labels the windows that incomplete labels miss (``PseudoLabels``, at
     ``pseudo_threshold``; None: the teacher's own); a resumed run keeps its state's teacher.
+    ``config`` chooses a fresh model's architecture (``model.build_model``); one with a
+    pretrained backbone reads it from ``backbone_weights``.
     """
     classes = list(classes or ["window"])
     n_classes = len(classes) if classes != ["window"] else 1
@@ -829,7 +842,7 @@ def train(
                     state["elapsed_s"] / 60)  # fmt: skip
     else:
         night = night or NightRendering()
-        model, meta_extra = initial_model(init, config, meta_extra, n_classes)
+        model, meta_extra = initial_model(init, config, meta_extra, n_classes, backbone_weights)
     model.to(dev)
     pseudo, pseudo_state = None, None
     if teacher is not None:
@@ -837,9 +850,12 @@ def train(
         pseudo_state = {"teacher": str(teacher), "threshold": pseudo.threshold}
         logger.info("Pseudo-labels of incomplete crops: %s at %.3f", teacher, pseudo.threshold)
     nparam = sum(p.numel() for p in model.parameters())
-    logger.info("WindowNet %s, %.2f M params, classes %s, on %s", model.config, nparam / 1e6,
+    logger.info("%s %s, %.2f M params, classes %s, on %s", type(model).__name__, model.config,
+                nparam / 1e6,
                 classes, dev)  # fmt: skip
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    opt = torch.optim.AdamW(
+        [p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=1e-4
+    )
     ema = EMA(model)
     budget = minutes * 60.0
     t0 = last_ckpt = time.time()
@@ -1150,6 +1166,13 @@ def main(argv: list[str] | None = None) -> None:
     )
     ap.add_argument("--init", type=Path, default=None, help="continue from this checkpoint")
     ap.add_argument(
+        "--frozen-aliked",
+        type=Path,
+        default=None,
+        help="ALIKED weights (.pth, e.g. aliked-n16.pth): a fresh model on ALIKED's frozen "
+        "blocks with a trained neck and head, instead of WindowNet",
+    )
+    ap.add_argument(
         "--pseudo-teacher",
         type=Path,
         default=None,
@@ -1205,11 +1228,13 @@ def _run(args: argparse.Namespace) -> None:
         raise ValueError(f"--classes must be a prefix of {','.join(BOX_CLASSES)}")
     for flag, path in (("--data", args.data), ("--spb", args.spb), ("--init", args.init),
                        ("--resume", args.resume), ("--split", args.split),
-                       ("--pseudo-teacher", args.pseudo_teacher)):  # fmt: skip
+                       ("--pseudo-teacher", args.pseudo_teacher),
+                       ("--frozen-aliked", args.frozen_aliked)):  # fmt: skip
         if path is not None and not Path(path).exists():
             raise FileNotFoundError(f"{flag} {path}: no such file or folder")
     night = night_from_args(args) if not args.calibrate_only else None
-    if args.spb is not None or classes != ["window"] or args.resume is not None:
+    fresh = frozen_aliked(args)  # (checked before any data are loaded)
+    if args.spb is not None or classes != ["window"] or args.resume is not None or fresh:
         _main_multi(args, classes, night)
         return
     if args.data is None:
@@ -1227,6 +1252,18 @@ def _run(args: argparse.Namespace) -> None:
     if not args.no_calibrate:
         out_json = args.out.with_suffix(".val.json")
         calibrate(args.out, args.data, split["val"], out_json, args.beta, flips)
+
+
+def frozen_aliked(args: argparse.Namespace) -> dict:
+    """``train``'s config and backbone weights for ``--frozen-aliked W`` (none without it)."""
+    w = args.frozen_aliked
+    if w is None:
+        return {}
+    if args.init is not None or args.resume is not None:
+        raise ValueError("--frozen-aliked starts a fresh model: drop --init / --resume")
+    name = Path(w).stem
+    cfg = {"arch": "aliked-frozen", "model_name": name, "neck": 64}
+    return {"config": cfg, "backbone_weights": Path(w)}
 
 
 def deadline_epoch(hhmm: str | None) -> float | None:
@@ -1272,6 +1309,7 @@ def _main_multi(
             stop_step=args.stop_step,
             deadline=deadline_epoch(args.until), device=args.device, night=night,
             sample_p=sample_p, teacher=args.pseudo_teacher, pseudo_threshold=args.pseudo_threshold,
+            **frozen_aliked(args),
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
