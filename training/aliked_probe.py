@@ -15,53 +15,10 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
-from ogul_hloc.detection.model import STRIDE, build_model, conv_bn
+from ogul_hloc.detection.model import FrozenAlikedNet, build_model
 from ogul_hloc.detection.train import DEFAULT_CONFIG, loss_fn, make_batch
-
-
-class FrozenAlikedNet(nn.Module):
-    """ALIKED blocks 1-4 (frozen, eval) -> features at strides 4 (block2 pooled), 8, 32 fused
-    at stride 4 by a small trainable neck and the WindowNet head (C heat + 4 box channels)."""
-
-    def __init__(self, weights: Path, model_name: str, n_classes: int = 4, neck: int = 48):
-        super().__init__()
-        import kornia.feature as KF
-
-        self.aliked = KF.ALIKED(model_name)
-        self.aliked.load_state_dict(torch.load(weights, map_location="cpu"))
-        self.aliked.eval().requires_grad_(False)
-        import sys
-
-        cfgs = sys.modules[KF.ALIKED.__module__]._ALIKED_CFGS
-        _, c2, c3, c4 = cfgs[model_name][:4]
-        self.lat = nn.ModuleList([nn.Conv2d(c, neck, 1) for c in (c2, c3, c4)])
-        self.head = nn.Sequential(conv_bn(neck, neck), conv_bn(neck, neck),
-                                  nn.Conv2d(neck, n_classes + 4, 1))  # fmt: skip
-        with torch.no_grad():
-            self.head[-1].bias.zero_()
-            self.head[-1].bias[:n_classes] = -4.6
-
-    @torch.no_grad()
-    def features(self, x: torch.Tensor) -> list[torch.Tensor]:
-        """Frozen ALIKED block features at strides 2, 8, 32."""
-        a = self.aliked
-        x1 = a.block1(x)
-        x2 = a.block2(a.pool2(x1))
-        x3 = a.block3(a.pool4(x2))
-        x4 = a.block4(a.pool4(x3))
-        return [x2, x3, x4]
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """(B,3,H,W) in [0,1] -> (B,C+4,H/4,W/4)."""
-        x2, x3, x4 = self.features(x)
-        size = (x.shape[-2] // STRIDE, x.shape[-1] // STRIDE)
-        y = F.avg_pool2d(self.lat[0](x2), 2)
-        y = y + F.interpolate(self.lat[1](x3), size=size, mode="bilinear", align_corners=False)
-        y = y + F.interpolate(self.lat[2](x4), size=size, mode="bilinear", align_corners=False)
-        return self.head(y)
 
 
 def time_it(fn: Callable[[], Any], n: int = 3) -> float:
@@ -84,7 +41,8 @@ def main() -> None:
     ap.add_argument("--crop", type=int, default=256)
     a = ap.parse_args()
     torch.set_num_threads(1)
-    fz = FrozenAlikedNet(a.weights, a.model_name)
+    fz = FrozenAlikedNet(a.model_name, neck=48, n_classes=4)
+    fz.load_backbone(a.weights)
     wn = build_model({**DEFAULT_CONFIG, "n_classes": 4})
     n_train = sum(p.numel() for p in fz.parameters() if p.requires_grad)
     print(f"frozen-ALIKED trainable params {n_train / 1e6:.2f} M; WindowNet "
@@ -98,9 +56,7 @@ def main() -> None:
     for name, m in (("windownet", wn), ("frozen-aliked", fz)):
         params = [p for p in m.parameters() if p.requires_grad]
         opt = torch.optim.AdamW(params, lr=1e-3)
-        m.train()
-        if name == "frozen-aliked":
-            m.aliked.eval()
+        m.train()  # (FrozenAlikedNet keeps its backbone in eval mode)
 
         def step(m: nn.Module = m, opt: torch.optim.Optimizer = opt) -> None:
             loss = loss_fn(m(batch["image"]), batch)["total"]

@@ -97,8 +97,6 @@ class FrozenAlikedNet(nn.Module):
 
     def __init__(self, model_name: str = "aliked-n16", neck: int = 64, n_classes: int = 1):
         super().__init__()
-        import sys
-
         import kornia.feature as KF
 
         aliked = KF.ALIKED(model_name)
@@ -109,8 +107,8 @@ class FrozenAlikedNet(nn.Module):
         self.backbone = nn.ModuleDict({b: getattr(aliked, b) for b in self.BLOCKS})
         self.pool2, self.pool4 = aliked.pool2, aliked.pool4
         self.backbone.requires_grad_(False)
-        _, c2, c3, c4 = sys.modules[KF.ALIKED.__module__]._ALIKED_CFGS[model_name][:4]
-        self.lateral = nn.ModuleList([nn.Conv2d(c, neck, 1) for c in (c2, c3, c4)])
+        widths = [self.backbone[b].bn2.num_features for b in self.BLOCKS[1:]]
+        self.lateral = nn.ModuleList([nn.Conv2d(c, neck, 1) for c in widths])
         self.head = nn.Sequential(
             conv_bn(neck, neck), conv_bn(neck, neck), nn.Conv2d(neck, self.n_classes + 4, 1)
         )

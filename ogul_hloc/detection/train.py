@@ -851,8 +851,7 @@ def train(
         logger.info("Pseudo-labels of incomplete crops: %s at %.3f", teacher, pseudo.threshold)
     nparam = sum(p.numel() for p in model.parameters())
     logger.info("%s %s, %.2f M params, classes %s, on %s", type(model).__name__, model.config,
-                nparam / 1e6,
-                classes, dev)  # fmt: skip
+                nparam / 1e6, classes, dev)  # fmt: skip
     opt = torch.optim.AdamW(
         [p for p in model.parameters() if p.requires_grad], lr=lr, weight_decay=1e-4
     )
@@ -1235,7 +1234,7 @@ def _run(args: argparse.Namespace) -> None:
     night = night_from_args(args) if not args.calibrate_only else None
     fresh = frozen_aliked(args)  # (checked before any data are loaded)
     if args.spb is not None or classes != ["window"] or args.resume is not None or fresh:
-        _main_multi(args, classes, night)
+        _main_multi(args, classes, night, fresh)
         return
     if args.data is None:
         raise ValueError("--data (LabelMeFacade root) is required")
@@ -1281,9 +1280,13 @@ def deadline_epoch(hhmm: str | None) -> float | None:
 
 
 def _main_multi(
-    args: argparse.Namespace, classes: list[str], night: NightRendering | None = None
+    args: argparse.Namespace,
+    classes: list[str],
+    night: NightRendering | None = None,
+    fresh: dict | None = None,
 ) -> None:
-    """Multi-class training on the scene split of LabelMeFacade and/or SPB (val for calibration)."""
+    """Multi-class training on the scene split of LabelMeFacade and/or SPB (val for calibration);
+    ``fresh``: ``train``'s config and backbone weights of a new architecture (``frozen_aliked``)."""
     from .datasets import load_class_samples
     from .scenes import load_scene_split
 
@@ -1309,7 +1312,7 @@ def _main_multi(
             stop_step=args.stop_step,
             deadline=deadline_epoch(args.until), device=args.device, night=night,
             sample_p=sample_p, teacher=args.pseudo_teacher, pseudo_threshold=args.pseudo_threshold,
-            **frozen_aliked(args),
+            **(fresh or {}),
         )  # fmt: skip
     if not args.no_calibrate:
         val = [(root, split[key]["val"], fmt) for root, key, fmt in sets]
